@@ -73,6 +73,7 @@ async fn main() -> anyhow::Result<()> {
             width: 320,
             height: 240,
             data: images[i as usize % images.len()].clone(),
+            roi: None,
         };
         let key = Key::Frame {
             cell: "bench".into(),

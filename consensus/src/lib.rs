@@ -259,10 +259,12 @@ impl Table {
                 counters.incr(counters::WRONG_DIM);
                 return;
             }
-            if first.model_sha256 != f.model_sha256 {
+            if first.model_sha256 != f.model_sha256 || first.model_id != f.model_id {
                 warn!(
                     session = f.session,
-                    "features from another model ({})", f.model_id
+                    "features from another model or recipe ({}, the session's are {})",
+                    f.model_id,
+                    first.model_id
                 );
                 counters.incr(counters::MODEL_MISMATCH);
                 return;

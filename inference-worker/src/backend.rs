@@ -2,9 +2,7 @@
 
 use std::time::Duration;
 
-use urs_protocol::ImageEncoding;
-
-use crate::{Embedder, WorkerError};
+use crate::{EmbedInput, Embedder, WorkerError};
 
 /// Which backend a worker runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
@@ -61,10 +59,10 @@ impl From<Embedder> for Backend {
 }
 
 impl Backend {
-    /// Model id announced in the features.
+    /// Model id announced in the features: the feature space (model and recipe).
     pub fn model_id(&self) -> String {
         match self {
-            Backend::Onnx(e) => e.model().spec.id.clone(),
+            Backend::Onnx(e) => e.feature_space(),
             Backend::Synthetic(_) => "synthetic".into(),
         }
     }
@@ -78,18 +76,12 @@ impl Backend {
     }
 
     /// Embeds a batch; blocking (call it off the async runtime).
-    pub fn embed(
-        &mut self,
-        images: &[(&[u8], ImageEncoding)],
-    ) -> Vec<Result<Vec<f32>, WorkerError>> {
+    pub fn embed(&mut self, images: &[EmbedInput<'_>]) -> Vec<Result<Vec<f32>, WorkerError>> {
         match self {
             Backend::Onnx(e) => e.embed(images),
             Backend::Synthetic(s) => {
                 std::thread::sleep(s.hold * images.len() as u32);
-                images
-                    .iter()
-                    .map(|(data, _)| Ok(s.features(data)))
-                    .collect()
+                images.iter().map(|i| Ok(s.features(i.data))).collect()
             }
         }
     }
@@ -98,6 +90,7 @@ impl Backend {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use urs_protocol::ImageEncoding;
 
     #[test]
     fn synthetic_features_are_deterministic_and_distinct() {
@@ -105,8 +98,11 @@ mod tests {
             hold: Duration::from_millis(1),
             dim: 16,
         });
-        let a1 = b.embed(&[(b"one", ImageEncoding::Jpeg), (b"two", ImageEncoding::Jpeg)]);
-        let a2 = b.embed(&[(b"one", ImageEncoding::Jpeg)]);
+        let a1 = b.embed(&[
+            EmbedInput::whole(b"one", ImageEncoding::Jpeg),
+            EmbedInput::whole(b"two", ImageEncoding::Jpeg),
+        ]);
+        let a2 = b.embed(&[EmbedInput::whole(b"one", ImageEncoding::Jpeg)]);
         let (x, y) = (a1[0].as_ref().unwrap(), a1[1].as_ref().unwrap());
         assert_eq!(x, a2[0].as_ref().unwrap());
         assert_ne!(x, y);

@@ -6,11 +6,106 @@ use std::sync::OnceLock;
 use ort::environment::Environment;
 use ort::session::Session;
 use ort::value::TensorRef;
-use urs_protocol::ImageEncoding;
+use urs_protocol::{ImageEncoding, Roi};
 
 use crate::model::ResolvedModel;
-use crate::preprocess::Preprocessor;
+use crate::preprocess::{crop_rgb, decode_rgb, flip_horizontal, Preprocessor};
 use crate::WorkerError;
+
+/// What a worker does around the network: test-time flip averaging and L2 normalisation. Part of
+/// the feature space: features made with different recipes do not mix, so the recipe is written
+/// into the model id the features carry (`efficientnet_lite2+flip+l2`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Recipe {
+    /// Average the features of the image and of its mirror image.
+    pub flip: bool,
+    /// Scale the feature vector to unit length.
+    pub l2: bool,
+}
+
+impl Recipe {
+    /// The pipeline's default: both (see the README's evaluation of the variants).
+    pub const DEFAULT: Recipe = Recipe {
+        flip: true,
+        l2: true,
+    };
+
+    /// The model id with the recipe appended (`id`, `id+flip`, `id+l2`, `id+flip+l2`).
+    pub fn feature_space(&self, model_id: &str) -> String {
+        let mut id = model_id.to_string();
+        if self.flip {
+            id.push_str("+flip");
+        }
+        if self.l2 {
+            id.push_str("+l2");
+        }
+        id
+    }
+
+    /// Splits a feature-space id back into the model id and the recipe; `None` for an unknown
+    /// `+` suffix.
+    pub fn parse(feature_space: &str) -> Option<(&str, Recipe)> {
+        let mut parts = feature_space.split('+');
+        let model = parts.next()?;
+        let mut recipe = Recipe::default();
+        for p in parts {
+            match p {
+                "flip" => recipe.flip = true,
+                "l2" => recipe.l2 = true,
+                _ => return None,
+            }
+        }
+        Some((model, recipe))
+    }
+}
+
+/// One image to embed: the encoded bytes and, optionally, the region of the object in it.
+#[derive(Debug, Clone, Copy)]
+pub struct EmbedInput<'a> {
+    /// Encoded image.
+    pub data: &'a [u8],
+    /// Its encoding.
+    pub encoding: ImageEncoding,
+    /// The object's region; `None` for the whole image.
+    pub roi: Option<Roi>,
+}
+
+impl<'a> EmbedInput<'a> {
+    /// The whole of an encoded image.
+    pub fn whole(data: &'a [u8], encoding: ImageEncoding) -> Self {
+        EmbedInput {
+            data,
+            encoding,
+            roi: None,
+        }
+    }
+}
+
+/// Scales `v` to unit Euclidean length (left as is when it is all zeros).
+pub fn l2_normalise(v: &mut [f32]) {
+    let norm = v
+        .iter()
+        .map(|x| f64::from(*x) * f64::from(*x))
+        .sum::<f64>()
+        .sqrt();
+    if norm > 0.0 {
+        for x in v {
+            *x = (f64::from(*x) / norm) as f32;
+        }
+    }
+}
+
+/// The mean of the network's outputs for the copies of one image, added in order.
+pub fn average_copies(rows: &[Vec<f32>], dim: usize) -> Vec<f32> {
+    let mut v = vec![0.0f32; dim];
+    let copies = rows.len().max(1) as f32;
+    for row in rows {
+        for (a, b) in v.iter_mut().zip(row) {
+            *a += b / copies;
+        }
+    }
+    v
+}
 
 static ORT_ENV: OnceLock<Result<Environment, String>> = OnceLock::new();
 
@@ -34,6 +129,7 @@ pub struct Embedder {
     model: ResolvedModel,
     session: Session,
     pre: Preprocessor,
+    recipe: Recipe,
 }
 
 impl std::fmt::Debug for Embedder {
@@ -67,7 +163,24 @@ impl Embedder {
             model,
             session,
             pre,
+            recipe: Recipe::default(),
         })
+    }
+
+    /// The same embedder with another recipe.
+    pub fn with_recipe(mut self, recipe: Recipe) -> Self {
+        self.recipe = recipe;
+        self
+    }
+
+    /// The recipe in use.
+    pub fn recipe(&self) -> Recipe {
+        self.recipe
+    }
+
+    /// The id of the feature space: the model id with the recipe (see [`Recipe::feature_space`]).
+    pub fn feature_space(&self) -> String {
+        self.recipe.feature_space(&self.model.spec.id)
     }
 
     /// The model in use.
@@ -110,17 +223,16 @@ impl Embedder {
         Ok(data.chunks_exact(dim).map(<[f32]>::to_vec).collect())
     }
 
-    /// Embeds a batch of encoded images. An image that cannot be decoded gets its own error and
+    /// Embeds a batch of encoded images (each cropped to its region, then mirrored and averaged
+    /// and normalised as the recipe says). An image that cannot be decoded gets its own error and
     /// does not spoil the others.
-    pub fn embed(
-        &mut self,
-        images: &[(&[u8], ImageEncoding)],
-    ) -> Vec<Result<Vec<f32>, WorkerError>> {
-        let mut input = Vec::with_capacity(images.len() * self.pre.input_len());
+    pub fn embed(&mut self, images: &[EmbedInput<'_>]) -> Vec<Result<Vec<f32>, WorkerError>> {
+        let copies = if self.recipe.flip { 2 } else { 1 };
+        let mut input = Vec::with_capacity(images.len() * copies * self.pre.input_len());
         let mut results: Vec<Option<Result<Vec<f32>, WorkerError>>> = Vec::new();
         let mut good = 0;
-        for (data, encoding) in images {
-            match self.pre.push(data, *encoding, &mut input) {
+        for img in images {
+            match self.push(img, &mut input) {
                 Ok(()) => {
                     good += 1;
                     results.push(None);
@@ -128,11 +240,22 @@ impl Embedder {
                 Err(e) => results.push(Some(Err(e))),
             }
         }
+        let dim = self.model.spec.feature_dim;
         let mut features = if good == 0 {
             Vec::new().into_iter()
         } else {
-            match self.run_preprocessed(input, good) {
-                Ok(f) => f.into_iter(),
+            match self.run_preprocessed(input, good * copies) {
+                Ok(rows) => {
+                    let mut out = Vec::with_capacity(good);
+                    for group in rows.chunks_exact(copies) {
+                        let mut v = average_copies(group, dim);
+                        if self.recipe.l2 {
+                            l2_normalise(&mut v);
+                        }
+                        out.push(v);
+                    }
+                    out.into_iter()
+                }
                 Err(e) => {
                     let msg = e.to_string();
                     return results
@@ -151,5 +274,65 @@ impl Embedder {
                     .ok_or_else(|| WorkerError::Runtime("missing output row".into())),
             })
             .collect()
+    }
+
+    /// Appends the network input of one image (its mirror image first when flipping).
+    fn push(&mut self, img: &EmbedInput<'_>, input: &mut Vec<f32>) -> Result<(), WorkerError> {
+        let (w, h, rgb) = decode_rgb(img.data, img.encoding)?;
+        let (w, h, rgb) = match img.roi {
+            Some(r) => {
+                if !r.fits(w, h) {
+                    return Err(WorkerError::Image(format!(
+                        "region {}x{} at ({}, {}) is outside the {w}x{h} image",
+                        r.width, r.height, r.x, r.y
+                    )));
+                }
+                crop_rgb(w, h, &rgb, (r.x, r.y, r.width, r.height))
+            }
+            None => (w, h, rgb),
+        };
+        let start = input.len();
+        let pushed = if self.recipe.flip {
+            let mirrored = flip_horizontal(w, &rgb);
+            self.pre
+                .push_rgb(w, h, mirrored, input)
+                .and_then(|()| self.pre.push_rgb(w, h, rgb, input))
+        } else {
+            self.pre.push_rgb(w, h, rgb, input)
+        };
+        if pushed.is_err() {
+            input.truncate(start);
+        }
+        pushed
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn feature_space_ids_round_trip() {
+        for flip in [false, true] {
+            for l2 in [false, true] {
+                let r = Recipe { flip, l2 };
+                let id = r.feature_space("efficientnet_lite2");
+                assert_eq!(Recipe::parse(&id), Some(("efficientnet_lite2", r)));
+            }
+        }
+        assert_eq!(Recipe::DEFAULT.feature_space("m"), "m+flip+l2".to_string());
+        assert_eq!(Recipe::parse("m+sharpen"), None);
+    }
+
+    #[test]
+    fn averaging_and_normalising() {
+        let v = average_copies(&[vec![1.0, 2.0], vec![3.0, 6.0]], 2);
+        assert_eq!(v, vec![2.0, 4.0]);
+        let mut w = vec![3.0f32, 4.0];
+        l2_normalise(&mut w);
+        assert!((w[0] - 0.6).abs() < 1e-7 && (w[1] - 0.8).abs() < 1e-7);
+        let mut zero = vec![0.0f32; 3];
+        l2_normalise(&mut zero);
+        assert_eq!(zero, vec![0.0; 3]);
     }
 }

@@ -22,7 +22,7 @@ use urs_protocol::keys::select;
 use urs_protocol::{decode, Features, Frame, FrameRejected, Key};
 
 pub use backend::{Backend, BackendKind, Synthetic};
-pub use embedder::{ort_environment, Embedder};
+pub use embedder::{ort_environment, EmbedInput, Embedder, Recipe};
 pub use model::{
     default_model_dir, find_onnxruntime, onnxruntime_in_venv, ModelSpec, ResolvedModel,
 };
@@ -55,8 +55,14 @@ pub struct WorkerArgs {
     #[arg(long)]
     pub id: Option<String>,
     /// Model id: `<model-dir>/<id>.json` is its manifest.
-    #[arg(long, default_value = "efficientnet_lite0")]
+    #[arg(long, default_value = "efficientnet_lite2")]
     pub model: String,
+    /// Average the features of each image and of its mirror image (twice the inference).
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub flip: bool,
+    /// Scale every feature vector to unit length.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub l2: bool,
     /// Folder of model manifests (default: $URS_MODEL_DIR or ./models).
     #[arg(long)]
     pub model_dir: Option<PathBuf>,
@@ -110,7 +116,15 @@ impl WorkerArgs {
         let model = ResolvedModel::find(&dir, &self.model)?;
         let lib = find_onnxruntime(self.ort_lib.as_deref())?;
         let env = ort_environment(&lib)?;
-        Embedder::new(&env, model, self.threads)
+        Ok(Embedder::new(&env, model, self.threads)?.with_recipe(self.recipe()))
+    }
+
+    /// The recipe these options name.
+    pub fn recipe(&self) -> Recipe {
+        Recipe {
+            flip: self.flip,
+            l2: self.l2,
+        }
     }
 }
 
@@ -227,9 +241,13 @@ pub async fn run(
         };
         let started = Instant::now();
         let (emb, jobs, results) = tokio::task::spawn_blocking(move || {
-            let images: Vec<(&[u8], urs_protocol::ImageEncoding)> = jobs
+            let images: Vec<EmbedInput<'_>> = jobs
                 .iter()
-                .map(|j| (j.frame.data.as_slice(), j.frame.encoding))
+                .map(|j| EmbedInput {
+                    data: j.frame.data.as_slice(),
+                    encoding: j.frame.encoding,
+                    roi: j.frame.roi,
+                })
                 .collect();
             let results = emb.embed(&images);
             (emb, jobs, results)

@@ -231,6 +231,34 @@ pub fn object_box(w: u32, h: u32, rgb: &[u8]) -> (u32, u32, u32, u32) {
     (left as u32, top as u32, side as u32, side as u32)
 }
 
+/// Mirrors an RGB8 image left to right.
+pub fn flip_horizontal(w: u32, rgb: &[u8]) -> Vec<u8> {
+    let row = w as usize * 3;
+    let mut out = Vec::with_capacity(rgb.len());
+    for line in rgb.chunks_exact(row.max(1)) {
+        for px in line.chunks_exact(3).rev() {
+            out.extend_from_slice(px);
+        }
+    }
+    out
+}
+
+/// The pixels of `region` (left, top, width, height) of an RGB8 image; the whole image when the
+/// region is empty or starts outside it (a region reaching past the edge is cut there).
+pub fn crop_rgb(w: u32, h: u32, rgb: &[u8], region: (u32, u32, u32, u32)) -> (u32, u32, Vec<u8>) {
+    let (l, t, rw, rh) = region;
+    let (rw, rh) = (rw.min(w.saturating_sub(l)), rh.min(h.saturating_sub(t)));
+    if rw == 0 || rh == 0 || rgb.len() < (w as usize) * (h as usize) * 3 {
+        return (w, h, rgb.to_vec());
+    }
+    let mut out = Vec::with_capacity((rw as usize) * (rh as usize) * 3);
+    for y in t..t + rh {
+        let start = ((y as usize) * (w as usize) + l as usize) * 3;
+        out.extend_from_slice(&rgb[start..start + (rw as usize) * 3]);
+    }
+    (rw, rh, out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

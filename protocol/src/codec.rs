@@ -8,7 +8,7 @@ use crate::{limits, ProtocolError};
 
 /// Version of the wire format. Bump it on any change to a message layout: older readers then refuse
 /// the new messages by name instead of misreading them.
-pub const FORMAT_VERSION: u8 = 1;
+pub const FORMAT_VERSION: u8 = 2;
 
 const MAGIC: [u8; 3] = *b"URS";
 /// Bytes before the bincode body.
@@ -215,14 +215,14 @@ pub const SCHEMA_ENCODING: &str = "x-urs-schema";
 /// itself to a reader that has no urs source at hand.
 pub fn schema_text(kind: MessageKind) -> &'static str {
     match kind {
-        MessageKind::Manifest => "header: b\"URS\" u8 version=1 u8 kind=1; body: bincode 2 standard (varint)\nSessionManifest { session: String, cell: String, created_ns: u64, source: String, bins: u32, seed: u64, clustering: { method: enum(auto, single_view, mvec), linkage: enum(ward, average, complete, single), consensus_linkage: enum(..), partitions: u32 }, objects: [ObjectSpec { id: u32, views: u32, pose: { x_m: f64, y_m: f64, z_m: f64, yaw_rad: f64 }, label: Option<String> }] }",
-        MessageKind::Frame => "header: b\"URS\" u8 version=1 u8 kind=2; body: bincode 2 standard (varint)\nFrame { session: String, object: u32, view: u32, capture_ns: u64, encoding: enum(jpeg, png), width: u32, height: u32, data: bytes }",
-        MessageKind::Features => "header: b\"URS\" u8 version=1 u8 kind=3; body: bincode 2 standard (varint)\nFeatures { session: String, object: u32, view: u32, model_id: String, model_sha256: String, dim: u32, values: [f32], worker: String, capture_ns: u64, compute_us: u64 }",
-        MessageKind::Decision => "header: b\"URS\" u8 version=1 u8 kind=4; body: bincode 2 standard (varint)\nDecision { session: String, cell: String, method: enum(auto, single_view, mvec), clustering: ClusteringSpec, bins: u32, seed: u64, model_sha256: String, features_used: u32, assignments: [{ object: u32, bin: u32, confidence: f64 }] }",
-        MessageKind::SessionError => "header: b\"URS\" u8 version=1 u8 kind=5; body: bincode 2 standard (varint)\nSessionError { session: String, cell: String, stage: String, code: enum(timeout, invalid_input, clustering_failed, arm_failed), reason: String, missing: [{ object: u32, view: u32 }] }",
-        MessageKind::ArmCommand => "header: b\"URS\" u8 version=1 u8 kind=6; body: bincode 2 standard (varint)\nArmCommand { session: String, arm: String, seq: u32, object: u32, bin: u32, pick: Pose, place: Pose, joints: [[f64; 6]], motion_ms: u64 }",
-        MessageKind::ArmStatus => "header: b\"URS\" u8 version=1 u8 kind=7; body: bincode 2 standard (varint)\nArmStatus { session: String, arm: String, seq: u32, object: u32, state: enum(started, picked, done, rejected, failed, session_complete, emergency_stop, reset), sim_time_ms: u64, detail: String, joints: [f64; 6] }",
-        MessageKind::FrameRejected => "header: b\"URS\" u8 version=1 u8 kind=8; body: bincode 2 standard (varint)\nFrameRejected { session: String, object: u32, view: u32, worker: String, reason: String }",
-        MessageKind::EStop => "header: b\"URS\" u8 version=1 u8 kind=9; body: bincode 2 standard (varint)\nEStop { arm: String, engaged: bool, reason: String, sent_ns: u64 }",
+        MessageKind::Manifest => "header: b\"URS\" u8 version=2 u8 kind=1; body: bincode 2 standard (varint)\nSessionManifest { session: String, cell: String, created_ns: u64, source: String, bins: u32, seed: u64, clustering: { method: enum(auto, single_view, mvec), linkage: enum(ward, average, complete, single), consensus_linkage: enum(..), partitions: u32 }, objects: [ObjectSpec { id: u32, views: u32, pose: { x_m: f64, y_m: f64, z_m: f64, yaw_rad: f64 }, label: Option<String> }] }",
+        MessageKind::Frame => "header: b\"URS\" u8 version=2 u8 kind=2; body: bincode 2 standard (varint)\nFrame { session: String, object: u32, view: u32, capture_ns: u64, encoding: enum(jpeg, png), width: u32, height: u32, data: bytes, roi: Option<{ x: u32, y: u32, width: u32, height: u32 }> }",
+        MessageKind::Features => "header: b\"URS\" u8 version=2 u8 kind=3; body: bincode 2 standard (varint)\nFeatures { session: String, object: u32, view: u32, model_id: String, model_sha256: String, dim: u32, values: [f32], worker: String, capture_ns: u64, compute_us: u64 }",
+        MessageKind::Decision => "header: b\"URS\" u8 version=2 u8 kind=4; body: bincode 2 standard (varint)\nDecision { session: String, cell: String, method: enum(auto, single_view, mvec), clustering: ClusteringSpec, bins: u32, seed: u64, model_sha256: String, features_used: u32, assignments: [{ object: u32, bin: u32, confidence: f64 }] }",
+        MessageKind::SessionError => "header: b\"URS\" u8 version=2 u8 kind=5; body: bincode 2 standard (varint)\nSessionError { session: String, cell: String, stage: String, code: enum(timeout, invalid_input, clustering_failed, arm_failed), reason: String, missing: [{ object: u32, view: u32 }] }",
+        MessageKind::ArmCommand => "header: b\"URS\" u8 version=2 u8 kind=6; body: bincode 2 standard (varint)\nArmCommand { session: String, arm: String, seq: u32, object: u32, bin: u32, pick: Pose, place: Pose, joints: [[f64; 6]], motion_ms: u64 }",
+        MessageKind::ArmStatus => "header: b\"URS\" u8 version=2 u8 kind=7; body: bincode 2 standard (varint)\nArmStatus { session: String, arm: String, seq: u32, object: u32, state: enum(started, picked, done, rejected, failed, session_complete, emergency_stop, reset), sim_time_ms: u64, detail: String, joints: [f64; 6] }",
+        MessageKind::FrameRejected => "header: b\"URS\" u8 version=2 u8 kind=8; body: bincode 2 standard (varint)\nFrameRejected { session: String, object: u32, view: u32, worker: String, reason: String }",
+        MessageKind::EStop => "header: b\"URS\" u8 version=2 u8 kind=9; body: bincode 2 standard (varint)\nEStop { arm: String, engaged: bool, reason: String, sent_ns: u64 }",
     }
 }

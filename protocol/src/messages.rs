@@ -282,6 +282,32 @@ pub struct Frame {
     /// The encoded image.
     #[serde(with = "serde_bytes")]
     pub data: Vec<u8>,
+    /// The object's region in the image, as camera-edge's localisation found it: workers embed
+    /// only this region. `None`: the whole image.
+    pub roi: Option<Roi>,
+}
+
+/// A rectangle of an image, pixels: left, top, width, height.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Roi {
+    /// Left column.
+    pub x: u32,
+    /// Top row.
+    pub y: u32,
+    /// Width, at least 1.
+    pub width: u32,
+    /// Height, at least 1.
+    pub height: u32,
+}
+
+impl Roi {
+    /// Whether the region is non-empty and lies inside a `width` x `height` image.
+    pub fn fits(&self, width: u32, height: u32) -> bool {
+        self.width > 0
+            && self.height > 0
+            && u64::from(self.x) + u64::from(self.width) <= u64::from(width)
+            && u64::from(self.y) + u64::from(self.height) <= u64::from(height)
+    }
 }
 
 impl Message for Frame {
@@ -304,6 +330,14 @@ impl Message for Frame {
                 self.width, self.height
             ));
         }
+        if let Some(r) = self.roi {
+            if !r.fits(self.width, self.height) {
+                return Err(format!(
+                    "region {}x{} at ({}, {}) is empty or outside the {}x{} image",
+                    r.width, r.height, r.x, r.y, self.width, self.height
+                ));
+            }
+        }
         Ok(())
     }
 }
@@ -317,7 +351,7 @@ pub struct Features {
     pub object: u32,
     /// View number.
     pub view: u32,
-    /// Model id (e.g. `efficientnet_lite0`).
+    /// Feature space: the model id, then the worker's recipe (`efficientnet_lite2+flip+l2`).
     pub model_id: String,
     /// sha256 of the model file, hex.
     pub model_sha256: String,
@@ -337,7 +371,10 @@ impl Message for Features {
     const KIND: MessageKind = MessageKind::Features;
     fn validate(&self) -> Result<(), String> {
         check_id("session", &self.session)?;
-        check_id("model id", &self.model_id)?;
+        // A model id, then the `+`-separated steps of the worker's recipe (`efficientnet_lite2+flip+l2`).
+        for part in self.model_id.splitn(8, '+') {
+            check_id("model id", part)?;
+        }
         check_id("worker", &self.worker)?;
         check_text("model sha256", &self.model_sha256)?;
         if self.dim as usize != self.values.len() {

@@ -53,6 +53,7 @@ fn frame() -> Frame {
         width: 320,
         height: 240,
         data: vec![0xff, 0xd8, 0xff, 0xe0, 1, 2, 3],
+        roi: None,
     }
 }
 
@@ -240,4 +241,40 @@ fn resolved_method_follows_views() {
     m.clustering.method = Method::Mvec;
     assert_eq!(m.resolved_method(), Method::Mvec);
     assert_eq!(m.frame_count(), 4);
+}
+
+#[test]
+fn a_frame_region_must_lie_inside_the_image() {
+    let mut f = frame();
+    f.roi = Some(Roi {
+        x: 10,
+        y: 20,
+        width: 100,
+        height: 100,
+    });
+    assert_eq!(decode::<Frame>(&encode(&f).unwrap()).unwrap(), f);
+    for bad in [
+        Roi {
+            x: 0,
+            y: 0,
+            width: 0,
+            height: 10,
+        },
+        Roi {
+            x: 300,
+            y: 0,
+            width: 21,
+            height: 10,
+        },
+        Roi {
+            x: 0,
+            y: u32::MAX,
+            width: 1,
+            height: 1,
+        },
+    ] {
+        f.roi = Some(bad);
+        let err = encode(&f).unwrap_err().to_string();
+        assert!(err.contains("region"), "{err}");
+    }
 }

@@ -163,7 +163,8 @@ proptest! {
         decode_all(&bytes);
         // With a valid header in front, the body decoders see the garbage too.
         for kind in 1u8..=9 {
-            let mut framed = b"URS\x01".to_vec();
+            let mut framed = b"URS".to_vec();
+            framed.push(urs_protocol::FORMAT_VERSION);
             framed.push(kind);
             framed.extend_from_slice(&bytes);
             decode_all(&framed);

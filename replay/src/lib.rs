@@ -7,4 +7,4 @@ pub mod verify;
 
 pub use info::{info, Info};
 pub use replay::{replay, Rate, ReplayArgs, ReplayReport};
-pub use verify::{verify, Verdict, VerifyError, VerifyOptions};
+pub use verify::{recorded_feature_space, verify, Verdict, VerifyError, VerifyOptions};

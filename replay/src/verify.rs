@@ -16,7 +16,7 @@ use std::collections::BTreeMap;
 
 use serde::Serialize;
 use urs_arm_bridge::{ArmArgs, Joints};
-use urs_inference_worker::Embedder;
+use urs_inference_worker::{EmbedInput, Embedder};
 use urs_protocol::{
     decode, encode, ArmCommand, Decision, Features, Frame, FrameRejected, Key, SessionError,
     SessionManifest, ViewRef,
@@ -236,7 +236,15 @@ fn diff_decisions(recorded: &Decision, fresh: &Decision) -> Vec<String> {
     out
 }
 
-/// Verifies a recording with a loaded model.
+/// The feature space (model id and recipe, see `urs_inference_worker::Recipe`) of the first
+/// features in a recording, if it holds any.
+pub fn recorded_feature_space(rec: &Recording) -> Option<String> {
+    group(rec)
+        .into_values()
+        .find_map(|r| r.features.values().next().map(|f| f.model_id.clone()))
+}
+
+/// Verifies a recording with a loaded model (whose feature space must be the recording's).
 pub fn verify(
     rec: &Recording,
     embedder: &mut Embedder,
@@ -264,10 +272,10 @@ pub fn verify(
             continue;
         };
         if let Some(f) = r.features.values().next() {
-            if f.model_sha256 != local_sha {
+            if f.model_sha256 != local_sha || f.model_id != embedder.feature_space() {
                 return Err(VerifyError::ModelMismatch {
                     recorded: format!("{} ({})", f.model_id, f.model_sha256),
-                    local: format!("{} ({})", embedder.model().spec.id, local_sha),
+                    local: format!("{} ({})", embedder.feature_space(), local_sha),
                 });
             }
         }
@@ -276,9 +284,13 @@ pub fn verify(
         let views: Vec<(&ViewRef, &Frame)> = r.frames.iter().collect();
         let mut fresh: BTreeMap<ViewRef, Features> = BTreeMap::new();
         for chunk in views.chunks(opts.batch.max(1)) {
-            let images: Vec<(&[u8], urs_protocol::ImageEncoding)> = chunk
+            let images: Vec<EmbedInput<'_>> = chunk
                 .iter()
-                .map(|(_, f)| (f.data.as_slice(), f.encoding))
+                .map(|(_, f)| EmbedInput {
+                    data: f.data.as_slice(),
+                    encoding: f.encoding,
+                    roi: f.roi,
+                })
                 .collect();
             for ((view, frame), result) in chunk.iter().zip(embedder.embed(&images)) {
                 v.frames += 1;
@@ -320,7 +332,7 @@ pub fn verify(
                                 session: sid.clone(),
                                 object: view.object,
                                 view: view.view,
-                                model_id: embedder.model().spec.id.clone(),
+                                model_id: embedder.feature_space(),
                                 model_sha256: local_sha.clone(),
                                 dim: values.len() as u32,
                                 values,

@@ -1,7 +1,7 @@
 //! Real ONNX Runtime inference on real images.
 #![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
 
-use urs_inference_worker::{ort_environment, Embedder, ResolvedModel};
+use urs_inference_worker::{ort_environment, EmbedInput, Embedder, Recipe, ResolvedModel};
 use urs_protocol::ImageEncoding;
 use urs_tests::{model_options, read_npy_f32, sample_dir, shared_dir};
 
@@ -39,9 +39,9 @@ fn sample_images_give_deterministic_features() {
         .iter()
         .map(|p| std::fs::read(sample_dir().join(p)).unwrap())
         .collect();
-    let batch: Vec<(&[u8], ImageEncoding)> = images
+    let batch: Vec<EmbedInput<'_>> = images
         .iter()
-        .map(|d| (d.as_slice(), ImageEncoding::Jpeg))
+        .map(|d| EmbedInput::whole(d, ImageEncoding::Jpeg))
         .collect();
     let first: Vec<Vec<f32>> = emb.embed(&batch).into_iter().map(Result::unwrap).collect();
     let again: Vec<Vec<f32>> = emb.embed(&batch).into_iter().map(Result::unwrap).collect();
@@ -74,12 +74,12 @@ fn corrupt_images_are_rejected_without_spoiling_the_batch() {
     let truncated = good[..good.len() / 3].to_vec();
     let garbage = b"\xff\xd8\xff\xe0 this is not a jpeg at all".to_vec();
     let png_as_jpeg = b"\x89PNG\r\n\x1a\n".to_vec();
-    let batch: Vec<(&[u8], ImageEncoding)> = vec![
-        (&good, ImageEncoding::Jpeg),
-        (&truncated, ImageEncoding::Jpeg),
-        (&garbage, ImageEncoding::Jpeg),
-        (&png_as_jpeg, ImageEncoding::Png),
-        (&good, ImageEncoding::Jpeg),
+    let batch: Vec<EmbedInput<'_>> = vec![
+        EmbedInput::whole(&good, ImageEncoding::Jpeg),
+        EmbedInput::whole(&truncated, ImageEncoding::Jpeg),
+        EmbedInput::whole(&garbage, ImageEncoding::Jpeg),
+        EmbedInput::whole(&png_as_jpeg, ImageEncoding::Png),
+        EmbedInput::whole(&good, ImageEncoding::Jpeg),
     ];
     let results = emb.embed(&batch);
     assert!(results[0].is_ok() && results[4].is_ok());
@@ -88,4 +88,75 @@ fn corrupt_images_are_rejected_without_spoiling_the_batch() {
         assert!(err.starts_with("image: cannot decode"), "{err}");
     }
     assert_eq!(results[0].as_ref().unwrap(), results[4].as_ref().unwrap());
+}
+
+fn png(img: &image::RgbImage) -> Vec<u8> {
+    let mut out = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut out, image::ImageFormat::Png).unwrap();
+    out.into_inner()
+}
+
+/// The pipeline's recipe (object region, flip averaging, L2) is exactly: crop, embed the mirror
+/// image and the image, average, normalise.
+#[test]
+fn the_recipe_crops_mirrors_averages_and_normalises() {
+    let Some(plain) = embedder() else { return };
+    let mut plain = plain;
+    let jpeg = std::fs::read(sample_dir().join("driver/11.jpg")).unwrap();
+    let full = image::load_from_memory(&jpeg).unwrap().into_rgb8();
+    let roi = urs_protocol::Roi {
+        x: 60,
+        y: 30,
+        width: 150,
+        height: 150,
+    };
+    let crop = image::imageops::crop_imm(&full, roi.x, roi.y, roi.width, roi.height).to_image();
+    let mirrored = image::imageops::flip_horizontal(&crop);
+    let (crop_png, mirrored_png) = (png(&crop), png(&mirrored));
+    let parts = plain.embed(&[
+        EmbedInput::whole(&mirrored_png, ImageEncoding::Png),
+        EmbedInput::whole(&crop_png, ImageEncoding::Png),
+    ]);
+    let (a, b) = (parts[0].as_ref().unwrap(), parts[1].as_ref().unwrap());
+    let mut expected: Vec<f32> = a.iter().zip(b).map(|(x, y)| x / 2.0 + y / 2.0).collect();
+    let norm = expected
+        .iter()
+        .map(|v| f64::from(*v).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    for v in &mut expected {
+        *v = (f64::from(*v) / norm) as f32;
+    }
+
+    let mut with_recipe = embedder().unwrap().with_recipe(Recipe::DEFAULT);
+    assert_eq!(with_recipe.feature_space(), "efficientnet_lite0+flip+l2");
+    let got = with_recipe.embed(&[
+        EmbedInput {
+            data: &jpeg,
+            encoding: ImageEncoding::Jpeg,
+            roi: Some(roi),
+        },
+        // A region outside the image is this image's error alone.
+        EmbedInput {
+            data: &jpeg,
+            encoding: ImageEncoding::Jpeg,
+            roi: Some(urs_protocol::Roi {
+                x: 300,
+                y: 0,
+                width: 100,
+                height: 100,
+            }),
+        },
+    ]);
+    let got0 = got[0].as_ref().unwrap();
+    let diff = got0
+        .iter()
+        .zip(&expected)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max);
+    assert!(diff < 1e-6, "max diff {diff}");
+    let norm = got0.iter().map(|v| v * v).sum::<f32>().sqrt();
+    assert!((norm - 1.0).abs() < 1e-5, "norm {norm}");
+    let err = got[1].as_ref().unwrap_err().to_string();
+    assert!(err.contains("outside"), "{err}");
 }

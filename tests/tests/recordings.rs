@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use urs_inference_worker::{ort_environment, Embedder, ResolvedModel};
+use urs_inference_worker::{ort_environment, Embedder, Recipe, ResolvedModel};
 use urs_protocol::{decode, encode, Decision, ImageEncoding};
 use urs_recorder::{McapSink, Recording};
 use urs_tests::{model_options, urs_bin, workspace_root};
@@ -26,18 +26,30 @@ fn recordings() -> Vec<PathBuf> {
     files
 }
 
-fn embedder() -> Option<Embedder> {
+/// The embedder of the feature space a recording's features were made in (model and recipe).
+fn embedder_for(rec: &Recording) -> Option<Embedder> {
     let opts = model_options()?;
-    let model = ResolvedModel::find(&opts.model_dir.unwrap(), &opts.model).unwrap();
+    let space = urs_replay::recorded_feature_space(rec).unwrap();
+    let (id, recipe) = Recipe::parse(&space).unwrap();
+    let dir = opts.model_dir.unwrap();
+    if !dir.join(format!("{id}.json")).is_file() {
+        let msg = format!("{id} is not installed: run tools/setup.sh");
+        assert!(std::env::var_os("URS_REQUIRE_MODEL").is_none(), "{msg}");
+        eprintln!("skipped: {msg}");
+        return None;
+    }
+    let model = ResolvedModel::find(&dir, id).unwrap();
     let env = ort_environment(&opts.ort_lib.unwrap()).unwrap();
-    Some(Embedder::new(&env, model, 1).unwrap())
+    Some(Embedder::new(&env, model, 1).unwrap().with_recipe(recipe))
 }
 
 #[test]
 fn every_committed_recording_verifies_bit_for_bit() {
-    let Some(mut emb) = embedder() else { return };
     for file in recordings() {
         let rec = Recording::open(&file).unwrap();
+        let Some(mut emb) = embedder_for(&rec) else {
+            return;
+        };
         let verdict =
             urs_replay::verify(&rec, &mut emb, &urs_replay::VerifyOptions::default()).unwrap();
         assert!(
@@ -74,10 +86,13 @@ fn altered_copy(src: &Path, dst: &Path) {
 
 #[test]
 fn an_altered_decision_is_caught_with_a_readable_diff_and_a_failing_exit_code() {
-    let Some(mut emb) = embedder() else { return };
+    let original = workspace_root().join("recordings/multi-view.mcap");
+    let Some(mut emb) = embedder_for(&Recording::open(&original).unwrap()) else {
+        return;
+    };
     let dir = tempfile::tempdir().unwrap();
     let copy = dir.path().join("altered.mcap");
-    altered_copy(&workspace_root().join("recordings/multi-view.mcap"), &copy);
+    altered_copy(&original, &copy);
     let verdict = urs_replay::verify(
         &Recording::open(&copy).unwrap(),
         &mut emb,
@@ -203,6 +218,7 @@ async fn a_recorder_killed_with_sigkill_leaves_a_recoverable_file() {
             width: 320,
             height: 240,
             data: image.clone(),
+            roi: None,
         };
         let key = urs_protocol::Key::Frame {
             cell: "kill".into(),
@@ -279,6 +295,7 @@ async fn recorder_splits_files_by_size_and_honours_excludes() {
             width: 320,
             height: 240,
             data: image.clone(),
+            roi: None,
         };
         let key = urs_protocol::Key::Frame {
             cell: "rot".into(),
