@@ -4,12 +4,13 @@
 #   - models/efficientnet_<variant>.onnx converted from the pretrained weights without torch,
 #     checked against ../shared/reference/model-probe when present, with its sha256 in
 #     models/efficientnet_<variant>.json.
-# Re-running does nothing when everything is in place. Variants: URS_MODELS="lite0 lite1 lite2".
+# Re-running does nothing when everything is in place. Variants (default "lite0 lite2": Lite2 is the
+# pipeline's model, Lite0 the tests' lighter one): URS_MODELS="lite0 lite1 lite2".
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 PY="${PYTHON:-python3}"
-VARIANTS="${URS_MODELS:-lite0}"
+VARIANTS="${URS_MODELS:-lite0 lite2}"
 PROBE="${URS_MODEL_PROBE:-../shared/reference/model-probe}"
 STAMP=.venv/.urs-requirements
 

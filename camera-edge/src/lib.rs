@@ -12,6 +12,7 @@
 
 pub mod calibration;
 pub mod locate;
+pub mod plan;
 pub mod source;
 
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
@@ -122,6 +123,20 @@ pub struct PoseArgs {
     pub background_image: Option<PathBuf>,
 }
 
+impl PoseArgs {
+    /// The picture of the empty table of `--background-image`, if given.
+    pub fn background(&self) -> Result<Option<image::RgbImage>, CameraError> {
+        match &self.background_image {
+            Some(p) => {
+                Ok(Some(image::open(p).map(|i| i.into_rgb8()).map_err(
+                    |e| CameraError::Source(format!("{}: {e}", p.display())),
+                )?))
+            }
+            None => Ok(None),
+        }
+    }
+}
+
 /// Options of a camera-edge session.
 #[derive(Debug, Clone, clap::Args)]
 pub struct CameraArgs {
@@ -156,7 +171,7 @@ pub struct CameraArgs {
     #[arg(long, default_value = "ward")]
     pub linkage: LinkageName,
     /// Linkage of the MVEC consensus on 1 - co-association.
-    #[arg(long, default_value = "average")]
+    #[arg(long, default_value = "ward")]
     pub consensus_linkage: LinkageName,
     /// MVEC partitions N.
     #[arg(long, default_value_t = 1000)]
@@ -167,6 +182,11 @@ pub struct CameraArgs {
     /// Where the pick poses come from.
     #[command(flatten)]
     pub poses: PoseArgs,
+    /// Send every view with the square region around its object (15 % margin), found against the
+    /// background of `--background-image` or `--locate-background`: workers embed that region
+    /// only. A view where no object is found goes whole.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub object_crop: bool,
     /// A frame not acknowledged after this long goes to another worker, milliseconds.
     #[arg(long, default_value_t = 10_000)]
     pub ack_timeout_ms: u64,
@@ -217,6 +237,8 @@ pub struct PreparedSession {
     /// With `--poses located`: what localisation found in each object's first view, by object
     /// (an object it failed on keeps its grid pose and has no entry). Empty otherwise.
     pub located: BTreeMap<u32, Located>,
+    /// Views sent with an object region (`--object-crop`).
+    pub cropped_views: usize,
 }
 
 fn decode_rgb(v: &ViewImage) -> Result<image::RgbImage, String> {
@@ -254,14 +276,7 @@ pub fn located_poses(
                 .ok()
         })
         .collect();
-    let reference = match &args.poses.background_image {
-        Some(p) => Some(
-            image::open(p)
-                .map(|i| i.into_rgb8())
-                .map_err(|e| CameraError::Source(format!("{}: {e}", p.display())))?,
-        ),
-        None => None,
-    };
+    let reference = args.poses.background()?;
     // Median backgrounds, one per view size present in the session.
     let mut medians: BTreeMap<(u32, u32), image::RgbImage> = BTreeMap::new();
     if reference.is_none() && args.poses.locate_background == BackgroundArg::Median {
@@ -331,6 +346,67 @@ pub fn located_poses(
     Ok((poses, found))
 }
 
+/// Sets the region of every frame to its located object (see [`CameraArgs::object_crop`]);
+/// returns how many frames got one.
+fn crop_to_objects(
+    args: &CameraArgs,
+    frames: &mut BTreeMap<ViewRef, Frame>,
+) -> Result<usize, CameraError> {
+    let reference = args.poses.background()?;
+    let mut decoded: Vec<(ViewRef, image::RgbImage)> = Vec::with_capacity(frames.len());
+    for (view, f) in frames.iter() {
+        let format = match f.encoding {
+            urs_protocol::ImageEncoding::Jpeg => image::ImageFormat::Jpeg,
+            urs_protocol::ImageEncoding::Png => image::ImageFormat::Png,
+        };
+        match image::load_from_memory_with_format(&f.data, format) {
+            Ok(img) => decoded.push((*view, img.into_rgb8())),
+            Err(e) => warn!(
+                object = view.object,
+                view = view.view,
+                "cannot decode the view to locate its object: {e}"
+            ),
+        }
+    }
+    let images: Vec<&image::RgbImage> = decoded.iter().map(|(_, i)| i).collect();
+    let regions = locate::object_regions(
+        &images,
+        reference.as_ref(),
+        args.poses.locate_background == BackgroundArg::Median,
+    );
+    let mut cropped = 0;
+    for ((view, _), region) in decoded.iter().zip(regions) {
+        let Some(frame) = frames.get_mut(view) else {
+            continue;
+        };
+        match region {
+            Some((x, y, width, height)) => {
+                let roi = urs_protocol::Roi {
+                    x,
+                    y,
+                    width,
+                    height,
+                };
+                if roi.fits(frame.width, frame.height) {
+                    frame.roi = Some(roi);
+                    cropped += 1;
+                }
+            }
+            None => debug!(
+                object = view.object,
+                view = view.view,
+                "no object found: the view goes whole"
+            ),
+        }
+    }
+    info!(
+        cropped,
+        views = frames.len(),
+        "views cropped to their objects"
+    );
+    Ok(cropped)
+}
+
 /// Builds the manifest and frames of a session from loaded objects.
 pub fn prepare_session(
     args: &CameraArgs,
@@ -384,10 +460,16 @@ pub fn prepare_session(
                     width: v.width,
                     height: v.height,
                     data: v.data.clone(),
+                    roi: None,
                 },
             );
         }
     }
+    let cropped_views = if args.object_crop {
+        crop_to_objects(args, &mut frames)?
+    } else {
+        0
+    };
     let manifest = SessionManifest {
         session,
         cell: args.cell.clone(),
@@ -409,6 +491,7 @@ pub fn prepare_session(
         manifest,
         frames,
         located,
+        cropped_views,
     })
 }
 

@@ -98,6 +98,11 @@ pub struct LocateParams {
     pub edge_penalty: f64,
     /// Smallest object, as a fraction of the image area.
     pub min_area_frac: f64,
+    /// [`locate_all`]: parts join an object when the gap between their boxes is at most this
+    /// fraction of the image diagonal (a scene holds objects close to one another).
+    pub scene_merge_gap_frac: f64,
+    /// [`locate_all`]: an object scoring less than this fraction of the best one is noise.
+    pub scene_min_score_frac: f64,
 }
 
 impl Default for LocateParams {
@@ -115,6 +120,8 @@ impl Default for LocateParams {
             edge_margin_frac: 0.03,
             edge_penalty: 0.3,
             min_area_frac: 0.0002,
+            scene_merge_gap_frac: 0.015,
+            scene_min_score_frac: 0.02,
         }
     }
 }
@@ -175,6 +182,80 @@ impl Located {
     }
 }
 
+/// Margin of the object crop: the box grows by this fraction of its longer side on every side.
+pub const CROP_MARGIN: f64 = 0.15;
+
+/// A box `(x0, y0, x1, y1)` (x1, y1 exclusive) grown by `margin` of its longer side on every side
+/// and made square around its centre (at least 16 pixels, at most the shorter side of the image),
+/// moved inside the `w` x `h` image: `(left, top, width, height)`.
+pub fn square_region(b: (u32, u32, u32, u32), w: u32, h: u32, margin: f64) -> (u32, u32, u32, u32) {
+    let (x0, y0, x1, y1) = (
+        f64::from(b.0),
+        f64::from(b.1),
+        f64::from(b.2),
+        f64::from(b.3),
+    );
+    let side = ((x1 - x0).max(y1 - y0) * (1.0 + 2.0 * margin))
+        .max(16.0)
+        .min(f64::from(w.min(h)));
+    let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+    let left = (cx - side / 2.0).clamp(0.0, f64::from(w) - side);
+    let top = (cy - side / 2.0).clamp(0.0, f64::from(h) - side);
+    (left as u32, top as u32, side as u32, side as u32)
+}
+
+/// The square crop around the object of one view (see [`square_region`], margin
+/// [`CROP_MARGIN`]), or `None` when nothing plausible is found.
+pub fn object_region(
+    img: &RgbImage,
+    background: Background<'_>,
+    params: &LocateParams,
+) -> Option<(u32, u32, u32, u32)> {
+    let (w, h) = img.dimensions();
+    match locate(img, background, params) {
+        Ok(l) if l.plausible(w, h) => Some(square_region(l.bbox_px, w, h, CROP_MARGIN)),
+        _ => None,
+    }
+}
+
+/// Object crops of the views of a session: against `reference` (a picture of the empty table)
+/// when given, else, when `median` is set, against the per-pixel median of the views of the same
+/// size (a fixed camera over a table, objects in different places: the median is the table; needs
+/// at least 3 views of a size), else against each view's border. `None` where no object is found.
+pub fn object_regions(
+    images: &[&RgbImage],
+    reference: Option<&RgbImage>,
+    median: bool,
+) -> Vec<Option<(u32, u32, u32, u32)>> {
+    let mut medians: std::collections::BTreeMap<(u32, u32), RgbImage> = Default::default();
+    if reference.is_none() && median {
+        let mut by_size: std::collections::BTreeMap<(u32, u32), Vec<&RgbImage>> =
+            Default::default();
+        for img in images {
+            by_size.entry(img.dimensions()).or_default().push(img);
+        }
+        for (size, imgs) in by_size {
+            if imgs.len() >= 3 {
+                if let Ok(m) = median_background(&imgs) {
+                    medians.insert(size, m);
+                }
+            }
+        }
+    }
+    let params = LocateParams::default();
+    images
+        .iter()
+        .map(|img| {
+            let bg = match (reference, medians.get(&img.dimensions())) {
+                (Some(r), _) if r.dimensions() == img.dimensions() => Background::Reference(r),
+                (_, Some(m)) => Background::Reference(m),
+                _ => Background::Border,
+            };
+            object_region(img, bg, &params)
+        })
+        .collect()
+}
+
 /// Intersection over union of two boxes `(x0, y0, x1, y1)` (x1, y1 exclusive); 0 when both are
 /// empty.
 pub fn iou(a: (u32, u32, u32, u32), b: (u32, u32, u32, u32)) -> f64 {
@@ -231,6 +312,19 @@ pub fn locate(
     params: &LocateParams,
 ) -> Result<Located, LocateError> {
     let (width, height) = image.dimensions();
+    let dist = distance_map(image, background, params)?;
+    let mask = segment(&dist, params)?;
+    measure(&mask, &dist, (width, height))
+}
+
+/// Every pixel's distance from the table, at the working size (steps 1 and 2 of the module
+/// documentation).
+fn distance_map(
+    image: &RgbImage,
+    background: Background<'_>,
+    params: &LocateParams,
+) -> Result<DistanceMap, LocateError> {
+    let (width, height) = image.dimensions();
     if width < MIN_SIDE || height < MIN_SIDE {
         return Err(LocateError::TooSmall {
             width,
@@ -250,12 +344,10 @@ pub fn locate(
     }
     let work = work_size(width, height, params.work_side);
     let small = shrink(image, work);
-    let dist = match background {
+    Ok(match background {
         Background::Border => border_distance(&small, params.border_frac),
         Background::Reference(bg) => reference_distance(&small, &shrink(bg, work)),
-    };
-    let mask = segment(&dist, params)?;
-    measure(&mask, &dist, (width, height))
+    })
 }
 
 fn work_size(width: u32, height: u32, side: u32) -> (u32, u32) {
@@ -651,6 +743,96 @@ fn segment(dist: &DistanceMap, p: &LocateParams) -> Result<Segmented, LocateErro
         parts,
         edge,
     })
+}
+
+/// Finds every object in a capture of the workspace (several objects on one table), best first
+/// by score, at most `max_objects`. Same distance map and thresholds as [`locate`]; every
+/// component holding a sure pixel seeds an object unless it lies within
+/// [`LocateParams::scene_merge_gap_frac`] of the image diagonal of a better one and scores at
+/// least [`LocateParams::merge_frac`] of it (then it is a part of that object). Objects smaller
+/// than [`LocateParams::min_area_frac`] of the image or scoring under
+/// [`LocateParams::scene_min_score_frac`] of the best are dropped. Components touching the frame
+/// keep their score here (an overhead camera frames the whole table; the caller decides with
+/// [`Located::touches_edge`]).
+pub fn locate_all(
+    image: &RgbImage,
+    background: Background<'_>,
+    params: &LocateParams,
+    max_objects: usize,
+) -> Result<Vec<Located>, LocateError> {
+    let (width, height) = image.dimensions();
+    let dist = distance_map(image, background, params)?;
+    let (w, h) = (dist.width, dist.height);
+    let high = otsu(&dist.values).max(params.min_threshold);
+    let low = (params.low_frac * high).max(params.low_min);
+    let candidates = Mask {
+        width: w,
+        height: h,
+        bits: dist.values.iter().map(|&d| d > low).collect(),
+    }
+    .open(params.open_iters)
+    .close(params.close_iters);
+    let margin = ((params.edge_margin_frac * w.min(h) as f64) as usize).max(1);
+    let mut comps: Vec<Component> = components(&candidates, &dist, high, margin)
+        .into_iter()
+        .filter(|c| c.sure && c.score > 0.0)
+        .collect();
+    comps.sort_by(|a, b| b.score.total_cmp(&a.score));
+    let gap = params.scene_merge_gap_frac * (w as f64).hypot(h as f64);
+    // Objects, each seeded by its best component (components come best first).
+    struct Object {
+        seg: Segmented,
+        bbox: (usize, usize, usize, usize),
+        score: f64,
+    }
+    let mut objects: Vec<Object> = Vec::new();
+    for c in comps {
+        let host = objects
+            .iter()
+            .position(|o| c.score >= params.merge_frac * o.score && box_gap(c.bbox, o.bbox) <= gap);
+        match host {
+            Some(i) => {
+                let o = &mut objects[i];
+                o.bbox = (
+                    o.bbox.0.min(c.bbox.0),
+                    o.bbox.1.min(c.bbox.1),
+                    o.bbox.2.max(c.bbox.2),
+                    o.bbox.3.max(c.bbox.3),
+                );
+                o.seg.pixels.extend(c.pixels);
+                o.seg.parts += 1;
+                o.seg.edge |= c.edge;
+            }
+            None => objects.push(Object {
+                seg: Segmented {
+                    pixels: c.pixels,
+                    high,
+                    parts: 1,
+                    edge: c.edge,
+                },
+                bbox: c.bbox,
+                score: c.score,
+            }),
+        }
+    }
+    let best = objects.first().map_or(0.0, |o| o.score);
+    let min_area = (params.min_area_frac * (w * h) as f64).max(1.0);
+    let mut found = Vec::new();
+    for Object { seg, score, .. } in objects {
+        if (seg.pixels.len() as f64) < min_area || score < params.scene_min_score_frac * best {
+            continue;
+        }
+        found.push(measure(&seg, &dist, (width, height))?);
+        if found.len() >= max_objects {
+            break;
+        }
+    }
+    if found.is_empty() {
+        return Err(LocateError::NotFound(format!(
+            "no region differs from the table by more than {high:.1} robust deviations"
+        )));
+    }
+    Ok(found)
 }
 
 /// Area, centroid, box and principal axis of the mask, in the pixels of the original image.

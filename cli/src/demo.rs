@@ -28,8 +28,9 @@ pub struct DemoArgs {
     /// ONNX Runtime threads per worker.
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
-    /// Model id.
-    #[arg(long, default_value = "efficientnet_lite0")]
+    /// Model id (workers average each view with its mirror image and L2-normalise; `--model
+    /// efficientnet_lite0` for the lighter model).
+    #[arg(long, default_value = "efficientnet_lite2")]
     pub model: String,
     /// Folder of model manifests.
     #[arg(long)]
@@ -230,14 +231,14 @@ pub async fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
         let spec = &e.model().spec;
         say(format!(
             "inference: {} ({}x{}, {}-d features, sha256 {}…) in {} workers",
-            spec.id,
+            e.feature_space(),
             spec.input_size,
             spec.input_size,
             spec.feature_dim,
             &spec.sha256[..12.min(spec.sha256.len())],
             workers.len()
         ));
-        metadata.insert("model".to_string(), spec.id.clone());
+        metadata.insert("model".to_string(), e.feature_space());
         metadata.insert("model_sha256".to_string(), spec.sha256.clone());
     }
 

@@ -82,9 +82,9 @@ enum Command {
         /// One JSON object per recording instead of text.
         #[arg(long)]
         json: bool,
-        /// Model id.
-        #[arg(long, default_value = "efficientnet_lite0")]
-        model: String,
+        /// Model id (default: the one each recording's features name, with their recipe).
+        #[arg(long)]
+        model: Option<String>,
         /// Folder of model manifests (default: $URS_MODEL_DIR or ./models).
         #[arg(long)]
         model_dir: Option<PathBuf>,
@@ -251,24 +251,46 @@ async fn main() -> anyhow::Result<()> {
             ort_lib,
         } => {
             urs_bus::init_tracing_with("warn");
-            let mut argv = vec!["--model".to_string(), model];
-            if let Some(d) = model_dir {
-                argv.extend(["--model-dir".into(), d.display().to_string()]);
-            }
-            if let Some(l) = ort_lib {
-                argv.extend(["--ort-lib".into(), l.display().to_string()]);
-            }
-            let argv: Vec<&str> = argv.iter().map(String::as_str).collect();
-            let worker: urs_inference_worker::WorkerArgs = urs_bus::parse_args(&argv)?;
-            let mut embedder = worker.load_embedder()?;
             let opts = urs_replay::VerifyOptions {
                 tolerance,
                 ..urs_replay::VerifyOptions::default()
             };
+            let mut loaded: Option<(String, urs_inference_worker::Embedder)> = None;
             let mut all_identical = true;
             for file in files {
                 let rec = urs_recorder::Recording::open(&file)?;
-                let verdict = urs_replay::verify(&rec, &mut embedder, &opts)?;
+                let space = match &model {
+                    Some(m) => m.clone(),
+                    None => urs_replay::recorded_feature_space(&rec)
+                        .unwrap_or_else(|| "efficientnet_lite2+flip+l2".into()),
+                };
+                if loaded.as_ref().map(|(s, _)| s) != Some(&space) {
+                    let (id, recipe) =
+                        urs_inference_worker::Recipe::parse(&space).ok_or_else(|| {
+                            anyhow::anyhow!("{}: unknown feature space {space:?}", file.display())
+                        })?;
+                    let mut argv = vec![
+                        "--model".to_string(),
+                        id.to_string(),
+                        "--flip".into(),
+                        recipe.flip.to_string(),
+                        "--l2".into(),
+                        recipe.l2.to_string(),
+                    ];
+                    if let Some(d) = &model_dir {
+                        argv.extend(["--model-dir".into(), d.display().to_string()]);
+                    }
+                    if let Some(l) = &ort_lib {
+                        argv.extend(["--ort-lib".into(), l.display().to_string()]);
+                    }
+                    let argv: Vec<&str> = argv.iter().map(String::as_str).collect();
+                    let worker: urs_inference_worker::WorkerArgs = urs_bus::parse_args(&argv)?;
+                    loaded = Some((space.clone(), worker.load_embedder()?));
+                }
+                let Some((_, embedder)) = loaded.as_mut() else {
+                    anyhow::bail!("no model loaded");
+                };
+                let verdict = urs_replay::verify(&rec, embedder, &opts)?;
                 all_identical &= verdict.identical();
                 if json {
                     println!("{}", serde_json::to_string(&verdict)?);

@@ -87,7 +87,11 @@ pub async fn run(args: &ScaleArgs) -> anyhow::Result<ScaleReport> {
                 "efficientnet_lite0".to_string(),
                 vec!["--backend", "synthetic", "--hold-ms", &hold],
             ),
-            "lite0" => ("efficientnet_lite0".to_string(), vec![]),
+            // Plain lite0 (no flip averaging): one network pass per frame, as measured before.
+            "lite0" => (
+                "efficientnet_lite0".to_string(),
+                vec!["--flip", "false", "--l2", "false"],
+            ),
             other => anyhow::bail!("unknown backend {other:?} (synthetic, lite0)"),
         };
         let mut extra: Vec<String> = extra.into_iter().map(String::from).collect();

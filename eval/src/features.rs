@@ -12,7 +12,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use urs_camera_edge::source::ViewImage;
-use urs_inference_worker::preprocess::decode_rgb;
+use urs_inference_worker::preprocess::{crop_rgb, decode_rgb, flip_horizontal};
 use urs_inference_worker::{ort_environment, Crop, Embedder, Preprocessor, ResolvedModel};
 
 use crate::EvalError;
@@ -107,45 +107,9 @@ fn located_boxes(
                 Some(m) => Background::Reference(m),
                 None => Background::Border,
             };
-            match locate::locate(img, background, &params) {
-                Ok(l) if l.plausible(w, h) => square_box(l.bbox_px, w, h, 0.15),
-                _ => (0, 0, w, h),
-            }
+            locate::object_region(img, background, &params).unwrap_or((0, 0, w, h))
         })
         .collect())
-}
-
-/// A box (x0, y0, x1, y1) grown by `margin` of its longer side on every side and made square around
-/// its centre, clamped to the image: (left, top, width, height).
-fn square_box(b: (u32, u32, u32, u32), w: u32, h: u32, margin: f64) -> (u32, u32, u32, u32) {
-    let (x0, y0, x1, y1) = (
-        f64::from(b.0),
-        f64::from(b.1),
-        f64::from(b.2),
-        f64::from(b.3),
-    );
-    let side = ((x1 - x0).max(y1 - y0) * (1.0 + 2.0 * margin))
-        .max(16.0)
-        .min(f64::from(w.min(h)));
-    let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
-    let left = (cx - side / 2.0).clamp(0.0, f64::from(w) - side);
-    let top = (cy - side / 2.0).clamp(0.0, f64::from(h) - side);
-    (left as u32, top as u32, side as u32, side as u32)
-}
-
-/// The pixels of `region` (left, top, width, height) of an RGB8 image.
-fn crop_rgb(w: u32, h: u32, rgb: &[u8], region: (u32, u32, u32, u32)) -> (u32, u32, Vec<u8>) {
-    let (l, t, rw, rh) = region;
-    let (rw, rh) = (rw.min(w.saturating_sub(l)), rh.min(h.saturating_sub(t)));
-    if rw == 0 || rh == 0 {
-        return (w, h, rgb.to_vec());
-    }
-    let mut out = Vec::with_capacity((rw * rh * 3) as usize);
-    for y in t..t + rh {
-        let start = ((y * w + l) * 3) as usize;
-        out.extend_from_slice(&rgb[start..start + (rw * 3) as usize]);
-    }
-    (rw, rh, out)
 }
 
 /// Multiplies every RGB byte by `factor`, rounding and clamping to 0..255.
@@ -156,18 +120,6 @@ pub fn apply_brightness(rgb: &mut [u8], factor: f32) {
     for v in rgb {
         *v = (f32::from(*v) * factor).round().clamp(0.0, 255.0) as u8;
     }
-}
-
-/// Mirrors an RGB8 image left to right.
-pub fn flip_horizontal(w: u32, rgb: &[u8]) -> Vec<u8> {
-    let row = w as usize * 3;
-    let mut out = Vec::with_capacity(rgb.len());
-    for line in rgb.chunks_exact(row) {
-        for px in line.chunks_exact(3).rev() {
-            out.extend_from_slice(px);
-        }
-    }
-    out
 }
 
 /// The model, its runtime and the cache.
