@@ -10,21 +10,12 @@
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
-use urs_cluster::{agglomerative, mvec, Linkage, MvecConfig};
+use urs_cluster::{agglomerative, fixtures, mvec, Linkage, MvecConfig};
 
 const OBJECTS: usize = 28;
 const VIEWS: usize = 4;
 const DIM: usize = 1280;
 const K: usize = 7;
-
-fn random_vector(rng: &mut ChaCha8Rng, center: &[f32]) -> Vec<f32> {
-    center
-        .iter()
-        .map(|c| c + rng.random_range(-1.0f32..1.0))
-        .collect()
-}
 
 fn median_ms(mut runs: Vec<Duration>) -> f64 {
     runs.sort();
@@ -41,42 +32,11 @@ fn time_runs(runs: usize, mut f: impl FnMut()) -> Vec<Duration> {
         .collect()
 }
 
-fn synthetic() -> Vec<Vec<Vec<f32>>> {
-    let mut rng = ChaCha8Rng::seed_from_u64(42);
-    // Clustered data, so that partitions are non-trivial like real features.
-    let centers: Vec<Vec<f32>> = (0..K)
-        .map(|_| (0..DIM).map(|_| rng.random_range(-2.0f32..2.0)).collect())
-        .collect();
-    (0..OBJECTS)
-        .map(|i| {
-            (0..VIEWS)
-                .map(|_| random_vector(&mut rng, &centers[i % K]))
-                .collect()
-        })
-        .collect()
-}
-
-fn from_file(path: &str) -> Vec<Vec<Vec<f32>>> {
-    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{path}: {e}"));
-    let values: Vec<f32> = bytes
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect();
-    assert_eq!(
-        values.len(),
-        OBJECTS * VIEWS * DIM,
-        "{path} has the wrong size"
-    );
-    values
-        .chunks_exact(VIEWS * DIM)
-        .map(|o| o.chunks_exact(DIM).map(<[f32]>::to_vec).collect())
-        .collect()
-}
-
 fn main() {
     let objects = match std::env::var("URS_BENCH_FEATURES") {
-        Ok(path) => from_file(&path),
-        Err(_) => synthetic(),
+        Ok(path) => fixtures::read_views(path.as_ref(), OBJECTS, VIEWS, DIM)
+            .unwrap_or_else(|e| panic!("{e}")),
+        Err(_) => fixtures::synthetic_views(42, OBJECTS, VIEWS, DIM, K),
     };
 
     let single: Vec<&[f32]> = objects.iter().map(|views| views[0].as_slice()).collect();

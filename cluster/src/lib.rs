@@ -21,6 +21,8 @@ mod linkage;
 mod metrics;
 mod mvec;
 
+pub mod fixtures;
+
 pub use agglomerative::{agglomerative, agglomerative_precomputed, condensed_index};
 pub use error::{ClusterError, Location};
 pub use labels::canonical_labels;

@@ -1,5 +1,6 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::agglomerative::{check_k, check_vectors, condensed_index, pairwise, Engine};
@@ -107,33 +108,59 @@ pub fn mvec(
     }
 
     let pairs = n * (n - 1) / 2;
+    // Every draw first, in the documented order, so the partitions can then be clustered on any
+    // number of threads: the co-association counts are integers, their sum does not depend on
+    // how the partitions were split.
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
-    let mut engine = Engine::new();
-    let mut chosen = vec![0usize; n];
-    let mut condensed = vec![0.0f64; pairs];
-    let mut labels = Vec::with_capacity(n);
-    let mut together = vec![0usize; pairs];
+    let mut draws = Vec::with_capacity(cfg.partitions * n);
     for _ in 0..cfg.partitions {
         for (i, views) in objects.iter().enumerate() {
-            chosen[i] = first_view[i] + rng.random_range(0..views.len());
-        }
-        let mut idx = 0;
-        for p in 0..n {
-            for q in p + 1..n {
-                // Views are numbered object by object, so chosen[p] < chosen[q].
-                condensed[idx] = view_distances[condensed_index(total_views, chosen[p], chosen[q])];
-                idx += 1;
-            }
-        }
-        engine.cluster(&mut condensed, n, k, cfg.view_linkage, &mut labels);
-        let mut idx = 0;
-        for p in 0..n {
-            for q in p + 1..n {
-                together[idx] += usize::from(labels[p] == labels[q]);
-                idx += 1;
-            }
+            draws.push(first_view[i] + rng.random_range(0..views.len()));
         }
     }
+    let partitions_per_task = cfg
+        .partitions
+        .div_ceil(rayon::current_num_threads().max(1) * 4);
+    let together = draws
+        .par_chunks(partitions_per_task.max(1) * n)
+        .map(|chunk| {
+            let mut engine = Engine::new();
+            let mut condensed = vec![0.0f64; pairs];
+            let mut labels = Vec::with_capacity(n);
+            let mut together = vec![0usize; pairs];
+            for chosen in chunk.chunks_exact(n) {
+                let mut idx = 0;
+                for p in 0..n {
+                    for q in p + 1..n {
+                        // Views are numbered object by object, so chosen[p] < chosen[q].
+                        condensed[idx] =
+                            view_distances[condensed_index(total_views, chosen[p], chosen[q])];
+                        idx += 1;
+                    }
+                }
+                engine.cluster(&mut condensed, n, k, cfg.view_linkage, &mut labels);
+                let mut idx = 0;
+                for p in 0..n {
+                    for q in p + 1..n {
+                        together[idx] += usize::from(labels[p] == labels[q]);
+                        idx += 1;
+                    }
+                }
+            }
+            together
+        })
+        .reduce(
+            || vec![0usize; pairs],
+            |mut a, b| {
+                for (x, y) in a.iter_mut().zip(b) {
+                    *x += y;
+                }
+                a
+            },
+        );
+    let mut engine = Engine::new();
+    let mut condensed = vec![0.0f64; pairs];
+    let mut labels = Vec::with_capacity(n);
 
     let total = cfg.partitions as f64;
     let mut coassociation = vec![0.0f64; n * n];
