@@ -25,7 +25,7 @@ use urs_bus::{publish, BusError, Counters, Shutdown};
 use urs_protocol::keys::select;
 use urs_protocol::{
     decode, ArmCommand, ArmState, ArmStatus, Decision, EStop, ErrorCode, Key, Pose, SessionError,
-    SessionManifest,
+    SessionManifest, ViewReply, ViewRequest,
 };
 
 pub use journal::Journal;
@@ -204,6 +204,10 @@ pub mod counters {
     pub const FAILED: &str = "commands_failed";
     /// Sessions resumed from the journal after a restart.
     pub const RESUMED: &str = "sessions_resumed";
+    /// Viewpoints reached for an arm-mounted camera.
+    pub const VIEWS: &str = "viewpoints_reached";
+    /// Viewpoint requests refused (out of reach, emergency stop, malformed, another arm's).
+    pub const VIEWS_REFUSED: &str = "viewpoints_refused";
 }
 
 /// Plans the commands of a decision, ordered by object id. Refuses a decision that names an
@@ -371,6 +375,11 @@ pub async fn run(
         .declare_subscriber(&ek)
         .await
         .map_err(zerr("subscribe", ek.clone()))?;
+    let vk = select::arm_view(&cell, &args.arm);
+    let views = session
+        .declare_queryable(&vk)
+        .await
+        .map_err(zerr("declare queryable", vk.clone()))?;
     let (stop_tx, mut stop) = watch::channel(None);
     let _listener = AbortOnDrop(tokio::spawn(listen_estop(
         estop_sub,
@@ -423,6 +432,20 @@ pub async fn run(
             changed = stop.changed() => {
                 if changed.is_err() { break; }
                 let state = stop.borrow_and_update().clone();
+                on_estop(&session, &args, arm.as_mut(), &counters, &last_session, &mut stopped, state).await?;
+            }
+            q = views.recv_async() => {
+                let Ok(q) = q else { break };
+                let reply = go_to_view(&ctx, arm.as_mut(), &mut stop, &q).await;
+                let bytes = match urs_protocol::encode(&reply) {
+                    Ok(b) => b,
+                    Err(e) => { warn!("view reply not encodable: {e}"); continue; }
+                };
+                if let Err(e) = q.reply(&vk, bytes).await {
+                    warn!("answering a view request: {e}");
+                }
+                // An emergency stop seen during the move was consumed there; record it here.
+                let state = stop.borrow().clone();
                 on_estop(&session, &args, arm.as_mut(), &counters, &last_session, &mut stopped, state).await?;
             }
             s = manifests.recv_async() => {
@@ -832,6 +855,111 @@ async fn execute(
         "session executed"
     );
     Ok(())
+}
+
+/// Takes the arm-mounted camera to the viewpoint a query asks for (one joint move from where the
+/// arm is), unless the emergency stop is engaged or the pose is out of reach; an emergency stop
+/// during the move halts it.
+async fn go_to_view(
+    ctx: &Exec<'_>,
+    arm: &mut dyn Arm,
+    stop: &mut StopState,
+    query: &urs_bus::zenoh::query::Query,
+) -> ViewReply {
+    let (args, counters) = (ctx.args, ctx.counters);
+    let request = match query
+        .payload()
+        .map(|p| decode::<ViewRequest>(&p.to_bytes()))
+    {
+        Some(Ok(r)) => r,
+        Some(Err(e)) => {
+            counters.incr(counters::VIEWS_REFUSED);
+            counters.incr(counters::MALFORMED);
+            return view_reply(
+                args,
+                arm,
+                None,
+                false,
+                format!("malformed view request: {e}"),
+                0,
+            );
+        }
+        None => {
+            counters.incr(counters::VIEWS_REFUSED);
+            return view_reply(
+                args,
+                arm,
+                None,
+                false,
+                "view request without payload".into(),
+                0,
+            );
+        }
+    };
+    let refuse = |why: String, arm: &dyn Arm| {
+        counters.incr(counters::VIEWS_REFUSED);
+        warn!(
+            session = request.session,
+            object = request.object,
+            view = request.view,
+            "viewpoint refused: {why}"
+        );
+        view_reply(args, arm, Some(&request), false, why, 0)
+    };
+    if request.arm != args.arm {
+        return refuse(
+            format!("request for arm {}, this is {}", request.arm, args.arm),
+            arm,
+        );
+    }
+    if let Some(reason) = stop.borrow().clone() {
+        return refuse(format!("emergency stop engaged ({reason})"), arm);
+    }
+    let target = match ctx
+        .planner
+        .solve("viewpoint", &request.camera, &arm.joints())
+    {
+        Ok(t) => t,
+        Err(e) => return refuse(e.to_string(), arm),
+    };
+    let segment = Segment::new("viewpoint", arm.joints(), target, &ctx.planner.limits);
+    let motion_ms = (segment.duration_s() * 1e3).round() as u64;
+    let moved = tokio::select! {
+        r = arm.move_joints(&segment) => r.map_err(|e| e.to_string()),
+        _ = stop.changed() => Err("emergency stop engaged during the move".to_string()),
+    };
+    match moved {
+        Ok(()) => {
+            counters.incr(counters::VIEWS);
+            view_reply(args, arm, Some(&request), true, String::new(), motion_ms)
+        }
+        Err(why) => {
+            if let Err(e) = arm.halt().await {
+                warn!(arm = args.arm, "halting the arm failed: {e}");
+            }
+            refuse(why, arm)
+        }
+    }
+}
+
+fn view_reply(
+    args: &ArmArgs,
+    arm: &dyn Arm,
+    request: Option<&ViewRequest>,
+    reached: bool,
+    reason: String,
+    motion_ms: u64,
+) -> ViewReply {
+    ViewReply {
+        session: request.map_or_else(|| "unknown".into(), |r| r.session.clone()),
+        arm: args.arm.clone(),
+        object: request.map_or(0, |r| r.object),
+        view: request.map_or(0, |r| r.view),
+        reached,
+        reason: urs_protocol::limits::clip_text(reason),
+        joints: arm.joints(),
+        motion_ms,
+    }
 }
 
 async fn run_step(arm: &mut dyn Arm, step: &Step) -> Result<(), ArmError> {

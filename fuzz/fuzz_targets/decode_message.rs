@@ -24,4 +24,6 @@ fuzz_target!(|bytes: &[u8]| {
     one::<ArmStatus>(bytes);
     one::<FrameRejected>(bytes);
     one::<EStop>(bytes);
+    one::<ViewRequest>(bytes);
+    one::<ViewReply>(bytes);
 });

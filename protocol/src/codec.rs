@@ -43,11 +43,15 @@ pub enum MessageKind {
     FrameRejected = 8,
     /// [`crate::EStop`]
     EStop = 9,
+    /// [`crate::ViewRequest`]
+    ViewRequest = 10,
+    /// [`crate::ViewReply`]
+    ViewReply = 11,
 }
 
 impl MessageKind {
     /// All kinds, in kind-byte order.
-    pub const ALL: [MessageKind; 9] = [
+    pub const ALL: [MessageKind; 11] = [
         MessageKind::Manifest,
         MessageKind::Frame,
         MessageKind::Features,
@@ -57,6 +61,8 @@ impl MessageKind {
         MessageKind::ArmStatus,
         MessageKind::FrameRejected,
         MessageKind::EStop,
+        MessageKind::ViewRequest,
+        MessageKind::ViewReply,
     ];
 
     /// The kind of a header byte.
@@ -79,6 +85,8 @@ impl MessageKind {
             MessageKind::ArmStatus => "urs.ArmStatus",
             MessageKind::FrameRejected => "urs.FrameRejected",
             MessageKind::EStop => "urs.EStop",
+            MessageKind::ViewRequest => "urs.ViewRequest",
+            MessageKind::ViewReply => "urs.ViewReply",
         }
     }
 
@@ -224,5 +232,7 @@ pub fn schema_text(kind: MessageKind) -> &'static str {
         MessageKind::ArmStatus => "header: b\"URS\" u8 version=2 u8 kind=7; body: bincode 2 standard (varint)\nArmStatus { session: String, arm: String, seq: u32, object: u32, state: enum(started, picked, done, rejected, failed, session_complete, emergency_stop, reset), sim_time_ms: u64, detail: String, joints: [f64; 6] }",
         MessageKind::FrameRejected => "header: b\"URS\" u8 version=2 u8 kind=8; body: bincode 2 standard (varint)\nFrameRejected { session: String, object: u32, view: u32, worker: String, reason: String }",
         MessageKind::EStop => "header: b\"URS\" u8 version=2 u8 kind=9; body: bincode 2 standard (varint)\nEStop { arm: String, engaged: bool, reason: String, sent_ns: u64 }",
+        MessageKind::ViewRequest => "header: b\"URS\" u8 version=2 u8 kind=10; body: bincode 2 standard (varint)\nViewRequest { session: String, arm: String, object: u32, view: u32, camera: Pose }",
+        MessageKind::ViewReply => "header: b\"URS\" u8 version=2 u8 kind=11; body: bincode 2 standard (varint)\nViewReply { session: String, arm: String, object: u32, view: u32, reached: bool, reason: String, joints: [f64; 6], motion_ms: u64 }",
     }
 }

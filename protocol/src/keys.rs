@@ -10,6 +10,7 @@
 //! urs/<cell>/arm/<arm>/command                                 ArmCommand       arm-bridge -> all (audit)
 //! urs/<cell>/arm/<arm>/status                                  ArmStatus        arm-bridge -> all
 //! urs/<cell>/arm/<arm>/estop                                   EStop            operator, safety PLC -> arm-bridge
+//! urs/<cell>/arm/<arm>/view                                    queryable of the arm-bridge: ViewRequest -> ViewReply
 //! urs/<cell>/worker/<worker>/<capacity>                        liveliness token of an inference worker
 //! urs/<cell>/node/<role>/<id>                                  liveliness token of any node, declared once it listens
 //! ```
@@ -94,6 +95,8 @@ pub enum Key {
     ArmStatus { cell: String, arm: String },
     /// The emergency stop of an arm (engage or reset).
     EStop { cell: String, arm: String },
+    /// The viewpoint queryable of an arm carrying a camera.
+    ArmView { cell: String, arm: String },
     /// Liveliness token of a node (consensus, arm-bridge, recorder, ...), declared once its
     /// subscriptions are in place: seeing it means messages published now will reach it.
     Node {
@@ -122,6 +125,7 @@ impl Key {
             Key::ArmCommand { .. } => MessageKind::ArmCommand,
             Key::ArmStatus { .. } => MessageKind::ArmStatus,
             Key::EStop { .. } => MessageKind::EStop,
+            Key::ArmView { .. } => MessageKind::ViewRequest,
             Key::Worker { .. } | Key::Node { .. } => return None,
         })
     }
@@ -138,6 +142,7 @@ impl Key {
             | Key::ArmCommand { cell, .. }
             | Key::ArmStatus { cell, .. }
             | Key::EStop { cell, .. }
+            | Key::ArmView { cell, .. }
             | Key::Worker { cell, .. }
             | Key::Node { cell, .. } => cell,
         }
@@ -208,6 +213,7 @@ impl Key {
                     "command" => Ok(Key::ArmCommand { cell, arm }),
                     "status" => Ok(Key::ArmStatus { cell, arm }),
                     "estop" => Ok(Key::EStop { cell, arm }),
+                    "view" => Ok(Key::ArmView { cell, arm }),
                     _ => Err(unknown()),
                 }
             }
@@ -276,6 +282,7 @@ impl fmt::Display for Key {
             Key::ArmCommand { cell, arm } => write!(f, "{ROOT}/{cell}/arm/{arm}/command"),
             Key::ArmStatus { cell, arm } => write!(f, "{ROOT}/{cell}/arm/{arm}/status"),
             Key::EStop { cell, arm } => write!(f, "{ROOT}/{cell}/arm/{arm}/estop"),
+            Key::ArmView { cell, arm } => write!(f, "{ROOT}/{cell}/arm/{arm}/view"),
             Key::Worker {
                 cell,
                 worker,
@@ -348,6 +355,10 @@ pub mod select {
     /// The emergency stop of one arm.
     pub fn estop(cell: &str, arm: &str) -> String {
         format!("{ROOT}/{cell}/arm/{arm}/estop")
+    }
+    /// The viewpoint queryable of one arm.
+    pub fn arm_view(cell: &str, arm: &str) -> String {
+        format!("{ROOT}/{cell}/arm/{arm}/view")
     }
     /// Liveliness tokens of the nodes of a cell.
     pub fn nodes(cell: &str) -> String {
@@ -422,6 +433,10 @@ mod tests {
                 arm: "arm0".into(),
             },
             Key::EStop {
+                cell: "c1".into(),
+                arm: "arm0".into(),
+            },
+            Key::ArmView {
                 cell: "c1".into(),
                 arm: "arm0".into(),
             },

@@ -640,6 +640,67 @@ impl Message for EStop {
     }
 }
 
+/// Asks the arm to take a camera it carries to a viewpoint (arm-mounted capture plan): a query
+/// from camera-edge on `urs/<cell>/arm/<arm>/view`, answered by a [`ViewReply`] once the arm is
+/// there, at rest.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ViewRequest {
+    /// Session the view is for.
+    pub session: String,
+    /// Arm id.
+    pub arm: String,
+    /// Object the view is of.
+    pub object: u32,
+    /// View number.
+    pub view: u32,
+    /// Where the camera (the tool) must be: position in the base frame, looking straight down,
+    /// turned by `yaw_rad`.
+    pub camera: Pose,
+}
+
+impl Message for ViewRequest {
+    const KIND: MessageKind = MessageKind::ViewRequest;
+    fn validate(&self) -> Result<(), String> {
+        check_id("session", &self.session)?;
+        check_id("arm", &self.arm)?;
+        self.camera.check("camera pose")
+    }
+}
+
+/// The arm's answer to a [`ViewRequest`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ViewReply {
+    /// Session of the request.
+    pub session: String,
+    /// Arm id.
+    pub arm: String,
+    /// Object of the request.
+    pub object: u32,
+    /// View of the request.
+    pub view: u32,
+    /// The arm is at the viewpoint, at rest: the camera may capture.
+    pub reached: bool,
+    /// Why not, when it is not.
+    pub reason: String,
+    /// Joint angles at the end of the move.
+    pub joints: [f64; 6],
+    /// Duration of the move, milliseconds.
+    pub motion_ms: u64,
+}
+
+impl Message for ViewReply {
+    const KIND: MessageKind = MessageKind::ViewReply;
+    fn validate(&self) -> Result<(), String> {
+        check_id("session", &self.session)?;
+        check_id("arm", &self.arm)?;
+        check_text("reason", &self.reason)?;
+        if self.joints.iter().any(|j| !j.is_finite()) {
+            return Err("joint angles must be finite".into());
+        }
+        Ok(())
+    }
+}
+
 /// A frame a worker could not turn into features (a corrupt image, an unsupported encoding).
 /// It acknowledges the frame, so it is not re-dispatched, and lets consensus decide without it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -33,6 +33,8 @@ fn decode_all(bytes: &[u8]) {
     one::<ArmStatus>(bytes);
     one::<FrameRejected>(bytes);
     one::<EStop>(bytes);
+    one::<ViewRequest>(bytes);
+    one::<ViewReply>(bytes);
     let _ = peek_header(bytes);
 }
 
@@ -162,7 +164,7 @@ proptest! {
     fn arbitrary_bytes_never_panic(bytes in proptest::collection::vec(any::<u8>(), 0..512)) {
         decode_all(&bytes);
         // With a valid header in front, the body decoders see the garbage too.
-        for kind in 1u8..=9 {
+        for kind in 1u8..=11 {
             let mut framed = b"URS".to_vec();
             framed.push(urs_protocol::FORMAT_VERSION);
             framed.push(kind);
