@@ -11,6 +11,7 @@
 //! Several camera-edges can share the same workers: each bounds its own in-flight frames.
 
 pub mod calibration;
+pub mod camera;
 pub mod locate;
 pub mod source;
 
