@@ -185,6 +185,9 @@ pub struct CameraArgs {
     /// Node roles that must be present before the manifest is published (comma-separated).
     #[arg(long, value_delimiter = ',', default_value = "consensus,arm-bridge")]
     pub require: Vec<String>,
+    /// Print the connected cameras (GigE Vision, V4L2), one per line, and exit.
+    #[arg(long)]
+    pub list_cameras: bool,
 }
 
 /// Clustering method, as a command-line value.

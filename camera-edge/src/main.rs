@@ -18,6 +18,12 @@ struct Cli {
 async fn main() -> anyhow::Result<()> {
     urs_bus::init_tracing();
     let cli = Cli::parse();
+    if cli.camera.list_cameras {
+        for camera in urs_camera_edge::camera::list_cameras() {
+            println!("{camera}");
+        }
+        return Ok(());
+    }
     let report = urs_camera_edge::serve(&cli.bus, &cli.camera).await?;
     println!("{}", serde_json::to_string(&report)?);
     Ok(())

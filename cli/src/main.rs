@@ -156,6 +156,11 @@ async fn main() -> anyhow::Result<()> {
         Command::Node { node } => {
             urs_bus::init_tracing();
             match node {
+                Node::CameraEdge { args, .. } if args.list_cameras => {
+                    for camera in urs_camera_edge::camera::list_cameras() {
+                        println!("{camera}");
+                    }
+                }
                 Node::CameraEdge { bus, args } => {
                     let report = urs_camera_edge::serve(&bus, &args).await?;
                     println!("{}", serde_json::to_string(&report)?);
