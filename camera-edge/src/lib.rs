@@ -11,6 +11,7 @@
 //! Several camera-edges can share the same workers: each bounds its own in-flight frames.
 
 pub mod calibration;
+pub mod camera;
 pub mod locate;
 pub mod plan;
 pub mod source;
@@ -204,6 +205,9 @@ pub struct CameraArgs {
     /// Node roles that must be present before the manifest is published (comma-separated).
     #[arg(long, value_delimiter = ',', default_value = "consensus,arm-bridge")]
     pub require: Vec<String>,
+    /// Print the connected cameras (GigE Vision, V4L2), one per line, and exit.
+    #[arg(long)]
+    pub list_cameras: bool,
 }
 
 /// Clustering method, as a command-line value.
