@@ -3,11 +3,15 @@
 #   - ./.venv with the pinned packages of tools/requirements.txt (PyPI registry only),
 #   - models/efficientnet_<variant>.onnx converted from the pretrained weights without torch,
 #     checked against ../shared/reference/model-probe when present, with its sha256 in
-#     models/efficientnet_<variant>.json.
+#     models/efficientnet_<variant>.json;
+#   - libaravis-dev and Aravis's fake GigE Vision camera (tools/aravis.sh, Debian registry).
 # Re-running does nothing when everything is in place. Variants (default "lite0 lite2": Lite2 is the
 # pipeline's model, Lite0 the tests' lighter one): URS_MODELS="lite0 lite1 lite2".
 set -euo pipefail
 cd "$(dirname "$0")/.."
+
+# The GigE Vision driver links libaravis (Debian libaravis-dev); the tests use Aravis's fake camera.
+tools/aravis.sh >/dev/null
 
 PY="${PYTHON:-python3}"
 VARIANTS="${URS_MODELS:-lite0 lite2}"

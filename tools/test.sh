@@ -28,9 +28,9 @@ target_dir=$(cargo metadata --format-version 1 --no-deps --locked | python3 -c '
 urs="$target_dir/debug/urs"
 
 step "cargo test"
-# A missing model fails the inference tests instead of skipping them, and missing network
-# namespaces (not root) fail the multi-host tests.
-URS_REQUIRE_MODEL=1 URS_REQUIRE_NETNS=1 cargo test --workspace --locked
+# A missing model fails the inference tests instead of skipping them, missing network
+# namespaces (not root) fail the multi-host tests, and a missing fake GigE camera the camera tests.
+URS_REQUIRE_MODEL=1 URS_REQUIRE_NETNS=1 URS_REQUIRE_GIGE=1 cargo test --workspace --locked
 
 step "verify the committed recordings (features within 1e-4, decisions and arm commands bit for bit)"
 "$urs" verify recordings/*.mcap

@@ -15,6 +15,7 @@ pub mod camera;
 pub mod locate;
 pub mod plan;
 pub mod source;
+pub mod viewpoints;
 
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::path::PathBuf;
@@ -138,9 +139,34 @@ impl PoseArgs {
     }
 }
 
+/// Where the views of a session come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum PlanArg {
+    /// A folder of images (`--source`).
+    #[default]
+    Folder,
+    /// One capture of the table by a fixed overhead `--camera`, segmented into its objects
+    /// (against `--background-image`, else the table's uniform border colour): one view each,
+    /// posed through `--calibration`.
+    Overhead,
+    /// A `--camera` on the arm, taken to every viewpoint of `--viewpoints` for every object.
+    ArmMounted,
+}
+
 /// Options of a camera-edge session.
 #[derive(Debug, Clone, clap::Args)]
 pub struct CameraArgs {
+    /// Where the views come from.
+    #[arg(long, value_enum, default_value_t = PlanArg::Folder)]
+    pub plan: PlanArg,
+    /// The camera of the overhead and arm-mounted plans: a settings file (`.json`, see
+    /// `deploy/camera.example.json`) or a device (an Aravis id or IP address, `/dev/videoN`, an
+    /// image file or a folder of images).
+    #[arg(long)]
+    pub camera: Option<String>,
+    /// The viewpoints of the arm-mounted plan (JSON, see `viewpoints::ViewpointPlan`).
+    #[arg(long)]
+    pub viewpoints: Option<PathBuf>,
     /// Cell id.
     #[arg(long, default_value = "cell0")]
     pub cell: String,
@@ -355,6 +381,7 @@ pub fn located_poses(
 fn crop_to_objects(
     args: &CameraArgs,
     frames: &mut BTreeMap<ViewRef, Frame>,
+    median_allowed: bool,
 ) -> Result<usize, CameraError> {
     let reference = args.poses.background()?;
     let mut decoded: Vec<(ViewRef, image::RgbImage)> = Vec::with_capacity(frames.len());
@@ -376,7 +403,7 @@ fn crop_to_objects(
     let regions = locate::object_regions(
         &images,
         reference.as_ref(),
-        args.poses.locate_background == BackgroundArg::Median,
+        median_allowed && args.poses.locate_background == BackgroundArg::Median,
     );
     let mut cropped = 0;
     for ((view, _), region) in decoded.iter().zip(regions) {
@@ -418,6 +445,18 @@ pub fn prepare_session(
     source_name: &str,
     clock: &dyn Clock,
 ) -> Result<PreparedSession, CameraError> {
+    prepare_session_with(args, objects, source_name, clock, None)
+}
+
+/// [`prepare_session`] with the objects' poses given (a capture plan found them): `--poses` is
+/// then not consulted.
+pub fn prepare_session_with(
+    args: &CameraArgs,
+    objects: &[SourceObject],
+    source_name: &str,
+    clock: &dyn Clock,
+    given_poses: Option<Vec<Pose>>,
+) -> Result<PreparedSession, CameraError> {
     let created_ns = clock.now_ns();
     let session = args
         .session
@@ -433,9 +472,10 @@ pub fn prepare_session(
             ))
         }
     };
-    let (poses, located) = match args.poses.pose_source {
-        PoseSource::Grid => (Vec::new(), BTreeMap::new()),
-        PoseSource::Located => located_poses(args, objects)?,
+    let (poses, located) = match (given_poses, args.poses.pose_source) {
+        (Some(p), _) => (p, BTreeMap::new()),
+        (None, PoseSource::Grid) => (Vec::new(), BTreeMap::new()),
+        (None, PoseSource::Located) => located_poses(args, objects)?,
     };
     let mut specs = Vec::new();
     let mut frames = BTreeMap::new();
@@ -469,10 +509,12 @@ pub fn prepare_session(
             );
         }
     }
-    let cropped_views = if args.object_crop {
-        crop_to_objects(args, &mut frames)?
-    } else {
-        0
+    // Overhead views are object crops already; an arm-mounted camera sees each object from
+    // above it, so the median of its views is no table: their own borders model the table.
+    let cropped_views = match (args.object_crop, args.plan) {
+        (false, _) | (true, PlanArg::Overhead) => 0,
+        (true, PlanArg::Folder) => crop_to_objects(args, &mut frames, true)?,
+        (true, PlanArg::ArmMounted) => crop_to_objects(args, &mut frames, false)?,
     };
     let manifest = SessionManifest {
         session,
@@ -926,16 +968,122 @@ pub fn prepare_from_args(
     prepare_session(args, &objects, &dir.display().to_string(), clock.as_ref())
 }
 
-/// Loads the source, opens a Zenoh session and runs one session to the last acknowledgement (the
-/// binary and `urs node camera-edge`).
+/// Opens the camera `--camera` names (a settings file, or a device with default settings).
+pub fn open_camera(args: &CameraArgs) -> Result<Box<dyn camera::Camera>, CameraError> {
+    let spec = args
+        .camera
+        .as_deref()
+        .ok_or_else(|| CameraError::Session("this capture plan needs --camera".into()))?;
+    let settings = if spec.ends_with(".json") {
+        camera::CameraSettings::load(std::path::Path::new(spec))
+    } else {
+        let s = camera::CameraSettings {
+            device: Some(spec.to_string()),
+            ..camera::CameraSettings::default()
+        };
+        s.validate().map(|()| s)
+    }
+    .map_err(|e| CameraError::Source(e.to_string()))?;
+    let cam = camera::open(&settings).map_err(|e| CameraError::Source(e.to_string()))?;
+    let info = cam.info();
+    info!(kind = %info.kind, id = info.id, model = info.model, "camera open");
+    Ok(cam)
+}
+
+/// Builds the session `--plan` says: from the folder, or by capturing with the camera (the
+/// arm-mounted plan talks to the arm-bridge over `session`).
+pub async fn prepare_live(
+    session: &Session,
+    args: &CameraArgs,
+    clock: &Arc<dyn Clock>,
+    counters: &Counters,
+) -> Result<PreparedSession, CameraError> {
+    let quality = 92;
+    match args.plan {
+        PlanArg::Folder => prepare_from_args(args, clock),
+        PlanArg::Overhead => {
+            let mut cam = open_camera(args)?;
+            let frame = tokio::task::spawn_blocking(move || cam.capture())
+                .await
+                .map_err(|e| CameraError::Source(format!("capture thread: {e}")))?
+                .map_err(|e| CameraError::Source(e.to_string()))?;
+            let capture = frame
+                .to_rgb()
+                .map_err(|e| CameraError::Source(e.to_string()))?;
+            let calibration = match &args.poses.calibration {
+                Some(p) => {
+                    Some(Calibration::load(p).map_err(|e| CameraError::Session(e.to_string()))?)
+                }
+                None => None,
+            };
+            let opts = plan::OverheadOptions {
+                table_z_m: args.poses.table_z_m,
+                jpeg_quality: quality,
+                ..plan::OverheadOptions::default()
+            };
+            let background = args.poses.background()?;
+            let found =
+                plan::overhead_objects(&capture, background.as_ref(), calibration.as_ref(), &opts)?;
+            info!(
+                objects = found.objects.len(),
+                skipped_at_edge = found.skipped_at_edge,
+                "overhead capture segmented"
+            );
+            let (objects, poses) = found.into_session_parts();
+            let poses: Vec<Pose> = poses
+                .iter()
+                .enumerate()
+                .map(|(i, p)| p.unwrap_or_else(|| args.grid.pose(i as u32)))
+                .collect();
+            let name = format!(
+                "overhead capture ({})",
+                args.camera.as_deref().unwrap_or("")
+            );
+            prepare_session_with(args, &objects, &name, clock.as_ref(), Some(poses))
+        }
+        PlanArg::ArmMounted => {
+            let path = args.viewpoints.as_ref().ok_or_else(|| {
+                CameraError::Session("--plan arm-mounted needs --viewpoints FILE".into())
+            })?;
+            let vp = viewpoints::ViewpointPlan::load(path)?;
+            let cam = open_camera(args)?;
+            let created = clock.now_ns();
+            let sid = args
+                .session
+                .clone()
+                .unwrap_or_else(|| format!("s{}", created / 1_000_000));
+            let mut args = args.clone();
+            args.session = Some(sid.clone());
+            let captured =
+                viewpoints::capture_views(session, &args.cell, &sid, &vp, cam, quality, counters)
+                    .await?;
+            let name = format!(
+                "arm-mounted camera ({}) on {}",
+                args.camera.as_deref().unwrap_or(""),
+                vp.arm
+            );
+            prepare_session_with(
+                &args,
+                &captured.objects,
+                &name,
+                clock.as_ref(),
+                Some(captured.poses),
+            )
+        }
+    }
+}
+
+/// Opens a Zenoh session, builds the session `--plan` says and runs it to the last
+/// acknowledgement (the binary and `urs node camera-edge`).
 pub async fn serve(
     bus: &urs_bus::BusConfig,
     args: &CameraArgs,
 ) -> Result<DispatchReport, CameraError> {
     let clock: Arc<dyn Clock> = Arc::new(urs_bus::SystemClock);
-    let prepared = prepare_from_args(args, &clock)?;
     let session = urs_bus::open(bus).await?;
-    let report = run_session(&session, &prepared, args, &Counters::default()).await;
+    let counters = Counters::default();
+    let prepared = prepare_live(&session, args, &clock, &counters).await?;
+    let report = run_session(&session, &prepared, args, &counters).await;
     // Close cleanly so the last frames leave before the process exits.
     if let Err(e) = session.close().await {
         warn!("closing the zenoh session: {e}");

@@ -414,4 +414,43 @@ fn overhead_plan_finds_every_object_on_a_uniform_table() {
     );
     assert!(missed.is_empty() && extra == 0, "{missed:?} {found:?}");
     assert!(capture.objects.iter().all(|o| o.pose.is_none()));
+
+    // The same scene through camera-edge's overhead plan: a still-image camera, one capture,
+    // one single-view object per object found, in reading order, with grid poses (no
+    // calibration given).
+    let dir = tempfile::tempdir().unwrap();
+    let still = dir.path().join("scene.png");
+    scene.save(&still).unwrap();
+    let still = still.display().to_string();
+    let args: urs_camera_edge::CameraArgs = urs_bus::parse_args(&[
+        "--plan",
+        "overhead",
+        "--camera",
+        &still,
+        "--bins",
+        "4",
+        "--session",
+        "s1",
+    ])
+    .unwrap();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .unwrap();
+    let prepared = rt.block_on(async {
+        let session = urs_bus::open(&urs_bus::BusConfig::default()).await.unwrap();
+        let clock: std::sync::Arc<dyn urs_bus::Clock> =
+            std::sync::Arc::new(urs_bus::ManualClock::new(5));
+        urs_camera_edge::prepare_live(&session, &args, &clock, &Default::default())
+            .await
+            .unwrap()
+    });
+    assert_eq!(prepared.manifest.objects.len(), 8);
+    assert_eq!(prepared.frames.len(), 8);
+    assert_eq!(
+        prepared.cropped_views, 0,
+        "overhead views are crops already"
+    );
+    assert!(prepared.manifest.source.starts_with("overhead capture"));
 }

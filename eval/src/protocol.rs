@@ -6,8 +6,8 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use urs_cluster::{
-    adjusted_rand_index, agglomerative_precomputed, mvec, nmi, purity, Linkage, MvecConfig,
-    MvecResult,
+    adjusted_rand_index, agglomerative_precomputed, condensed_index, mvec, nmi, purity, Linkage,
+    MvecConfig, MvecResult,
 };
 
 use crate::kmeans::kmeans;
@@ -151,17 +151,52 @@ pub fn single_view_study(
     progress: &(dyn Fn() + Sync),
 ) -> Result<SingleViewStats, EvalError> {
     check_objects(objects, truth)?;
+    // Agglomerative problems read their distances from one matrix over all views, computed
+    // once (the same arithmetic as `cluster_once`, so the same labels).
+    let all: Vec<&[f32]> = objects.iter().flatten().copied().collect();
+    let mut first = Vec::with_capacity(objects.len());
+    let mut start = 0;
+    for views in objects {
+        first.push(start);
+        start += views.len();
+    }
+    let matrix: Vec<f64> = match clusterer {
+        Clusterer::Agglomerative { .. } => (0..all.len())
+            .into_par_iter()
+            .flat_map_iter(|i| {
+                let all = &all;
+                (i + 1..all.len()).map(move |j| dist(all[i], all[j]))
+            })
+            .collect(),
+        Clusterer::KMeans { .. } => Vec::new(),
+    };
     let scores: Vec<(f64, f64)> = (0..problems)
         .into_par_iter()
         .map(|p| {
             let chosen = problem_views(objects, seed, p);
-            let vectors: Vec<&[f32]> = objects
-                .iter()
-                .zip(&chosen)
-                .map(|(views, &v)| views[v])
-                .collect();
-            // KMeans restarts get their own seed per problem so problems stay independent.
-            let labels = cluster_once(&vectors, k, clusterer, seed.wrapping_add(p as u64))?;
+            let labels = match clusterer {
+                Clusterer::Agglomerative { linkage } => {
+                    let n = objects.len();
+                    let ids: Vec<usize> = first.iter().zip(&chosen).map(|(f, v)| f + v).collect();
+                    let mut condensed = Vec::with_capacity(n * n.saturating_sub(1) / 2);
+                    for a in 0..n {
+                        for b in a + 1..n {
+                            // Views are numbered object by object: ids[a] < ids[b].
+                            condensed.push(matrix[condensed_index(all.len(), ids[a], ids[b])]);
+                        }
+                    }
+                    agglomerative_precomputed(&condensed, n, k, linkage)?
+                }
+                Clusterer::KMeans { .. } => {
+                    let vectors: Vec<&[f32]> = objects
+                        .iter()
+                        .zip(&chosen)
+                        .map(|(views, &v)| views[v])
+                        .collect();
+                    // KMeans restarts get their own seed per problem so problems stay independent.
+                    cluster_once(&vectors, k, clusterer, seed.wrapping_add(p as u64))?
+                }
+            };
             progress();
             Ok((nmi(truth, &labels)?, purity(truth, &labels)?))
         })

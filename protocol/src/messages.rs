@@ -27,7 +27,8 @@ pub struct Pose {
 }
 
 impl Pose {
-    fn check(&self, what: &str) -> Result<(), String> {
+    /// Checks that every coordinate is finite (`what` names the pose in the error).
+    pub fn check(&self, what: &str) -> Result<(), String> {
         if [self.x_m, self.y_m, self.z_m, self.yaw_rad]
             .iter()
             .all(|v| v.is_finite())

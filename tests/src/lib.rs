@@ -155,3 +155,29 @@ pub async fn router_hub() -> (u16, urs_bus::zenoh::Session) {
     .expect("the hub opens");
     (port, hub)
 }
+
+/// A child process, killed and reaped when dropped (a failing test leaves nothing running).
+pub struct Proc(pub std::process::Child);
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Starts `program args` with `RUST_LOG=rust_log`, stderr to the file `log`, stdout piped.
+pub fn spawn_logged(program: &Path, args: &[String], log: &Path, rust_log: &str) -> Proc {
+    let file = std::fs::File::create(log)
+        .unwrap_or_else(|e| panic!("cannot create {}: {e}", log.display()));
+    Proc(
+        std::process::Command::new(program)
+            .args(args)
+            .env("RUST_LOG", rust_log)
+            .stdin(std::process::Stdio::null())
+            .stdout(std::process::Stdio::piped())
+            .stderr(file)
+            .spawn()
+            .unwrap_or_else(|e| panic!("cannot start {}: {e}", program.display())),
+    )
+}

@@ -7,34 +7,14 @@
 
 use std::collections::BTreeMap;
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use urs::cell::Observer;
 use urs_bus::BusConfig;
-use urs_tests::{model_options, sample_dir, urs_bin, worker_options};
-
-struct Proc(Child);
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
+use urs_tests::{model_options, sample_dir, spawn_logged, urs_bin, worker_options, Proc};
 
 fn spawn(args: &[String], log: &Path) -> Proc {
-    let log = std::fs::File::create(log).unwrap();
-    Proc(
-        Command::new(urs_bin())
-            .args(args)
-            .env("RUST_LOG", "warn")
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(log)
-            .spawn()
-            .unwrap(),
-    )
+    spawn_logged(&urs_bin(), args, log, "warn")
 }
 
 /// Resident memory of a process, kB (VmRSS).

@@ -1,0 +1,360 @@
+//! The arm-mounted capture plan: the camera rides on the arm. For every object of the
+//! configuration and every viewpoint, camera-edge asks the arm-bridge to take the camera there
+//! (a [`ViewRequest`] query on `urs/<cell>/arm/<arm>/view`), waits for its [`ViewReply`], and
+//! captures one view. Every object so gets several views: the multi-view case of MVEC.
+//!
+//! A view that cannot be taken (the arm refuses the viewpoint, is emergency-stopped, does not
+//! answer within the timeout, or the camera fails) is left out with a warning and counted; an
+//! object left with no view fails the plan with every reason.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+use tracing::{info, warn};
+use urs_bus::zenoh::Session;
+use urs_bus::Counters;
+use urs_protocol::keys::select;
+use urs_protocol::{decode, encode, ImageEncoding, Pose, ViewReply, ViewRequest};
+
+use crate::camera::Camera;
+use crate::source::{SourceObject, ViewImage};
+use crate::CameraError;
+
+/// One viewpoint, relative to the object: the camera above it, looking down.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Viewpoint {
+    /// Offset from the object along the base frame's x, metres (default 0).
+    pub dx_m: f64,
+    /// Offset along y, metres (default 0).
+    pub dy_m: f64,
+    /// Height of the camera above the object, metres (default 0.30).
+    pub height_m: f64,
+    /// Turn of the camera about the vertical, radians (default 0).
+    pub yaw_rad: f64,
+}
+
+impl Default for Viewpoint {
+    fn default() -> Self {
+        Viewpoint {
+            dx_m: 0.0,
+            dy_m: 0.0,
+            height_m: 0.30,
+            yaw_rad: 0.0,
+        }
+    }
+}
+
+/// The viewpoints file (JSON). Every field has the default its comment gives.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ViewpointPlan {
+    /// The arm that carries the camera (default `arm0`).
+    pub arm: String,
+    /// Where the objects lie (their pick poses): one entry per object, in object order
+    /// (default: none; the file must list them).
+    pub objects: Vec<Pose>,
+    /// The viewpoints taken of every object, in view order (default: four, 0.30 m above it,
+    /// turned by 0, 90, 180 and 270 degrees).
+    pub viewpoints: Vec<Viewpoint>,
+    /// How long the arm may take to reach a viewpoint and answer, milliseconds (default 20000).
+    pub timeout_ms: u64,
+    /// Frames captured and dropped at each viewpoint before the view is kept, so that a
+    /// free-running camera delivers a frame taken after the arm came to rest (default 1).
+    pub settle_frames: u32,
+}
+
+impl Default for ViewpointPlan {
+    fn default() -> Self {
+        let turn = |q: f64| Viewpoint {
+            yaw_rad: q * std::f64::consts::FRAC_PI_2,
+            ..Viewpoint::default()
+        };
+        ViewpointPlan {
+            arm: "arm0".into(),
+            objects: Vec::new(),
+            viewpoints: vec![turn(0.0), turn(1.0), turn(2.0), turn(-1.0)],
+            timeout_ms: 20_000,
+            settle_frames: 1,
+        }
+    }
+}
+
+impl ViewpointPlan {
+    /// Reads and checks a viewpoints file.
+    pub fn load(path: &Path) -> Result<Self, CameraError> {
+        let bad = |why: String| CameraError::Session(format!("{}: {why}", path.display()));
+        let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
+        let plan: ViewpointPlan = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        plan.check().map_err(bad)?;
+        Ok(plan)
+    }
+
+    /// Checks the plan's values.
+    pub fn check(&self) -> Result<(), String> {
+        urs_protocol::keys::validate_id("arm", &self.arm).map_err(|e| e.to_string())?;
+        if self.objects.is_empty() {
+            return Err("no objects: list where each object lies".into());
+        }
+        if self.viewpoints.is_empty()
+            || self.viewpoints.len() > urs_protocol::limits::MAX_VIEWS as usize
+        {
+            return Err(format!(
+                "{} viewpoints (1 to {} allowed)",
+                self.viewpoints.len(),
+                urs_protocol::limits::MAX_VIEWS
+            ));
+        }
+        for (i, o) in self.objects.iter().enumerate() {
+            o.check(&format!("object {i}"))?;
+        }
+        for (i, v) in self.viewpoints.iter().enumerate() {
+            if ![v.dx_m, v.dy_m, v.height_m, v.yaw_rad]
+                .iter()
+                .all(|x| x.is_finite())
+            {
+                return Err(format!(
+                    "viewpoint {i} has a value that is not a finite number"
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The camera pose of viewpoint `v` of object `o`.
+    pub fn camera_pose(&self, object: &Pose, v: &Viewpoint) -> Pose {
+        Pose {
+            x_m: object.x_m + v.dx_m,
+            y_m: object.y_m + v.dy_m,
+            z_m: object.z_m + v.height_m,
+            yaw_rad: v.yaw_rad,
+        }
+    }
+}
+
+/// Counter names of the arm-mounted plan.
+pub mod counters {
+    /// Views captured at a viewpoint the arm reached.
+    pub const VIEWS: &str = "viewpoint_views";
+    /// Views that could not be taken.
+    pub const FAILED: &str = "viewpoint_views_failed";
+}
+
+/// What the plan captured: the objects (with their views) and their poses.
+#[derive(Debug, Clone)]
+pub struct ArmMountedCapture {
+    /// One entry per object of the plan, named `object<i>`.
+    pub objects: Vec<SourceObject>,
+    /// The objects' poses, from the plan.
+    pub poses: Vec<Pose>,
+    /// Why each view left out was left out: `(object, view, reason)`.
+    pub failed: Vec<(u32, u32, String)>,
+}
+
+/// Asks the arm to take the camera to `camera` and waits for its answer.
+pub async fn request_view(
+    session: &Session,
+    cell: &str,
+    request: &ViewRequest,
+    timeout: Duration,
+) -> Result<ViewReply, String> {
+    let key = select::arm_view(cell, &request.arm);
+    let payload = encode(request).map_err(|e| e.to_string())?;
+    let replies = session
+        .get(&key)
+        .payload(payload)
+        .timeout(timeout)
+        .await
+        .map_err(|e| format!("query {key}: {e}"))?;
+    match tokio::time::timeout(timeout, replies.recv_async()).await {
+        Err(_) | Ok(Err(_)) => Err(format!(
+            "arm {} did not answer on {key} within {} ms (is its arm-bridge running?)",
+            request.arm,
+            timeout.as_millis()
+        )),
+        Ok(Ok(reply)) => match reply.result() {
+            Ok(sample) => decode::<ViewReply>(&sample.payload().to_bytes())
+                .map_err(|e| format!("malformed view reply: {e}")),
+            Err(e) => Err(format!(
+                "arm {} answered with an error: {}",
+                request.arm,
+                String::from_utf8_lossy(&e.payload().to_bytes())
+            )),
+        },
+    }
+}
+
+/// Captures one frame on a blocking thread (the drivers block), returning the camera.
+async fn capture_jpeg(
+    camera: Box<dyn Camera>,
+    drop_first: u32,
+    quality: u8,
+) -> (Box<dyn Camera>, Result<ViewImage, CameraError>) {
+    let joined = tokio::task::spawn_blocking(move || {
+        let mut camera = camera;
+        let result = (|| {
+            for _ in 0..drop_first {
+                camera
+                    .capture()
+                    .map_err(|e| CameraError::Source(e.to_string()))?;
+            }
+            let frame = camera
+                .capture()
+                .map_err(|e| CameraError::Source(e.to_string()))?;
+            let data = frame
+                .to_jpeg(quality)
+                .map_err(|e| CameraError::Source(e.to_string()))?;
+            Ok(ViewImage {
+                path: PathBuf::from(format!("{}#{}", camera.info().id, frame.frame_id)),
+                encoding: ImageEncoding::Jpeg,
+                width: frame.width,
+                height: frame.height,
+                data,
+            })
+        })();
+        (camera, result)
+    })
+    .await;
+    match joined {
+        Ok(pair) => pair,
+        Err(e) => {
+            // The camera went down with the thread: there is nothing left to capture with.
+            let closed: Box<dyn Camera> = Box::new(Closed);
+            (
+                closed,
+                Err(CameraError::Source(format!("capture thread failed: {e}"))),
+            )
+        }
+    }
+}
+
+/// Stands in for a camera lost with a failed capture thread.
+struct Closed;
+
+impl Camera for Closed {
+    fn info(&self) -> crate::camera::CameraInfo {
+        crate::camera::CameraInfo {
+            id: "closed".into(),
+            vendor: String::new(),
+            model: String::new(),
+            kind: crate::camera::CameraKind::File,
+            address: String::new(),
+        }
+    }
+    fn capture(&mut self) -> Result<crate::camera::CapturedFrame, crate::camera::CameraError> {
+        Err(crate::camera::CameraError::Capture(
+            "the camera was lost with a failed capture thread".into(),
+        ))
+    }
+}
+
+/// Runs the arm-mounted plan for session `session_id` (see the module documentation).
+pub async fn capture_views(
+    session: &Session,
+    cell: &str,
+    session_id: &str,
+    plan: &ViewpointPlan,
+    mut camera: Box<dyn Camera>,
+    jpeg_quality: u8,
+    counters: &Counters,
+) -> Result<ArmMountedCapture, CameraError> {
+    plan.check().map_err(CameraError::Session)?;
+    let timeout = Duration::from_millis(plan.timeout_ms.max(1));
+    let mut objects = Vec::with_capacity(plan.objects.len());
+    let mut failed = Vec::new();
+    for (o, pose) in plan.objects.iter().enumerate() {
+        let mut views = Vec::with_capacity(plan.viewpoints.len());
+        for (v, vp) in plan.viewpoints.iter().enumerate() {
+            let request = ViewRequest {
+                session: session_id.to_string(),
+                arm: plan.arm.clone(),
+                object: o as u32,
+                view: v as u32,
+                camera: plan.camera_pose(pose, vp),
+            };
+            let reached = match request_view(session, cell, &request, timeout).await {
+                Ok(r) if r.reached => Ok(r),
+                Ok(r) => Err(format!("the arm refused the viewpoint: {}", r.reason)),
+                Err(e) => Err(e),
+            };
+            let view = match reached {
+                Ok(reply) => {
+                    let (back, shot) = capture_jpeg(camera, plan.settle_frames, jpeg_quality).await;
+                    camera = back;
+                    shot.map(|view| (reply, view)).map_err(|e| e.to_string())
+                }
+                Err(e) => Err(e),
+            };
+            match view {
+                Ok((reply, view)) => {
+                    counters.incr(counters::VIEWS);
+                    info!(
+                        object = o,
+                        view = v,
+                        motion_ms = reply.motion_ms,
+                        "view captured at its viewpoint"
+                    );
+                    views.push(view);
+                }
+                Err(reason) => {
+                    counters.incr(counters::FAILED);
+                    warn!(object = o, view = v, "view not taken: {reason}");
+                    failed.push((o as u32, v as u32, reason));
+                }
+            }
+        }
+        if views.is_empty() {
+            let reasons: Vec<String> = failed
+                .iter()
+                .filter(|f| f.0 == o as u32)
+                .map(|f| format!("view {}: {}", f.1, f.2))
+                .collect();
+            return Err(CameraError::Session(format!(
+                "object {o}: no view could be taken ({})",
+                reasons.join("; ")
+            )));
+        }
+        objects.push(SourceObject {
+            name: format!("object{o}"),
+            label: None,
+            views,
+        });
+    }
+    Ok(ArmMountedCapture {
+        objects,
+        poses: plan.objects.clone(),
+        failed,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_and_checks() {
+        let mut plan = ViewpointPlan::default();
+        assert_eq!(plan.viewpoints.len(), 4);
+        assert!(plan.check().unwrap_err().contains("no objects"));
+        plan.objects.push(Pose {
+            x_m: 0.4,
+            y_m: 0.1,
+            z_m: 0.0,
+            yaw_rad: 0.0,
+        });
+        plan.check().unwrap();
+        let p = plan.camera_pose(&plan.objects[0], &plan.viewpoints[1]);
+        assert!(
+            (p.z_m - 0.30).abs() < 1e-12 && (p.yaw_rad - std::f64::consts::FRAC_PI_2).abs() < 1e-12
+        );
+        plan.viewpoints[0].height_m = f64::NAN;
+        assert!(plan.check().unwrap_err().contains("finite"));
+        let parsed: ViewpointPlan = serde_json::from_str(
+            r#"{"objects": [{"x_m": 0.4, "y_m": 0.0, "z_m": 0.0, "yaw_rad": 0.0}]}"#,
+        )
+        .unwrap();
+        assert_eq!(parsed.viewpoints.len(), 4);
+        assert!(serde_json::from_str::<ViewpointPlan>(r#"{"bogus": 1}"#).is_err());
+    }
+}
