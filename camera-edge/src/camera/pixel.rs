@@ -200,24 +200,39 @@ pub fn to_rgb(
 /// padding). A channel with no such neighbour (1-pixel-wide images) is 0.
 fn demosaic(pattern: Bayer, w: usize, h: usize, data: &[u8]) -> Vec<u8> {
     let mut out = vec![0u8; w * h * 3];
+    // Inside the frame every pixel has all 8 neighbours, and which channel each of the 9 cells
+    // senses depends only on the pixel's parity: one table per parity instead of a lookup per
+    // neighbour. Same sums and rounding as `demosaic_pixel`, so the same output.
+    let mut tables = [[0usize; 9]; 4];
+    let mut counts = [[0u32; 3]; 4];
+    for (parity, (table, count)) in tables.iter_mut().zip(counts.iter_mut()).enumerate() {
+        let (px, py) = (2 + (parity & 1), 2 + (parity >> 1));
+        for (k, cell) in table.iter_mut().enumerate() {
+            let c = pattern.channel(px + k % 3 - 1, py + k / 3 - 1);
+            *cell = c;
+            count[c] += 1;
+        }
+    }
     for y in 0..h {
-        let y0 = y.saturating_sub(1);
-        let y1 = (y + 1).min(h - 1);
+        let interior_row = y > 0 && y + 1 < h;
         for x in 0..w {
-            let x0 = x.saturating_sub(1);
-            let x1 = (x + 1).min(w - 1);
-            let own = pattern.channel(x, y);
+            let o = (y * w + x) * 3;
+            if !(interior_row && x > 0 && x + 1 < w) {
+                demosaic_pixel(pattern, w, h, data, x, y, &mut out[o..o + 3]);
+                continue;
+            }
+            let parity = (y & 1) * 2 + (x & 1);
+            let (table, count) = (&tables[parity], &counts[parity]);
             let mut sum = [0u32; 3];
-            let mut count = [0u32; 3];
-            for ny in y0..=y1 {
-                let row = &data[ny * w..ny * w + w];
-                for (nx, &v) in row.iter().enumerate().take(x1 + 1).skip(x0) {
-                    let c = pattern.channel(nx, ny);
-                    sum[c] += u32::from(v);
-                    count[c] += 1;
+            let mut k = 0;
+            for ny in y - 1..=y + 1 {
+                let row = &data[ny * w + x - 1..ny * w + x + 2];
+                for &v in row {
+                    sum[table[k]] += u32::from(v);
+                    k += 1;
                 }
             }
-            let o = (y * w + x) * 3;
+            let own = table[4];
             for c in 0..3 {
                 out[o + c] = if c == own {
                     data[y * w + x]
@@ -228,6 +243,38 @@ fn demosaic(pattern: Bayer, w: usize, h: usize, data: &[u8]) -> Vec<u8> {
         }
     }
     out
+}
+
+/// One pixel of [`demosaic`] from whatever neighbours it has (the frame's border).
+fn demosaic_pixel(
+    pattern: Bayer,
+    w: usize,
+    h: usize,
+    data: &[u8],
+    x: usize,
+    y: usize,
+    out: &mut [u8],
+) {
+    let (y0, y1) = (y.saturating_sub(1), (y + 1).min(h - 1));
+    let (x0, x1) = (x.saturating_sub(1), (x + 1).min(w - 1));
+    let own = pattern.channel(x, y);
+    let mut sum = [0u32; 3];
+    let mut count = [0u32; 3];
+    for ny in y0..=y1 {
+        let row = &data[ny * w..ny * w + w];
+        for (nx, &v) in row.iter().enumerate().take(x1 + 1).skip(x0) {
+            let c = pattern.channel(nx, ny);
+            sum[c] += u32::from(v);
+            count[c] += 1;
+        }
+    }
+    for (c, o) in out.iter_mut().enumerate() {
+        *o = if c == own {
+            data[y * w + x]
+        } else {
+            (sum[c] + count[c] / 2).checked_div(count[c]).unwrap_or(0) as u8
+        };
+    }
 }
 
 /// Converts packed YUYV 4:2:2 (V4L2 `YUYV`: Y0 U Y1 V per two pixels; an odd width has a last
@@ -287,6 +334,23 @@ pub fn decode_jpeg(bytes: &[u8]) -> Result<RgbImage, CameraError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_interior_fast_path_equals_the_per_pixel_rule() {
+        let (w, h) = (37usize, 23usize);
+        let data: Vec<u8> = (0..w * h).map(|i| ((i * 7919 + 13) % 251) as u8).collect();
+        for pattern in [Bayer::Rg, Bayer::Gr, Bayer::Gb, Bayer::Bg] {
+            let fast = demosaic(pattern, w, h, &data);
+            let mut slow = vec![0u8; w * h * 3];
+            for y in 0..h {
+                for x in 0..w {
+                    let o = (y * w + x) * 3;
+                    demosaic_pixel(pattern, w, h, &data, x, y, &mut slow[o..o + 3]);
+                }
+            }
+            assert_eq!(fast, slow, "{pattern:?}");
+        }
+    }
 
     /// Samples an RGB image through a Bayer mosaic (what the sensor sees).
     fn mosaic(img: &RgbImage, pattern: Bayer) -> Vec<u8> {
