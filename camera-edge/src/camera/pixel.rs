@@ -315,11 +315,16 @@ fn yuv_to_rgb(y: u8, u: u8, v: u8) -> [u8; 3] {
 
 /// Encodes RGB as a baseline JPEG at `quality` (clamped to 1-100).
 pub fn encode_jpeg(img: &RgbImage, quality: u8) -> Result<Vec<u8>, CameraError> {
-    let mut out = Vec::new();
-    let mut encoder =
-        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality.clamp(1, 100));
-    encoder
-        .encode_image(img)
+    let (w, h) = img.dimensions();
+    let (Ok(w16), Ok(h16)) = (u16::try_from(w), u16::try_from(h)) else {
+        return Err(CameraError::Jpeg(format!(
+            "{w}x{h} is larger than JPEG's 65535 pixels per side"
+        )));
+    };
+    // jpeg-encoder (SIMD with runtime CPU detection): 4:2:0 below quality 90, 4:4:4 from 90.
+    let mut out = Vec::with_capacity(img.as_raw().len() / 8);
+    jpeg_encoder::Encoder::new(&mut out, quality.clamp(1, 100))
+        .encode(img.as_raw(), w16, h16, jpeg_encoder::ColorType::Rgb)
         .map_err(|e| CameraError::Jpeg(e.to_string()))?;
     Ok(out)
 }
