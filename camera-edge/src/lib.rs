@@ -231,6 +231,12 @@ pub struct CameraArgs {
     /// Node roles that must be present before the manifest is published (comma-separated).
     #[arg(long, value_delimiter = ',', default_value = "consensus,arm-bridge")]
     pub require: Vec<String>,
+    /// Most bytes of frames camera-edge holds for a session, MiB. Every frame stays in its buffer
+    /// until a worker's features or rejection acknowledge it, to be re-sent to another worker when
+    /// its worker is lost or does not answer; a session whose frames would not fit is refused
+    /// before anything is published.
+    #[arg(long, default_value_t = 1024)]
+    pub max_buffer_mb: u64,
     /// Print the connected cameras (GigE Vision, V4L2), one per line, and exit.
     #[arg(long)]
     pub list_cameras: bool,
@@ -531,6 +537,15 @@ pub fn prepare_session_with(
         },
         objects: specs,
     };
+    let held: u64 = frames.values().map(|f| f.data.len() as u64).sum();
+    if held > args.max_buffer_mb.saturating_mul(1 << 20) {
+        return Err(CameraError::Session(format!(
+            "the session's {} frames hold {:.1} MiB, more than --max-buffer-mb {}",
+            frames.len(),
+            held as f64 / f64::from(1u32 << 20),
+            args.max_buffer_mb
+        )));
+    }
     // Check now, with a clear message, rather than at the first publish.
     urs_protocol::encode(&manifest).map_err(|e| CameraError::Session(e.to_string()))?;
     Ok(PreparedSession {

@@ -96,3 +96,11 @@ fn located_poses_need_a_valid_calibration() {
     let e = prepare(&["--poses", "located", "--calibration", bad.to_str().unwrap()]).unwrap_err();
     assert!(e.to_string().contains("degenerate"), "{e}");
 }
+
+#[test]
+fn a_session_larger_than_the_frame_buffer_is_refused_before_publishing() {
+    // The bundled sample's 28 first views hold about 0.4 MiB.
+    prepare(&["--max-buffer-mb", "1"]).unwrap();
+    let err = prepare(&["--max-buffer-mb", "0"]).unwrap_err().to_string();
+    assert!(err.contains("more than --max-buffer-mb 0"), "{err}");
+}
