@@ -404,11 +404,14 @@ class GraphBuilder:
         return output
 
 
-def build_model(state_dict, variant, source_sha256):
-    """Build the ONNX model; returns (ModelProto, feature dim, structure summary)."""
+def build_model(state_dict, variant, source_sha256, input_size=None):
+    """Build the ONNX model; returns (ModelProto, feature dim, structure summary).
+
+    `input_size` defaults to the variant's own; another size gives the same weights with the
+    "same" paddings of that size (the network is convolutional up to a global average pool)."""
     import onnx  # imported here so --help works without onnx installed
 
-    input_size = VARIANTS[variant][0]
+    input_size = input_size or VARIANTS[variant][0]
     size = input_size
     weights = Weights(state_dict)
     g = GraphBuilder(onnx)
@@ -524,11 +527,13 @@ def check_probe(onnx_path, probe_dir, variant):
 # Main
 # --------------------------------------------------------------------------
 
-def convert(variant, out_dir, probe_dir):
+def convert(variant, out_dir, probe_dir, input_size=None):
     """Run all steps; returns the process exit status."""
     started = time.monotonic()
-    model_id = "efficientnet_" + variant
-    input_size = VARIANTS[variant][0]
+    native = VARIANTS[variant][0]
+    input_size = input_size or native
+    # Another input size is another feature space: its own id, file and manifest.
+    model_id = "efficientnet_" + variant + ("" if input_size == native else "_%d" % input_size)
 
     pth = find_checkpoint(variant)
     pth_sha256 = sha256_of(pth)
@@ -544,7 +549,7 @@ def convert(variant, out_dir, probe_dir):
     params = sum(a.size for k, a in state_dict.items() if not k.endswith("num_batches_tracked"))
     print("state_dict: %d tensors, %d parameters" % (len(state_dict), params))
 
-    model, feature_dim, summary = build_model(state_dict, variant, pth_sha256)
+    model, feature_dim, summary = build_model(state_dict, variant, pth_sha256, input_size)
     print("graph: %s, %d nodes, %d initializers, opset %d"
           % (summary, len(model.graph.node), len(model.graph.initializer), OPSET))
 
@@ -557,7 +562,9 @@ def convert(variant, out_dir, probe_dir):
           % (onnx_path, os.path.getsize(onnx_path), onnx_sha256, time.monotonic() - started))
 
     max_diff = None
-    if probe_dir is not None:
+    if probe_dir is not None and input_size != native:
+        print("probe: skipped: the probe is at the native %dx%d input" % (native, native))
+    elif probe_dir is not None:
         if not os.path.isdir(probe_dir):
             print("probe: skipped: probe folder not found (%s)" % probe_dir)
         else:
@@ -600,9 +607,14 @@ def main(argv=None):
                         help="folder for efficientnet_<variant>.onnx and .json")
     parser.add_argument("--check-probe", metavar="DIR",
                         help="model-probe folder to verify the converted model against")
+    parser.add_argument("--input-size", type=int, metavar="N",
+                        help="input side in pixels (default: the variant's own, 224/240/260); "
+                             "another size writes efficientnet_<variant>_<N>")
     args = parser.parse_args(argv)
+    if args.input_size is not None and not 32 <= args.input_size <= 1024:
+        parser.error("--input-size must be within 32..1024")
     try:
-        return convert(args.variant, args.out_dir, args.check_probe)
+        return convert(args.variant, args.out_dir, args.check_probe, args.input_size)
     except ConvertError as exc:
         print("error: %s" % exc, file=sys.stderr)
         return 2

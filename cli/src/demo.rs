@@ -28,9 +28,9 @@ pub struct DemoArgs {
     /// ONNX Runtime threads per worker.
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
-    /// Model id (workers average each view with its mirror image and L2-normalise; `--model
+    /// Model id (workers average each view with its mirror image, then power- and L2-normalise; `--model
     /// efficientnet_lite0` for the lighter model).
-    #[arg(long, default_value = "efficientnet_lite2")]
+    #[arg(long, default_value = "efficientnet_lite2_300")]
     pub model: String,
     /// Folder of model manifests.
     #[arg(long)]

@@ -267,7 +267,7 @@ async fn main() -> anyhow::Result<()> {
                 let space = match &model {
                     Some(m) => m.clone(),
                     None => urs_replay::recorded_feature_space(&rec)
-                        .unwrap_or_else(|| "efficientnet_lite2+flip+l2".into()),
+                        .unwrap_or_else(|| "efficientnet_lite2_300+flip+sqrt+l2".into()),
                 };
                 if loaded.as_ref().map(|(s, _)| s) != Some(&space) {
                     let (id, recipe) =
@@ -279,6 +279,8 @@ async fn main() -> anyhow::Result<()> {
                         id.to_string(),
                         "--flip".into(),
                         recipe.flip.to_string(),
+                        "--sqrt".into(),
+                        recipe.sqrt.to_string(),
                         "--l2".into(),
                         recipe.l2.to_string(),
                     ];

@@ -90,7 +90,7 @@ pub async fn run(args: &ScaleArgs) -> anyhow::Result<ScaleReport> {
             // Plain lite0 (no flip averaging): one network pass per frame, as measured before.
             "lite0" => (
                 "efficientnet_lite0".to_string(),
-                vec!["--flip", "false", "--l2", "false"],
+                vec!["--flip", "false", "--sqrt", "false", "--l2", "false"],
             ),
             other => anyhow::bail!("unknown backend {other:?} (synthetic, lite0)"),
         };

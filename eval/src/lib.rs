@@ -92,6 +92,10 @@ pub struct EvalArgs {
     /// of the condition's images (`median`) or each image's border (`border`), before `--crop`.
     #[arg(long, value_enum)]
     pub locate: Option<features::LocateWith>,
+    /// Power-normalise every feature vector (signed square root of each component) before
+    /// clustering, and before `--l2`.
+    #[arg(long)]
+    pub sqrt: bool,
     /// Scale every feature vector to unit length before clustering.
     #[arg(long)]
     pub l2: bool,
@@ -169,6 +173,9 @@ pub struct EvalConfig {
     /// Object crop from camera-edge's localisation.
     #[serde(default)]
     pub locate: Option<features::LocateWith>,
+    /// Power-normalised features (signed square root).
+    #[serde(default)]
+    pub sqrt: bool,
     /// L2-normalised features.
     pub l2: bool,
     /// Single-view problems.
@@ -327,6 +334,7 @@ impl EvalArgs {
             crop: self.crop,
             flip: self.flip,
             locate: self.locate,
+            sqrt: self.sqrt,
             l2: self.l2,
             problems: self.problems,
             partitions: self.partitions,
@@ -374,11 +382,15 @@ pub fn run(args: &EvalArgs) -> Result<(Report, Option<Heatmap>), EvalError> {
     }
 }
 
-fn prepare(mut features: Vec<Vec<f32>>, l2: bool) -> Vec<Vec<f32>> {
-    if l2 {
-        for v in &mut features {
-            protocol::l2_normalise(v);
-        }
+/// The worker's normalisation steps (`--sqrt`, `--l2`) on cached, flip-averaged features.
+fn prepare(mut features: Vec<Vec<f32>>, args: &EvalArgs) -> Vec<Vec<f32>> {
+    let recipe = urs_inference_worker::Recipe {
+        flip: args.flip,
+        sqrt: args.sqrt,
+        l2: args.l2,
+    };
+    for v in &mut features {
+        recipe.normalise(v);
     }
     features
 }
@@ -473,7 +485,7 @@ fn run_tool(
         let t = Instant::now();
         let flat = prepare(
             extractor.features(&images, &args.options(1.0), &cond.name)?,
-            args.l2,
+            args,
         );
         t_features += t.elapsed().as_millis() as u64;
         let t = Instant::now();
@@ -539,7 +551,7 @@ fn run_tool(
                 let t = Instant::now();
                 let flat = prepare(
                     extractor.features(&images, &args.options(factor), &cond.name)?,
-                    args.l2,
+                    args,
                 );
                 t_features += t.elapsed().as_millis() as u64;
                 let t = Instant::now();
@@ -594,7 +606,7 @@ fn run_classes(
     let t = Instant::now();
     let flat = prepare(
         extractor.features(&images, &args.options(1.0), "images")?,
-        args.l2,
+        args,
     );
     let t_features = t.elapsed().as_millis() as u64;
     let refs: Vec<&[f32]> = flat.iter().map(Vec::as_slice).collect();

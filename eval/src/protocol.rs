@@ -309,16 +309,6 @@ pub fn fuse(objects: &Views<'_>) -> Vec<Vec<f32>> {
         .collect()
 }
 
-/// Scales every vector to unit Euclidean norm (zero vectors stay zero).
-pub fn l2_normalise(v: &mut [f32]) {
-    let norm = v.iter().map(|x| f64::from(*x).powi(2)).sum::<f64>().sqrt();
-    if norm > 0.0 {
-        for x in v {
-            *x = (f64::from(*x) / norm) as f32;
-        }
-    }
-}
-
 /// The whole-dataset protocol: every vector is one object; one clustering into `k`.
 pub fn whole_dataset(
     vectors: &[&[f32]],

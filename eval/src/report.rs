@@ -49,7 +49,7 @@ fn header(out: &mut String, dataset: &str, model: &crate::ModelInfo, cfg: &crate
     let _ = writeln!(out, "# urs eval: {dataset}\n");
     let _ = writeln!(
         out,
-        "Model `{}` ({}x{}, {}-d, sha256 `{}`); crop {}, flip {}, L2 {}, linkage {}, consensus linkage {}; \
+        "Model `{}` ({}x{}, {}-d, sha256 `{}`); crop {}, flip {}, sqrt {}, L2 {}, linkage {}, consensus linkage {}; \
          {} single-view problems, MVEC N = {} x {} seeds, seed {}.\n",
         model.name,
         model.input_size,
@@ -58,6 +58,7 @@ fn header(out: &mut String, dataset: &str, model: &crate::ModelInfo, cfg: &crate
         &model.sha256[..model.sha256.len().min(12)],
         cfg.crop.as_str(),
         cfg.flip,
+        cfg.sqrt,
         cfg.l2,
         cfg.linkage,
         cfg.consensus_linkage,

@@ -12,34 +12,53 @@ use crate::model::ResolvedModel;
 use crate::preprocess::{crop_rgb, decode_rgb, flip_horizontal, Preprocessor};
 use crate::WorkerError;
 
-/// What a worker does around the network: test-time flip averaging and L2 normalisation. Part of
-/// the feature space: features made with different recipes do not mix, so the recipe is written
-/// into the model id the features carry (`efficientnet_lite2+flip+l2`).
+/// What a worker does around the network, in this order: test-time flip averaging, power
+/// normalisation (the signed square root of every component) and L2 normalisation. Part of the
+/// feature space: features made with different recipes do not mix, so the recipe is written into
+/// the model id the features carry (`efficientnet_lite2+flip+sqrt+l2`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct Recipe {
     /// Average the features of the image and of its mirror image.
     pub flip: bool,
+    /// Replace every component `x` by `sign(x) * sqrt(|x|)`, which evens out the few large
+    /// activations of a pooled CNN vector against the many small ones.
+    pub sqrt: bool,
     /// Scale the feature vector to unit length.
     pub l2: bool,
 }
 
 impl Recipe {
-    /// The pipeline's default: both (see the README's evaluation of the variants).
+    /// The pipeline's default: all three (see the README's evaluation of the variants).
     pub const DEFAULT: Recipe = Recipe {
         flip: true,
+        sqrt: true,
         l2: true,
     };
 
-    /// The model id with the recipe appended (`id`, `id+flip`, `id+l2`, `id+flip+l2`).
+    /// The model id with the recipe appended (`id`, `id+flip`, `id+sqrt+l2`, `id+flip+sqrt+l2`,
+    /// ...): the steps in the order they apply.
     pub fn feature_space(&self, model_id: &str) -> String {
         let mut id = model_id.to_string();
         if self.flip {
             id.push_str("+flip");
         }
+        if self.sqrt {
+            id.push_str("+sqrt");
+        }
         if self.l2 {
             id.push_str("+l2");
         }
         id
+    }
+
+    /// Applies the normalisation steps to an (already flip-averaged) feature vector.
+    pub fn normalise(&self, v: &mut [f32]) {
+        if self.sqrt {
+            signed_sqrt(v);
+        }
+        if self.l2 {
+            l2_normalise(v);
+        }
     }
 
     /// Splits a feature-space id back into the model id and the recipe; `None` for an unknown
@@ -51,6 +70,7 @@ impl Recipe {
         for p in parts {
             match p {
                 "flip" => recipe.flip = true,
+                "sqrt" => recipe.sqrt = true,
                 "l2" => recipe.l2 = true,
                 _ => return None,
             }
@@ -78,6 +98,13 @@ impl<'a> EmbedInput<'a> {
             encoding,
             roi: None,
         }
+    }
+}
+
+/// Replaces every component `x` of `v` by `sign(x) * sqrt(|x|)` (power normalisation).
+pub fn signed_sqrt(v: &mut [f32]) {
+    for x in v {
+        *x = x.signum() * x.abs().sqrt();
     }
 }
 
@@ -249,9 +276,7 @@ impl Embedder {
                     let mut out = Vec::with_capacity(good);
                     for group in rows.chunks_exact(copies) {
                         let mut v = average_copies(group, dim);
-                        if self.recipe.l2 {
-                            l2_normalise(&mut v);
-                        }
+                        self.recipe.normalise(&mut v);
                         out.push(v);
                     }
                     out.into_iter()
@@ -314,13 +339,30 @@ mod tests {
     #[test]
     fn feature_space_ids_round_trip() {
         for flip in [false, true] {
-            for l2 in [false, true] {
-                let r = Recipe { flip, l2 };
-                let id = r.feature_space("efficientnet_lite2");
-                assert_eq!(Recipe::parse(&id), Some(("efficientnet_lite2", r)));
+            for sqrt in [false, true] {
+                for l2 in [false, true] {
+                    let r = Recipe { flip, sqrt, l2 };
+                    let id = r.feature_space("efficientnet_lite2");
+                    assert_eq!(Recipe::parse(&id), Some(("efficientnet_lite2", r)));
+                }
             }
         }
-        assert_eq!(Recipe::DEFAULT.feature_space("m"), "m+flip+l2".to_string());
+        assert_eq!(
+            Recipe::DEFAULT.feature_space("m"),
+            "m+flip+sqrt+l2".to_string()
+        );
+        // Recordings made before power normalisation keep their meaning.
+        assert_eq!(
+            Recipe::parse("m+flip+l2"),
+            Some((
+                "m",
+                Recipe {
+                    flip: true,
+                    sqrt: false,
+                    l2: true
+                }
+            ))
+        );
         assert_eq!(Recipe::parse("m+sharpen"), None);
     }
 
@@ -334,5 +376,11 @@ mod tests {
         let mut zero = vec![0.0f32; 3];
         l2_normalise(&mut zero);
         assert_eq!(zero, vec![0.0; 3]);
+        let mut p = vec![4.0f32, -9.0, 0.0, 0.25];
+        signed_sqrt(&mut p);
+        assert_eq!(p, vec![2.0, -3.0, 0.0, 0.5]);
+        let mut q = vec![9.0f32, 16.0];
+        Recipe::DEFAULT.normalise(&mut q);
+        assert!((q[0] - 0.6).abs() < 1e-7 && (q[1] - 0.8).abs() < 1e-7);
     }
 }

@@ -55,11 +55,14 @@ pub struct WorkerArgs {
     #[arg(long)]
     pub id: Option<String>,
     /// Model id: `<model-dir>/<id>.json` is its manifest.
-    #[arg(long, default_value = "efficientnet_lite2")]
+    #[arg(long, default_value = "efficientnet_lite2_300")]
     pub model: String,
     /// Average the features of each image and of its mirror image (twice the inference).
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub flip: bool,
+    /// Power-normalise every feature vector (signed square root of each component, before L2).
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub sqrt: bool,
     /// Scale every feature vector to unit length.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub l2: bool,
@@ -123,6 +126,7 @@ impl WorkerArgs {
     pub fn recipe(&self) -> Recipe {
         Recipe {
             flip: self.flip,
+            sqrt: self.sqrt,
             l2: self.l2,
         }
     }

@@ -352,7 +352,7 @@ pub struct Features {
     pub object: u32,
     /// View number.
     pub view: u32,
-    /// Feature space: the model id, then the worker's recipe (`efficientnet_lite2+flip+l2`).
+    /// Feature space: the model id, then the worker's recipe (`efficientnet_lite2+flip+sqrt+l2`).
     pub model_id: String,
     /// sha256 of the model file, hex.
     pub model_sha256: String,
@@ -372,7 +372,7 @@ impl Message for Features {
     const KIND: MessageKind = MessageKind::Features;
     fn validate(&self) -> Result<(), String> {
         check_id("session", &self.session)?;
-        // A model id, then the `+`-separated steps of the worker's recipe (`efficientnet_lite2+flip+l2`).
+        // A model id, then the `+`-separated steps of the worker's recipe (`efficientnet_lite2+flip+sqrt+l2`).
         for part in self.model_id.splitn(8, '+') {
             check_id("model id", part)?;
         }

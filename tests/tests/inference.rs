@@ -96,8 +96,8 @@ fn png(img: &image::RgbImage) -> Vec<u8> {
     out.into_inner()
 }
 
-/// The pipeline's recipe (object region, flip averaging, L2) is exactly: crop, embed the mirror
-/// image and the image, average, normalise.
+/// The pipeline's recipe (object region, flip averaging, power and L2 normalisation) is exactly:
+/// crop, embed the mirror image and the image, average, signed square root, normalise.
 #[test]
 fn the_recipe_crops_mirrors_averages_and_normalises() {
     let Some(plain) = embedder() else { return };
@@ -118,7 +118,14 @@ fn the_recipe_crops_mirrors_averages_and_normalises() {
         EmbedInput::whole(&crop_png, ImageEncoding::Png),
     ]);
     let (a, b) = (parts[0].as_ref().unwrap(), parts[1].as_ref().unwrap());
-    let mut expected: Vec<f32> = a.iter().zip(b).map(|(x, y)| x / 2.0 + y / 2.0).collect();
+    let mut expected: Vec<f32> = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| {
+            let m = x / 2.0 + y / 2.0;
+            m.signum() * m.abs().sqrt()
+        })
+        .collect();
     let norm = expected
         .iter()
         .map(|v| f64::from(*v).powi(2))
@@ -129,7 +136,10 @@ fn the_recipe_crops_mirrors_averages_and_normalises() {
     }
 
     let mut with_recipe = embedder().unwrap().with_recipe(Recipe::DEFAULT);
-    assert_eq!(with_recipe.feature_space(), "efficientnet_lite0+flip+l2");
+    assert_eq!(
+        with_recipe.feature_space(),
+        "efficientnet_lite0+flip+sqrt+l2"
+    );
     let got = with_recipe.embed(&[
         EmbedInput {
             data: &jpeg,
