@@ -568,6 +568,8 @@ pub mod counters {
     pub const DUPLICATE_ACKS: &str = "duplicate_acks";
     /// Result samples that could not be decoded.
     pub const BAD_ACKS: &str = "bad_acks";
+    /// Frames sent again because a worker asked for one it had received damaged.
+    pub const RESENT: &str = "frames_resent_on_request";
 }
 
 /// What a session's dispatch did.
@@ -592,6 +594,43 @@ pub struct DispatchReport {
     pub decided: bool,
     /// Queries for the session's state answered (each one a consensus catching up).
     pub state_queries: u64,
+    /// Frames a worker asked for again (it had received them damaged), answered from the
+    /// session's buffer.
+    pub frames_resent: u64,
+}
+
+/// Answers a query on the session's keys. A query for one concrete frame key
+/// (`urs/<cell>/session/<s>/frame/<worker>/<object>/<view>`) is a worker asking again for a frame it
+/// received damaged: it gets the frame from the session's buffer. Any other query (a consensus
+/// catching up) gets the session's state; frames are never part of it.
+async fn answer_state(
+    query: &urs_bus::zenoh::query::Query,
+    store: &SessionStore,
+    prepared: &PreparedSession,
+    counters: &Counters,
+    report: &mut DispatchReport,
+) {
+    let wanted = query.key_expr().as_str();
+    if let Ok(Key::Frame { object, view, .. }) = Key::parse(wanted) {
+        let Some(frame) = prepared.frames.get(&ViewRef { object, view }) else {
+            warn!("a worker asked for frame {object}/{view}, which this session does not have");
+            return;
+        };
+        match urs_protocol::encode(frame) {
+            Ok(bytes) => match query.reply(query.key_expr().clone(), bytes).await {
+                Ok(()) => {
+                    counters.incr(counters::RESENT);
+                    report.frames_resent += 1;
+                    info!(object, view, "frame sent again on a worker's request");
+                }
+                Err(e) => warn!("answering a frame query on {wanted}: {e}"),
+            },
+            Err(e) => warn!("cannot encode frame {object}/{view}: {e}"),
+        }
+        return;
+    }
+    report.state_queries += 1;
+    store.answer(query).await;
 }
 
 /// What camera-edge holds of a session it runs: served to a consensus that (re)starts in the
@@ -909,8 +948,7 @@ pub async fn run_session(
             }
             q = state.recv_async() => {
                 let Ok(q) = q else { break };
-                report.state_queries += 1;
-                store.answer(&q).await;
+                answer_state(&q, &store, prepared, counters, &mut report).await;
             }
             _ = tick.tick() => {
                 let now = Instant::now();
@@ -960,8 +998,7 @@ pub async fn run_session(
                 }
                 q = state.recv_async() => {
                     let Ok(q) = q else { break };
-                    report.state_queries += 1;
-                    store.answer(&q).await;
+                    answer_state(&q, &store, prepared, counters, &mut report).await;
                 }
                 _ = &mut deadline => {
                     warn!(session = %sid, ms = args.decision_wait_ms, "no decision in time");

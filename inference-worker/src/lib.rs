@@ -6,6 +6,8 @@
 //! `urs/<cell>/session/<s>/rejected/<object>/<view>` ([`urs_protocol::FrameRejected`]) for a frame
 //! that cannot be used. Presence: the liveliness token `urs/<cell>/worker/<worker>/<capacity>`,
 //! which camera-edge watches to dispatch frames and to re-dispatch those of a worker that vanished.
+//! A frame that arrives damaged (a message that does not decode, or an image that does not) is asked
+//! for once more from camera-edge's buffer, with a `get` on its own frame key, before it is rejected.
 
 pub mod backend;
 pub mod embedder;
@@ -13,7 +15,7 @@ pub mod model;
 pub mod preprocess;
 
 use std::path::PathBuf;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use tracing::{debug, info, warn};
 use urs_bus::zenoh::Session;
@@ -90,6 +92,10 @@ pub struct WorkerArgs {
     /// Synthetic backend: feature dimension.
     #[arg(long, default_value_t = 64)]
     pub synthetic_dim: usize,
+    /// How long to wait for camera-edge to send a damaged frame again, milliseconds (0: reject a
+    /// damaged frame at once).
+    #[arg(long, default_value_t = 1000)]
+    pub refetch_timeout_ms: u64,
 }
 
 impl WorkerArgs {
@@ -142,11 +148,15 @@ pub mod counters {
     pub const REJECTED: &str = "frames_rejected";
     /// Samples on the frame key that are not frames of a known layout.
     pub const BAD_KEY: &str = "frames_bad_key";
+    /// Damaged frames camera-edge sent again on request.
+    pub const REFETCHED: &str = "frames_refetched";
 }
 
 struct Job {
     key: Key,
     frame: Frame,
+    /// Already asked for again once: a second failure is final.
+    refetched: bool,
 }
 
 /// Runs a worker until `shutdown`: announces itself, takes its frames, publishes features.
@@ -207,6 +217,7 @@ pub async fn run(
                 _ => break,
             }
         }
+        let refetch_timeout = Duration::from_millis(args.refetch_timeout_ms);
         let mut jobs = Vec::new();
         for sample in samples {
             let key_text = sample.key_expr().as_str().to_string();
@@ -218,86 +229,146 @@ pub async fn run(
                     continue;
                 }
             };
-            match decode::<Frame>(&sample.payload().to_bytes()) {
-                Ok(frame) if frame_matches_key(&frame, &key) => jobs.push(Job { key, frame }),
-                Ok(_) => {
-                    counters.incr(counters::MALFORMED);
-                    reject(
-                        &session,
-                        &key,
-                        &worker,
-                        "frame contents do not match its key".into(),
-                    )
-                    .await;
+            let reason = match decode::<Frame>(&sample.payload().to_bytes()) {
+                Ok(frame) if frame_matches_key(&frame, &key) => {
+                    jobs.push(Job {
+                        key,
+                        frame,
+                        refetched: false,
+                    });
+                    continue;
                 }
-                Err(e) => {
-                    counters.incr(counters::MALFORMED);
-                    warn!("malformed frame on {key_text}: {e}");
-                    reject(&session, &key, &worker, format!("malformed frame: {e}")).await;
-                }
+                Ok(_) => "frame contents do not match its key".to_string(),
+                Err(e) => format!("malformed frame: {e}"),
+            };
+            counters.incr(counters::MALFORMED);
+            warn!("{reason} on {key_text}");
+            match refetch(&session, &key, refetch_timeout, &counters).await {
+                Some(frame) => jobs.push(Job {
+                    key,
+                    frame,
+                    refetched: true,
+                }),
+                None => reject(&session, &key, &worker, reason).await,
             }
         }
-        if jobs.is_empty() {
-            continue;
-        }
-        let Some(mut emb) = backend.take() else {
-            break;
-        };
-        let started = Instant::now();
-        let (emb, jobs, results) = tokio::task::spawn_blocking(move || {
-            let images: Vec<EmbedInput<'_>> = jobs
-                .iter()
-                .map(|j| EmbedInput {
-                    data: j.frame.data.as_slice(),
-                    encoding: j.frame.encoding,
-                    roi: j.frame.roi,
-                })
-                .collect();
-            let results = emb.embed(&images);
-            (emb, jobs, results)
-        })
-        .await
-        .map_err(|e| WorkerError::Runtime(format!("inference task failed: {e}")))?;
-        let per_frame_us = (started.elapsed().as_micros() as u64) / jobs.len() as u64;
-        backend = Some(emb);
-        for (job, result) in jobs.into_iter().zip(results) {
-            match result {
-                Ok(values) => {
-                    let features = Features {
-                        session: job.frame.session.clone(),
-                        object: job.frame.object,
-                        view: job.frame.view,
-                        model_id: model_id.clone(),
-                        model_sha256: model_sha256.clone(),
-                        dim: values.len() as u32,
-                        values,
-                        worker: worker.clone(),
-                        capture_ns: job.frame.capture_ns,
-                        compute_us: per_frame_us,
-                    };
-                    let key = Key::Features {
-                        cell: job.key.cell().to_string(),
-                        session: job.frame.session,
-                        object: job.frame.object,
-                        view: job.frame.view,
-                    };
-                    match publish(&session, &key, &features).await {
-                        Ok(()) => counters.incr(counters::FEATURES),
-                        Err(e) => warn!("cannot publish {key}: {e}"),
+        // A frame whose image fails is asked for again once; the copy runs in a second pass.
+        while !jobs.is_empty() {
+            let Some(mut emb) = backend.take() else {
+                break;
+            };
+            let started = Instant::now();
+            let (emb, done, results) = tokio::task::spawn_blocking(move || {
+                let images: Vec<EmbedInput<'_>> = jobs
+                    .iter()
+                    .map(|j| EmbedInput {
+                        data: j.frame.data.as_slice(),
+                        encoding: j.frame.encoding,
+                        roi: j.frame.roi,
+                    })
+                    .collect();
+                let results = emb.embed(&images);
+                (emb, jobs, results)
+            })
+            .await
+            .map_err(|e| WorkerError::Runtime(format!("inference task failed: {e}")))?;
+            let per_frame_us = (started.elapsed().as_micros() as u64) / done.len().max(1) as u64;
+            backend = Some(emb);
+            let mut retry = Vec::new();
+            for (job, result) in done.into_iter().zip(results) {
+                match result {
+                    Ok(values) => {
+                        let features = Features {
+                            session: job.frame.session.clone(),
+                            object: job.frame.object,
+                            view: job.frame.view,
+                            model_id: model_id.clone(),
+                            model_sha256: model_sha256.clone(),
+                            dim: values.len() as u32,
+                            values,
+                            worker: worker.clone(),
+                            capture_ns: job.frame.capture_ns,
+                            compute_us: per_frame_us,
+                        };
+                        let key = Key::Features {
+                            cell: job.key.cell().to_string(),
+                            session: job.frame.session,
+                            object: job.frame.object,
+                            view: job.frame.view,
+                        };
+                        match publish(&session, &key, &features).await {
+                            Ok(()) => counters.incr(counters::FEATURES),
+                            Err(e) => warn!("cannot publish {key}: {e}"),
+                        }
+                    }
+                    Err(e) => {
+                        if !job.refetched {
+                            // Another copy only helps if it differs from the one that failed.
+                            if let Some(frame) =
+                                refetch(&session, &job.key, refetch_timeout, &counters).await
+                            {
+                                if frame.data != job.frame.data
+                                    || frame.encoding != job.frame.encoding
+                                {
+                                    retry.push(Job {
+                                        key: job.key,
+                                        frame,
+                                        refetched: true,
+                                    });
+                                    continue;
+                                }
+                            }
+                        }
+                        counters.incr(counters::REJECTED);
+                        warn!("rejecting {}: {e}", job.key);
+                        reject(&session, &job.key, &worker, e.to_string()).await;
                     }
                 }
-                Err(e) => {
-                    counters.incr(counters::REJECTED);
-                    warn!("rejecting {}: {e}", job.key);
-                    reject(&session, &job.key, &worker, e.to_string()).await;
-                }
             }
+            jobs = retry;
         }
         debug!(now_ns = clock.now_ns(), "batch done");
     }
     drop(token);
     info!(worker, "inference worker stopped");
     Ok(())
+}
+
+/// Asks camera-edge once for `key`'s frame again (it keeps the frames of a running session); `None`
+/// when refetching is off, nobody answers in `timeout`, or the answer is no usable frame.
+async fn refetch(
+    session: &Session,
+    key: &Key,
+    timeout: Duration,
+    counters: &Counters,
+) -> Option<Frame> {
+    if timeout.is_zero() {
+        return None;
+    }
+    let selector = key.to_string();
+    let replies = match session.get(&selector).timeout(timeout).await {
+        Ok(r) => r,
+        Err(e) => {
+            warn!("asking again for {selector}: {e}");
+            return None;
+        }
+    };
+    while let Ok(reply) = replies.recv_async().await {
+        let Ok(sample) = reply.result() else {
+            continue;
+        };
+        match decode::<Frame>(&sample.payload().to_bytes()) {
+            Ok(frame) if frame_matches_key(&frame, key) => {
+                counters.incr(counters::REFETCHED);
+                info!("{selector}: got the frame again from camera-edge");
+                return Some(frame);
+            }
+            Ok(_) => warn!("{selector}: the frame sent again does not match its key"),
+            Err(e) => warn!("{selector}: the frame sent again is malformed too: {e}"),
+        }
+    }
+    warn!("{selector}: nobody sent the frame again");
+    None
 }
 
 fn frame_matches_key(frame: &Frame, key: &Key) -> bool {

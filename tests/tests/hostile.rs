@@ -241,7 +241,14 @@ async fn bad_input_is_refused_and_counted_while_the_session_completes() {
     .await
     .unwrap();
 
-    // A session with an object out of the arm's reach (and whose features never come).
+    // A session with an object out of the arm's reach (and whose features never come). Its
+    // timeout error can come while the real sessions still run: listen for it from the start.
+    let reach_key = Key::SessionError {
+        cell: CELL.into(),
+        session: "reach".into(),
+    }
+    .to_string();
+    let errs = bad.declare_subscriber(&reach_key).await.unwrap();
     let reach = manifest(
         "reach",
         &[pose(0.4, 0.0), pose(0.5, 0.1), pose(2.0, 0.0)],
@@ -430,19 +437,19 @@ async fn bad_input_is_refused_and_counted_while_the_session_completes() {
     .unwrap();
 
     // The reach session's features never come: consensus gives up on it with a recorded error.
-    let reach_key = Key::SessionError {
-        cell: CELL.into(),
-        session: "reach".into(),
-    }
-    .to_string();
-    let errs = bad.declare_subscriber(&reach_key).await.unwrap();
-    let timeout = tokio::time::timeout(Duration::from_secs(10), errs.recv_async())
-        .await
-        .unwrap()
-        .unwrap();
-    let timeout: urs_protocol::SessionError =
-        urs_protocol::decode(&timeout.payload().to_bytes()).unwrap();
-    assert_eq!(timeout.code, ErrorCode::Timeout);
+    // (The arm-bridge's refusal of the far pick travels on the same key.)
+    let timeout = tokio::time::timeout(Duration::from_secs(20), async {
+        loop {
+            let s = errs.recv_async().await.unwrap();
+            let e: urs_protocol::SessionError =
+                urs_protocol::decode(&s.payload().to_bytes()).unwrap();
+            if e.code == ErrorCode::Timeout {
+                break e;
+            }
+        }
+    })
+    .await
+    .expect("a Timeout error for the reach session");
     assert_eq!(timeout.missing.len(), 3);
 
     tokio::time::sleep(Duration::from_millis(1500)).await;
@@ -462,5 +469,127 @@ async fn bad_input_is_refused_and_counted_while_the_session_completes() {
     assert!(get("arm-bridge", "messages_malformed") >= 1);
     // Exactly once: main 28, corrupt 4, reach 2 (of 3), dims 2; the duplicate decision moved nothing.
     assert_eq!(get("arm-bridge", "commands_executed"), 36);
+    local.stop().await.unwrap();
+}
+
+/// A frame that reaches its worker damaged is asked for again from camera-edge's buffer of the
+/// running session, and the session completes from the good copy: no rejection, no lost view.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_frame_damaged_on_the_way_is_sent_again_from_the_buffer() {
+    const CELL: &str = "refetch";
+    // A synthetic worker that takes 250 ms a frame and 2 frames at a time keeps the session open
+    // for a few seconds, so the damaged copy is handled while camera-edge still runs the session.
+    let model = urs::cell::ModelOptions {
+        extra: [
+            "--backend",
+            "synthetic",
+            "--hold-ms",
+            "250",
+            "--synthetic-dim",
+            "16",
+            "--capacity",
+            "2",
+        ]
+        .map(String::from)
+        .to_vec(),
+        ..Default::default()
+    };
+    let workers = load_workers(CELL, 1, &model).unwrap();
+    let local = LocalCell::start(
+        CellOptions {
+            cell: CELL.into(),
+            recording: None,
+            metadata: BTreeMap::new(),
+            consensus_argv: Vec::new(),
+            arm_argv: Vec::new(),
+        },
+        workers,
+    )
+    .await
+    .unwrap();
+    let source = sample_dir().display().to_string();
+    let args: CameraArgs = args_from(&[
+        "--cell",
+        CELL,
+        "--session",
+        "damaged",
+        "--source",
+        &source,
+        "--views",
+        "1",
+        "--bins",
+        "2",
+        "--require",
+        "consensus,arm-bridge,observer",
+    ])
+    .unwrap();
+    let clock: Arc<dyn Clock> = Arc::new(SystemClock);
+    let mut prepared = urs_camera_edge::prepare_from_args(&args, &clock).unwrap();
+    prepared.manifest.objects.truncate(8);
+    prepared.frames.retain(|v, _| v.object < 8);
+    let last = *prepared.frames.keys().last().unwrap();
+
+    let bad = local.peer().await.unwrap();
+    let frames = bad
+        .declare_subscriber(format!("urs/{CELL}/session/damaged/frame/*/*/*"))
+        .await
+        .unwrap();
+    let observer = Observer::start(local.peer().await.unwrap(), CELL, "damaged", false, 0)
+        .await
+        .unwrap();
+    let camera = local.peer().await.unwrap();
+    let counters = Counters::default();
+    let run = {
+        let counters = counters.clone();
+        tokio::spawn(async move {
+            urs_camera_edge::run_session(&camera, &prepared, &args, &counters).await
+        })
+    };
+    // As soon as the first frame is out, the worker receives a damaged copy of the last one.
+    let first = tokio::time::timeout(Duration::from_secs(30), frames.recv_async())
+        .await
+        .unwrap()
+        .unwrap();
+    let first = Key::parse(first.key_expr().as_str()).unwrap();
+    let Key::Frame { worker, .. } = first else {
+        panic!("not a frame key: {first:?}")
+    };
+    let damaged_key = Key::Frame {
+        cell: CELL.into(),
+        session: "damaged".into(),
+        worker,
+        object: last.object,
+        view: last.view,
+    };
+    publish_bytes(
+        &bad,
+        &damaged_key.to_string(),
+        b"URS\x02\x03\x00\x01".to_vec(),
+    )
+    .await
+    .unwrap();
+
+    let report = tokio::time::timeout(Duration::from_secs(60), run)
+        .await
+        .unwrap()
+        .unwrap()
+        .unwrap();
+    let seen = finish(observer).await;
+    let (_, decision) = seen.decision.expect("decided");
+    assert_eq!(decision.features_used, 8, "no view lost");
+    assert!(report.rejected.is_empty(), "{report:?}");
+    assert_eq!(report.frames_resent, 1, "{report:?}");
+    assert_eq!(counters.get("frames_resent_on_request"), 1);
+    assert_eq!(counters.get("frames_rejected_by_worker"), 0);
+    let c = local.counter_snapshot();
+    let get = |name: &str| {
+        c.get("worker-0")
+            .and_then(|m| m.get(name))
+            .copied()
+            .unwrap_or(0)
+    };
+    assert_eq!(get("frames_malformed"), 1, "{c:?}");
+    assert_eq!(get("frames_refetched"), 1, "{c:?}");
+    assert_eq!(get("frames_rejected"), 0, "{c:?}");
     local.stop().await.unwrap();
 }
