@@ -1,8 +1,14 @@
 //! The journal: one JSON line per accepted decision (with its manifest), per finished command and
 //! per finished session, flushed and synced before the bridge moves on, so a restarted bridge
 //! resumes a half-done session by itself and never repeats a pick.
+//!
+//! The file is compacted (rewritten to a temporary file, synced, renamed over the journal) when it is
+//! opened with more lines than its state needs, and after every [`Limits::compact_after_lines`] lines:
+//! what stays is every unfinished session (its decision, manifest and finished commands) and the ids of
+//! the last [`Limits::keep_complete`] finished sessions, so that neither the file nor the memory grows
+//! with the number of sessions a bridge has run.
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::fs::{File, OpenOptions};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -29,6 +35,26 @@ enum Entry {
     },
 }
 
+/// How much of its history a journal keeps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Limits {
+    /// Ids of finished sessions remembered (a decision repeated for one of them moves nothing); the
+    /// oldest are forgotten first. The bridge's cache of manifests is smaller, so a decision for a
+    /// forgotten session is refused as unknown anyway.
+    pub keep_complete: usize,
+    /// Lines appended before the file is compacted.
+    pub compact_after_lines: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            keep_complete: 65_536,
+            compact_after_lines: 100_000,
+        }
+    }
+}
+
 /// What has been accepted and executed, per session.
 #[derive(Debug)]
 pub struct Journal {
@@ -36,27 +62,51 @@ pub struct Journal {
     accepted: BTreeMap<String, (SessionManifest, Decision)>,
     done: BTreeMap<String, BTreeSet<u32>>,
     complete: BTreeSet<String>,
+    /// `complete` in the order the sessions finished, oldest first.
+    complete_order: VecDeque<String>,
+    limits: Limits,
+    /// Lines in the file.
+    lines: usize,
+    /// The file is compacted when it reaches this many lines.
+    compact_at: usize,
+    /// Compactions done since open (including the one at open).
+    compactions: u64,
 }
 
 impl Journal {
     /// A journal kept in memory only.
     pub fn in_memory() -> Self {
+        Self::in_memory_with(Limits::default())
+    }
+
+    fn in_memory_with(limits: Limits) -> Self {
         Self {
             file: None,
             accepted: BTreeMap::new(),
             done: BTreeMap::new(),
             complete: BTreeSet::new(),
+            complete_order: VecDeque::new(),
+            limits,
+            lines: 0,
+            compact_at: limits.compact_after_lines.max(1),
+            compactions: 0,
         }
     }
 
-    /// Opens (or creates) a journal file and replays it. A torn last line (a crash mid-write) is
-    /// ignored; any other unreadable line is an error, since guessing could repeat a motion.
+    /// Opens (or creates) a journal file and replays it, with the default [`Limits`].
     pub fn open(path: &Path) -> Result<Self, BridgeError> {
+        Self::open_with(path, Limits::default())
+    }
+
+    /// Opens (or creates) a journal file and replays it. A torn last line (a crash mid-write) is
+    /// ignored; any other unreadable line is an error, since guessing could repeat a motion. A file
+    /// with more lines than its state needs is compacted at once.
+    pub fn open_with(path: &Path, limits: Limits) -> Result<Self, BridgeError> {
         let err = |reason: String| BridgeError::Journal {
             path: path.to_path_buf(),
             reason,
         };
-        let mut journal = Self::in_memory();
+        let mut journal = Self::in_memory_with(limits);
         let mut good_len = 0u64;
         if path.exists() {
             let bytes = std::fs::read(path).map_err(|e| err(e.to_string()))?;
@@ -72,6 +122,7 @@ impl Journal {
                 let entry = serde_json::from_str::<Entry>(line)
                     .map_err(|e| err(format!("line {}: {e}", i + 1)))?;
                 journal.apply(entry);
+                journal.lines += 1;
             }
             good_len = complete as u64;
         }
@@ -85,7 +136,90 @@ impl Journal {
             file.sync_data().map_err(|e| err(e.to_string()))?;
         }
         journal.file = Some((path.to_path_buf(), file));
+        journal.compact_at = journal.lines + limits.compact_after_lines.max(1);
+        if journal.lines > journal.live_lines() + 1024 {
+            journal.compact()?;
+        }
         Ok(journal)
+    }
+
+    /// Lines a compacted file of the current state has.
+    fn live_lines(&self) -> usize {
+        self.complete_order.len()
+            + self.accepted.len()
+            + self.done.values().map(BTreeSet::len).sum::<usize>()
+    }
+
+    /// Compactions done since the journal was opened.
+    pub fn compactions(&self) -> u64 {
+        self.compactions
+    }
+
+    /// Rewrites the file with the current state only: to a temporary file beside it, synced, then
+    /// renamed over it (atomic: a crash leaves the old file or the new one), then the folder synced.
+    fn compact(&mut self) -> Result<(), BridgeError> {
+        let Some((path, _)) = &self.file else {
+            return Ok(());
+        };
+        let path = path.clone();
+        let err = |reason: String| BridgeError::Journal {
+            path: path.clone(),
+            reason,
+        };
+        let mut text = String::new();
+        let mut lines = 0usize;
+        let mut push = |entry: &Entry| -> Result<(), BridgeError> {
+            text.push_str(&serde_json::to_string(entry).map_err(|e| err(e.to_string()))?);
+            text.push('\n');
+            lines += 1;
+            Ok(())
+        };
+        for session in &self.complete_order {
+            push(&Entry::Complete {
+                session: session.clone(),
+            })?;
+        }
+        for (session, (manifest, decision)) in &self.accepted {
+            push(&Entry::Accepted {
+                session: session.clone(),
+                manifest: Box::new(manifest.clone()),
+                decision: Box::new(decision.clone()),
+            })?;
+        }
+        for (session, seqs) in &self.done {
+            for &seq in seqs {
+                push(&Entry::Done {
+                    session: session.clone(),
+                    seq,
+                })?;
+            }
+        }
+        let mut tmp_name = path.as_os_str().to_owned();
+        tmp_name.push(".compact");
+        let tmp = PathBuf::from(tmp_name);
+        {
+            let mut f = File::create(&tmp).map_err(|e| err(format!("{}: {e}", tmp.display())))?;
+            f.write_all(text.as_bytes())
+                .and_then(|()| f.sync_all())
+                .map_err(|e| err(format!("{}: {e}", tmp.display())))?;
+        }
+        std::fs::rename(&tmp, &path)
+            .map_err(|e| err(format!("renaming {}: {e}", tmp.display())))?;
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            // The rename is durable once the folder is synced (not supported everywhere: best effort).
+            if let Ok(d) = File::open(dir) {
+                let _ = d.sync_all();
+            }
+        }
+        let file = OpenOptions::new()
+            .append(true)
+            .open(&path)
+            .map_err(|e| err(e.to_string()))?;
+        self.file = Some((path, file));
+        self.lines = lines;
+        self.compact_at = lines + self.limits.compact_after_lines.max(1);
+        self.compactions += 1;
+        Ok(())
     }
 
     fn apply(&mut self, entry: Entry) {
@@ -104,7 +238,14 @@ impl Journal {
                 // A complete session needs no per-command record: memory stays flat over sessions.
                 self.accepted.remove(&session);
                 self.done.remove(&session);
-                self.complete.insert(session);
+                if self.complete.insert(session.clone()) {
+                    self.complete_order.push_back(session);
+                }
+                while self.complete_order.len() > self.limits.keep_complete.max(1) {
+                    if let Some(old) = self.complete_order.pop_front() {
+                        self.complete.remove(&old);
+                    }
+                }
             }
         }
     }
@@ -122,8 +263,12 @@ impl Journal {
             line.push('\n');
             file.write_all(line.as_bytes()).map_err(err)?;
             file.sync_data().map_err(err)?;
+            self.lines += 1;
         }
         self.apply(entry);
+        if self.file.is_some() && self.lines >= self.compact_at {
+            self.compact()?;
+        }
         Ok(())
     }
 
@@ -208,6 +353,89 @@ mod tests {
         let j = Journal::open(&path).unwrap();
         assert!(j.is_done("s1", 2));
         assert_eq!(j.done_count("s1"), 3);
+    }
+
+    fn line_count(path: &Path) -> usize {
+        std::fs::read_to_string(path).unwrap().lines().count()
+    }
+
+    #[test]
+    fn compaction_keeps_unfinished_sessions_and_the_last_finished_ids() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("arm.journal");
+        let limits = Limits {
+            keep_complete: 5,
+            compact_after_lines: 20,
+        };
+        let mut j = Journal::open_with(&path, limits).unwrap();
+        // A session left half done, then 30 finished sessions of 3 picks each.
+        let clustering = urs_protocol::ClusteringSpec::default();
+        let manifest = SessionManifest {
+            session: "open".into(),
+            cell: "c".into(),
+            created_ns: 1,
+            source: "test".into(),
+            bins: 1,
+            seed: 7,
+            clustering,
+            objects: Vec::new(),
+        };
+        let decision = Decision {
+            session: "open".into(),
+            cell: "c".into(),
+            method: urs_protocol::Method::SingleView,
+            clustering,
+            bins: 1,
+            seed: 7,
+            model_sha256: "m".into(),
+            features_used: 0,
+            assignments: Vec::new(),
+        };
+        j.record_accepted(&manifest, &decision).unwrap();
+        j.record_done("open", 0).unwrap();
+        j.record_done("open", 1).unwrap();
+        for i in 0..30 {
+            let s = format!("s{i}");
+            for seq in 0..3 {
+                j.record_done(&s, seq).unwrap();
+            }
+            j.record_complete(&s).unwrap();
+        }
+        assert!(j.compactions() >= 5, "{}", j.compactions());
+        // 123 lines were written; the file holds the state only (plus what came since).
+        assert!(line_count(&path) < 20 + 5 + 3, "{}", line_count(&path));
+        for j in [j, Journal::open_with(&path, limits).unwrap()] {
+            assert!(j.is_done("open", 0) && j.is_done("open", 1) && !j.is_done("open", 2));
+            assert_eq!(j.done_count("open"), 2);
+            assert_eq!(j.unfinished(), vec![(manifest.clone(), decision.clone())]);
+            for i in 25..30 {
+                assert!(j.is_complete(&format!("s{i}")), "s{i}");
+            }
+            assert!(
+                !j.is_complete("s0"),
+                "the oldest finished ids are forgotten"
+            );
+        }
+        // No temporary file is left beside it.
+        let names: Vec<_> = std::fs::read_dir(dir.path()).unwrap().collect();
+        assert_eq!(names.len(), 1);
+    }
+
+    #[test]
+    fn a_long_journal_is_compacted_when_opened() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("arm.journal");
+        let mut text = String::new();
+        for i in 0..2000 {
+            text.push_str(&format!(
+                "{{\"event\":\"done\",\"session\":\"s{i}\",\"seq\":0}}\n{{\"event\":\"complete\",\"session\":\"s{i}\"}}\n"
+            ));
+        }
+        std::fs::write(&path, text).unwrap();
+        let j = Journal::open(&path).unwrap();
+        assert_eq!(j.compactions(), 1);
+        assert_eq!(line_count(&path), 2000, "one line per finished session");
+        assert!(j.is_complete("s0") && j.is_complete("s1999"));
     }
 
     #[test]
