@@ -119,8 +119,10 @@ async fn bad_input_is_refused_and_counted_while_the_session_completes() {
             consensus_argv: vec![
                 "--orphan-timeout-ms".into(),
                 "1000".into(),
+                // Long enough for the real sessions on a loaded machine (the main one's 112 frames
+                // take about 2.5 s on one worker here); the reach session ends on it.
                 "--session-timeout-ms".into(),
-                "3000".into(),
+                "8000".into(),
             ],
             arm_argv: vec!["--manifest-wait-ms".into(), "1000".into()],
         },
@@ -358,7 +360,10 @@ async fn bad_input_is_refused_and_counted_while_the_session_completes() {
         .unwrap();
 
     let seen_main = finish(obs_main).await;
-    let (_, main_decision) = seen_main.decision.clone().expect("main decided");
+    let (_, main_decision) = seen_main
+        .decision
+        .clone()
+        .unwrap_or_else(|| panic!("main not decided: {:?}", seen_main.error));
     assert_eq!(
         seen_main.done.len(),
         28,
