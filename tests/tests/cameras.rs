@@ -17,6 +17,36 @@ fn spawn(program: &Path, args: &[String], log: &Path) -> Proc {
 }
 
 /// The fake camera, or None (skipped) when it is not installed and `URS_REQUIRE_GIGE` is unset.
+/// The last lines of every log in `dir`, for a failure message.
+fn log_tails(dir: &Path) -> String {
+    let mut names: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map(|d| d.filter_map(|e| e.ok().map(|e| e.path())).collect())
+        .unwrap_or_default();
+    names.retain(|p| p.extension().is_some_and(|e| e == "log"));
+    names.sort();
+    let mut out = String::new();
+    for p in names {
+        let text = std::fs::read_to_string(&p).unwrap_or_default();
+        let lines: Vec<&str> = text.lines().collect();
+        out.push_str(&format!("--- {} ({} lines)\n", p.display(), lines.len()));
+        // The errors and warnings (an anyhow error is followed by its backtrace), then the end.
+        for l in lines
+            .iter()
+            .filter(|l| l.starts_with("Error") || l.contains(" ERROR ") || l.contains(" WARN "))
+            .take(20)
+        {
+            out.push_str(l);
+            out.push('\n');
+        }
+        out.push_str("  ...\n");
+        for l in &lines[lines.len().saturating_sub(15)..] {
+            out.push_str(l);
+            out.push('\n');
+        }
+    }
+    out
+}
+
 fn fake_camera() -> Option<PathBuf> {
     let path = std::env::var_os("URS_ARV_FAKE_CAMERA")
         .map(PathBuf::from)
@@ -47,6 +77,20 @@ async fn gige_camera_on_the_arm_to_a_decision() {
         &["-i".into(), "lo".into()],
         &logs.join("fake-camera.log"),
     );
+    // camera-edge opens the camera once, at start: wait until the fake camera answers on GVCP
+    // (UDP 127.0.0.1:3956) so a slow start of the simulator is not a failed open.
+    let up = Instant::now();
+    while !std::fs::read_to_string("/proc/net/udp")
+        .unwrap_or_default()
+        .contains("0100007F:0F74")
+    {
+        assert!(
+            up.elapsed() < Duration::from_secs(30),
+            "the fake camera did not bind 127.0.0.1:3956 in 30 s; logs:\n{}",
+            log_tails(logs)
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
 
     let port = urs_bus::free_loopback_port().unwrap();
     let endpoint = format!("tcp/127.0.0.1:{port}");
@@ -137,12 +181,32 @@ async fn gige_camera_on_the_arm_to_a_decision() {
         ),
         &camera_log,
     );
-    let seen = tokio::time::timeout(Duration::from_secs(180), observer.finish())
-        .await
-        .expect("the session did not complete")
-        .unwrap();
+    // It takes about 1.5 s here. A camera-edge that fails, or a session that does not complete in
+    // 120 s, fails the test with every node's last log lines.
+    let mut edge = edge;
+    let finish = observer.finish();
+    tokio::pin!(finish);
+    let deadline = tokio::time::sleep(Duration::from_secs(120));
+    tokio::pin!(deadline);
+    let seen = loop {
+        tokio::select! {
+            r = &mut finish => break r.unwrap(),
+            () = &mut deadline => panic!(
+                "the session did not complete in 120 s; logs:\n{}",
+                log_tails(logs)
+            ),
+            () = tokio::time::sleep(Duration::from_millis(200)) => {
+                if let Ok(Some(status)) = edge.0.try_wait() {
+                    assert!(
+                        status.success(),
+                        "camera-edge exited ({status}) before the session completed; logs:\n{}",
+                        log_tails(logs)
+                    );
+                }
+            }
+        }
+    };
     let (status, out) = tokio::task::spawn_blocking(move || {
-        let mut edge = edge;
         let mut text = String::new();
         if let Some(mut s) = edge.0.stdout.take() {
             std::io::Read::read_to_string(&mut s, &mut text).unwrap();
