@@ -35,6 +35,13 @@ enum Entry {
     },
 }
 
+/// One journal line: the entry as JSON, then a newline.
+fn line_of(entry: &Entry) -> Result<String, serde_json::Error> {
+    let mut line = serde_json::to_string(entry)?;
+    line.push('\n');
+    Ok(line)
+}
+
 /// How much of its history a journal keeps.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Limits {
@@ -167,11 +174,8 @@ impl Journal {
             reason,
         };
         let mut text = String::new();
-        let mut lines = 0usize;
         let mut push = |entry: &Entry| -> Result<(), BridgeError> {
-            text.push_str(&serde_json::to_string(entry).map_err(|e| err(e.to_string()))?);
-            text.push('\n');
-            lines += 1;
+            text.push_str(&line_of(entry).map_err(|e| err(e.to_string()))?);
             Ok(())
         };
         for session in &self.complete_order {
@@ -216,8 +220,8 @@ impl Journal {
             .open(&path)
             .map_err(|e| err(e.to_string()))?;
         self.file = Some((path, file));
-        self.lines = lines;
-        self.compact_at = lines + self.limits.compact_after_lines.max(1);
+        self.lines = self.live_lines();
+        self.compact_at = self.lines + self.limits.compact_after_lines.max(1);
         self.compactions += 1;
         Ok(())
     }
@@ -256,11 +260,10 @@ impl Journal {
                 path: path.clone(),
                 reason: e.to_string(),
             };
-            let mut line = serde_json::to_string(&entry).map_err(|e| BridgeError::Journal {
+            let line = line_of(&entry).map_err(|e| BridgeError::Journal {
                 path: path.clone(),
                 reason: e.to_string(),
             })?;
-            line.push('\n');
             file.write_all(line.as_bytes()).map_err(err)?;
             file.sync_data().map_err(err)?;
             self.lines += 1;

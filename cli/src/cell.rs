@@ -76,7 +76,7 @@ pub fn load_workers(
 }
 
 /// What runs in a local cell.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 pub struct CellOptions {
     /// Cell id.
     pub cell: String,

@@ -503,10 +503,7 @@ async fn a_frame_damaged_on_the_way_is_sent_again_from_the_buffer() {
     let local = LocalCell::start(
         CellOptions {
             cell: CELL.into(),
-            recording: None,
-            metadata: BTreeMap::new(),
-            consensus_argv: Vec::new(),
-            arm_argv: Vec::new(),
+            ..CellOptions::default()
         },
         workers,
     )
