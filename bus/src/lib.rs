@@ -4,14 +4,13 @@
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::time::Duration;
 
 use urs_protocol::{encode, Key, Message, ProtocolError};
 use zenoh::qos::{CongestionControl, Priority};
 use zenoh::Session;
 
+pub use urs_core::{Clock, Counters, ManualClock, SharedClock, SystemClock};
 pub use zenoh;
 
 /// Errors of the bus layer.
@@ -343,90 +342,6 @@ pub async fn wait_for_roles(
     Ok(())
 }
 
-/// Named event counters of a node (`frames_rejected`, `unknown_session`, ...), shared between its
-/// tasks and readable by tests and the demo.
-#[derive(Debug, Clone, Default)]
-pub struct Counters {
-    inner: Arc<Mutex<BTreeMap<&'static str, Arc<AtomicU64>>>>,
-}
-
-impl Counters {
-    fn slot(&self, name: &'static str) -> Arc<AtomicU64> {
-        // A poisoned lock only means another thread panicked mid-insert; the map is still usable.
-        let mut map = self.inner.lock().unwrap_or_else(|p| p.into_inner());
-        map.entry(name).or_default().clone()
-    }
-
-    /// Adds one to a counter.
-    pub fn incr(&self, name: &'static str) {
-        self.add(name, 1);
-    }
-
-    /// Adds `n` to a counter.
-    pub fn add(&self, name: &'static str, n: u64) {
-        self.slot(name).fetch_add(n, Ordering::Relaxed);
-    }
-
-    /// The value of a counter (0 if never touched).
-    pub fn get(&self, name: &'static str) -> u64 {
-        self.slot(name).load(Ordering::Relaxed)
-    }
-
-    /// All counters, sorted by name.
-    pub fn snapshot(&self) -> BTreeMap<String, u64> {
-        let map = self.inner.lock().unwrap_or_else(|p| p.into_inner());
-        map.iter()
-            .map(|(k, v)| (k.to_string(), v.load(Ordering::Relaxed)))
-            .collect()
-    }
-}
-
-/// The time source of a node: the system clock in production, a fixed or stepped one in tests and
-/// replays.
-pub trait Clock: Send + Sync + std::fmt::Debug {
-    /// Nanoseconds since the Unix epoch.
-    fn now_ns(&self) -> u64;
-}
-
-/// The system's real-time clock.
-#[derive(Debug, Clone, Copy, Default)]
-pub struct SystemClock;
-
-impl Clock for SystemClock {
-    fn now_ns(&self) -> u64 {
-        SystemTime::now()
-            .duration_since(UNIX_EPOCH)
-            .map(|d| d.as_nanos() as u64)
-            .unwrap_or(0)
-    }
-}
-
-/// A clock that only moves when told to (tests, deterministic replays).
-#[derive(Debug, Default)]
-pub struct ManualClock {
-    now_ns: AtomicU64,
-}
-
-impl ManualClock {
-    /// A clock that reads `start_ns`.
-    pub fn new(start_ns: u64) -> Self {
-        Self {
-            now_ns: AtomicU64::new(start_ns),
-        }
-    }
-    /// Moves the clock forward.
-    pub fn advance(&self, by: Duration) {
-        self.now_ns
-            .fetch_add(by.as_nanos() as u64, Ordering::Relaxed);
-    }
-}
-
-impl Clock for ManualClock {
-    fn now_ns(&self) -> u64 {
-        self.now_ns.load(Ordering::Relaxed)
-    }
-}
-
 /// A stop signal shared by the tasks of a process.
 #[derive(Debug, Clone)]
 pub struct Shutdown {
@@ -555,23 +470,5 @@ mod tests {
             ..BusConfig::default()
         };
         assert!(matches!(cfg.to_zenoh(), Err(BusError::Config(_))));
-    }
-
-    #[test]
-    fn counters_count() {
-        let c = Counters::default();
-        c.incr("a");
-        c.add("a", 2);
-        assert_eq!(c.get("a"), 3);
-        assert_eq!(c.get("b"), 0);
-        assert_eq!(c.snapshot().get("a"), Some(&3));
-    }
-
-    #[test]
-    fn manual_clock_moves_only_when_told() {
-        let c = ManualClock::new(10);
-        assert_eq!(c.now_ns(), 10);
-        c.advance(Duration::from_nanos(5));
-        assert_eq!(c.now_ns(), 15);
     }
 }

@@ -47,11 +47,13 @@ pub enum MessageKind {
     ViewRequest = 10,
     /// [`crate::ViewReply`]
     ViewReply = 11,
+    /// [`crate::NodeConfig`]
+    NodeConfig = 12,
 }
 
 impl MessageKind {
     /// All kinds, in kind-byte order.
-    pub const ALL: [MessageKind; 11] = [
+    pub const ALL: [MessageKind; 12] = [
         MessageKind::Manifest,
         MessageKind::Frame,
         MessageKind::Features,
@@ -63,6 +65,7 @@ impl MessageKind {
         MessageKind::EStop,
         MessageKind::ViewRequest,
         MessageKind::ViewReply,
+        MessageKind::NodeConfig,
     ];
 
     /// The kind of a header byte.
@@ -87,6 +90,7 @@ impl MessageKind {
             MessageKind::EStop => "urs.EStop",
             MessageKind::ViewRequest => "urs.ViewRequest",
             MessageKind::ViewReply => "urs.ViewReply",
+            MessageKind::NodeConfig => "urs.NodeConfig",
         }
     }
 
@@ -234,5 +238,6 @@ pub fn schema_text(kind: MessageKind) -> &'static str {
         MessageKind::EStop => "header: b\"URS\" u8 version=2 u8 kind=9; body: bincode 2 standard (varint)\nEStop { arm: String, engaged: bool, reason: String, sent_ns: u64 }",
         MessageKind::ViewRequest => "header: b\"URS\" u8 version=2 u8 kind=10; body: bincode 2 standard (varint)\nViewRequest { session: String, arm: String, object: u32, view: u32, camera: Pose }",
         MessageKind::ViewReply => "header: b\"URS\" u8 version=2 u8 kind=11; body: bincode 2 standard (varint)\nViewReply { session: String, arm: String, object: u32, view: u32, reached: bool, reason: String, joints: [f64; 6], motion_ms: u64 }",
+        MessageKind::NodeConfig => "header: b\"URS\" u8 version=2 u8 kind=12; body: bincode 2 standard (varint)\nNodeConfig { cell: String, role: String, id: String, started_ns: u64, version: String, config_json: String }",
     }
 }

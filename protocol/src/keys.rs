@@ -104,6 +104,12 @@ pub enum Key {
         role: String,
         id: String,
     },
+    /// The effective configuration of a node, published when it starts.
+    NodeConfig {
+        cell: String,
+        role: String,
+        id: String,
+    },
     /// Liveliness token of an inference worker and how many frames it takes at once.
     Worker {
         cell: String,
@@ -126,6 +132,7 @@ impl Key {
             Key::ArmStatus { .. } => MessageKind::ArmStatus,
             Key::EStop { .. } => MessageKind::EStop,
             Key::ArmView { .. } => MessageKind::ViewRequest,
+            Key::NodeConfig { .. } => MessageKind::NodeConfig,
             Key::Worker { .. } | Key::Node { .. } => return None,
         })
     }
@@ -144,6 +151,7 @@ impl Key {
             | Key::EStop { cell, .. }
             | Key::ArmView { cell, .. }
             | Key::Worker { cell, .. }
+            | Key::NodeConfig { cell, .. }
             | Key::Node { cell, .. } => cell,
         }
     }
@@ -226,6 +234,15 @@ impl Key {
                     id: id.to_string(),
                 })
             }
+            ["config", role, id] => {
+                validate_id("role", role)?;
+                validate_id("node id", id)?;
+                Ok(Key::NodeConfig {
+                    cell,
+                    role: role.to_string(),
+                    id: id.to_string(),
+                })
+            }
             ["worker", worker, capacity] => {
                 validate_id("worker", worker)?;
                 Ok(Key::Worker {
@@ -289,6 +306,7 @@ impl fmt::Display for Key {
                 capacity,
             } => write!(f, "{ROOT}/{cell}/worker/{worker}/{capacity}"),
             Key::Node { cell, role, id } => write!(f, "{ROOT}/{cell}/node/{role}/{id}"),
+            Key::NodeConfig { cell, role, id } => write!(f, "{ROOT}/{cell}/config/{role}/{id}"),
         }
     }
 }
@@ -363,6 +381,10 @@ pub mod select {
     /// Liveliness tokens of the nodes of a cell.
     pub fn nodes(cell: &str) -> String {
         format!("{ROOT}/{cell}/node/*/*")
+    }
+    /// Configurations the nodes of a cell publish when they start.
+    pub fn configs(cell: &str) -> String {
+        format!("{ROOT}/{cell}/config/*/*")
     }
     /// Liveliness tokens of the workers of a cell.
     pub fn workers(cell: &str) -> String {

@@ -6,6 +6,7 @@
 //! clear error instead of misreading it.
 
 pub mod codec;
+pub mod inbound;
 pub mod keys;
 pub mod limits;
 pub mod messages;
@@ -14,6 +15,7 @@ pub use codec::{
     decode, encode, peek_header, schema_text, Header, Message, MessageKind, FORMAT_VERSION,
     MESSAGE_ENCODING, SCHEMA_ENCODING,
 };
+pub use inbound::{decode_keyed, Inbound, InboundError};
 pub use keys::{Key, KeyError};
 pub use messages::*;
 

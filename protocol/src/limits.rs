@@ -21,6 +21,8 @@ pub const MAX_PARTITIONS: u32 = 100_000;
 pub const MAX_ID_LEN: usize = 64;
 /// Longest free-text field (an error reason, a detail).
 pub const MAX_TEXT_LEN: usize = 4096;
+/// Largest configuration a node publishes ([`crate::NodeConfig`]), as JSON text.
+pub const MAX_CONFIG_JSON_BYTES: usize = 256 * 1024;
 /// Largest non-frame message (a manifest of MAX_OBJECTS objects fits with room to spare).
 pub const MAX_SMALL_MESSAGE_BYTES: usize = 1024 * 1024;
 

@@ -726,3 +726,39 @@ impl Message for FrameRejected {
         check_text("reason", &self.reason)
     }
 }
+
+/// The effective configuration of a node, published once when it starts (and recorded), so that
+/// `urs verify` re-runs a recording with what the cell really ran, not with today's defaults.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NodeConfig {
+    /// Cell id.
+    pub cell: String,
+    /// Role (`consensus`, `arm-bridge`, `inference-worker`, `camera-edge`, `recorder`).
+    pub role: String,
+    /// Node id within its role.
+    pub id: String,
+    /// When the node started, nanoseconds since the Unix epoch.
+    pub started_ns: u64,
+    /// The urs version that ran it.
+    pub version: String,
+    /// The node's configuration as JSON (its serde configuration struct, every default filled in).
+    pub config_json: String,
+}
+
+impl Message for NodeConfig {
+    const KIND: MessageKind = MessageKind::NodeConfig;
+    fn validate(&self) -> Result<(), String> {
+        check_id("cell", &self.cell)?;
+        check_id("role", &self.role)?;
+        check_id("node id", &self.id)?;
+        check_text("version", &self.version)?;
+        if self.config_json.len() > crate::limits::MAX_CONFIG_JSON_BYTES {
+            return Err(format!(
+                "configuration is {} bytes (limit {})",
+                self.config_json.len(),
+                crate::limits::MAX_CONFIG_JSON_BYTES
+            ));
+        }
+        Ok(())
+    }
+}
