@@ -1,5 +1,6 @@
 //! The `urs` command line as a library, so tests can run the demo in process.
 
+pub mod args;
 pub mod cell;
 pub mod demo;
 pub mod scale;
