@@ -9,15 +9,17 @@ use std::time::Duration;
 
 use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
 use tokio::net::TcpListener;
+use urs_arm_bridge::drivers::rtde::{self, DataType, Origin, Package};
+use urs_arm_bridge::drivers::ur::{RobotState, UrArm, UrConfig, OUTPUTS};
 use urs_arm_bridge::kinematics::{position_error, top_down};
-use urs_arm_bridge::rtde::{self, DataType, Origin, Package};
-use urs_arm_bridge::ur::{RobotState, UrArm, UrConfig, OUTPUTS};
-use urs_arm_bridge::{counters, Arm, ArmArgs, Joints, Limits, Planner, Segment, SimArm};
+use urs_arm_bridge::{
+    counters, sim_arm, Arm, ArmConfig, Driver, Joints, Limits, Planner, Segment, SimArm,
+};
 use urs_bus::zenoh::Session;
-use urs_bus::{publish, BusConfig, Counters};
+use urs_bus::{publish, BusConfig, Counters, SharedClock, SystemClock};
 use urs_protocol::{
-    decode, ArmCommand, ArmState, ArmStatus, Assignment, ClusteringSpec, Decision, EStop, Key,
-    Method, ObjectSpec, Pose, SessionError, SessionManifest,
+    decode_keyed, ArmCommand, ArmState, ArmStatus, Assignment, ClusteringSpec, Decision, EStop,
+    Inbound, Key, Method, ObjectSpec, Pose, SessionError, SessionManifest,
 };
 
 const CELL: &str = "armtest";
@@ -73,17 +75,16 @@ fn decision(session: &str, n: u32, bins: u32) -> Decision {
     }
 }
 
-#[derive(clap::Parser)]
-struct Cli {
-    #[command(flatten)]
-    arm: ArmArgs,
+/// The bridge's configuration in the test cell (the defaults of `urs node arm-bridge` otherwise).
+fn config() -> ArmConfig {
+    ArmConfig {
+        cell: CELL.into(),
+        ..ArmConfig::default()
+    }
 }
 
-fn args(extra: &[&str]) -> ArmArgs {
-    use clap::Parser;
-    let mut argv = vec!["test", "--cell", CELL];
-    argv.extend_from_slice(extra);
-    Cli::parse_from(argv).arm
+fn wall() -> SharedClock {
+    SystemClock::shared()
 }
 
 /// Everything the bridge published.
@@ -92,6 +93,7 @@ struct Seen {
     commands: Vec<ArmCommand>,
     status: Vec<ArmStatus>,
     errors: Vec<SessionError>,
+    configs: Vec<urs_protocol::NodeConfig>,
 }
 
 async fn watch_arm(session: &Session) -> Arc<Mutex<Seen>> {
@@ -103,14 +105,13 @@ async fn watch_arm(session: &Session) -> Arc<Mutex<Seen>> {
     let s2 = seen.clone();
     tokio::spawn(async move {
         while let Ok(s) = sub.recv_async().await {
-            let bytes = s.payload().to_bytes();
             let mut g = s2.lock().unwrap();
-            if let Ok(c) = decode::<ArmCommand>(&bytes) {
-                g.commands.push(c);
-            } else if let Ok(st) = decode::<ArmStatus>(&bytes) {
-                g.status.push(st);
-            } else if let Ok(e) = decode::<SessionError>(&bytes) {
-                g.errors.push(e);
+            match decode_keyed(s.key_expr().as_str(), &s.payload().to_bytes()) {
+                Ok((_, Inbound::ArmCommand(c))) => g.commands.push(c),
+                Ok((_, Inbound::ArmStatus(st))) => g.status.push(st),
+                Ok((_, Inbound::SessionError(e))) => g.errors.push(e),
+                Ok((_, Inbound::NodeConfig(c))) => g.configs.push(c),
+                _ => {}
             }
         }
     });
@@ -477,8 +478,12 @@ async fn a_full_session_runs_through_the_ur_driver_against_a_fake_controller() {
     let (trigger, shutdown) = urs_bus::shutdown_pair();
     let bridge = tokio::spawn(urs_arm_bridge::run(
         session.clone(),
-        args(&["--driver", "ur"]),
+        ArmConfig {
+            driver: Driver::Ur,
+            ..config()
+        },
         Box::new(arm),
+        wall(),
         c.clone(),
         shutdown,
     ));
@@ -514,7 +519,7 @@ async fn a_full_session_runs_through_the_ur_driver_against_a_fake_controller() {
     assert_eq!(fake.grips, vec![true, false, true, false, true, false]);
     // The controller's arm really went there: its joints at each pick put the tool on the object.
     let planner = Planner::default();
-    let bins = args(&[]).bin_poses(2).unwrap();
+    let bins = config().bin_poses(2).unwrap();
     for (i, cmd) in seen.commands.iter().enumerate() {
         let at_pick = planner.kinematics.forward(&cmd.joints[1]);
         assert!(position_error(&at_pick, &top_down(&poses[i])) < 1e-4);
@@ -546,12 +551,16 @@ async fn the_emergency_stop_halts_at_once_and_refuses_work_until_reset() {
     let c = Counters::default();
     let (trigger, shutdown) = urs_bus::shutdown_pair();
     // Real time: one simulated second per 0.2 s, so the stop lands mid-motion.
-    let a = args(&["--time-scale", "0.2"]);
-    let arm = Box::new(a.sim_arm().unwrap());
+    let a = ArmConfig {
+        time_scale: 0.2,
+        ..config()
+    };
+    let arm = Box::new(sim_arm(&a).unwrap());
     let bridge = tokio::spawn(urs_arm_bridge::run(
         session.clone(),
         a,
         arm,
+        wall(),
         c.clone(),
         shutdown,
     ));
@@ -640,7 +649,6 @@ async fn the_emergency_stop_halts_at_once_and_refuses_work_until_reset() {
 async fn a_restarted_bridge_resumes_without_repeating_finished_picks() {
     let dir = tempfile::tempdir().unwrap();
     let journal = dir.path().join("arm.journal");
-    let jarg = journal.to_str().unwrap();
     let session = open_session().await;
     let seen = watch_arm(&session).await;
     let poses = [
@@ -650,12 +658,17 @@ async fn a_restarted_bridge_resumes_without_repeating_finished_picks() {
         pose(0.45, 0.3, 0.0),
     ];
     // First bridge: killed (its task aborted, as by a crash) after two picks.
-    let a = args(&["--time-scale", "0.1", "--journal", jarg]);
+    let a = ArmConfig {
+        time_scale: 0.1,
+        journal: Some(journal.clone()),
+        ..config()
+    };
     let (_t1, sd1) = urs_bus::shutdown_pair();
     let first = tokio::spawn(urs_arm_bridge::run(
         session.clone(),
         a.clone(),
-        Box::new(a.sim_arm().unwrap()),
+        Box::new(sim_arm(&a).unwrap()),
+        wall(),
         Counters::default(),
         sd1,
     ));
@@ -676,6 +689,7 @@ async fn a_restarted_bridge_resumes_without_repeating_finished_picks() {
         session.clone(),
         a.clone(),
         Box::new(SimArm::new(Planner::default().home(), 0.1)),
+        wall(),
         c.clone(),
         sd2,
     ));
@@ -725,11 +739,12 @@ async fn out_of_reach_targets_are_rejected_and_reported() {
     let seen = watch_arm(&session).await;
     let c = Counters::default();
     let (trigger, shutdown) = urs_bus::shutdown_pair();
-    let a = args(&[]);
+    let a = config();
     let bridge = tokio::spawn(urs_arm_bridge::run(
         session.clone(),
         a.clone(),
-        Box::new(a.sim_arm().unwrap()),
+        Box::new(sim_arm(&a).unwrap()),
+        wall(),
         c.clone(),
         shutdown,
     ));
@@ -760,4 +775,286 @@ async fn out_of_reach_targets_are_rejected_and_reported() {
         "only the reachable object was commanded"
     );
     assert_eq!(c.get(counters::REJECTED), 2);
+}
+
+fn estops(seen: &Seen) -> usize {
+    seen.status
+        .iter()
+        .filter(|s| s.state == ArmState::EmergencyStop)
+        .count()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_crash_does_not_clear_the_emergency_stop() {
+    let dir = tempfile::tempdir().unwrap();
+    let journal = dir.path().join("arm.journal");
+    let session = open_session().await;
+    let seen = watch_arm(&session).await;
+    let poses = [
+        pose(0.4, -0.2, 0.0),
+        pose(0.5, 0.1, 0.0),
+        pose(0.6, -0.3, 0.0),
+        pose(0.45, 0.3, 0.0),
+        pose(0.35, -0.1, 0.0),
+    ];
+    let a = ArmConfig {
+        time_scale: 0.1,
+        journal: Some(journal.clone()),
+        ..config()
+    };
+    // First bridge: stopped after two picks, then killed (its task aborted: no clean shutdown).
+    let (_t1, sd1) = urs_bus::shutdown_pair();
+    let first = tokio::spawn(urs_arm_bridge::run(
+        session.clone(),
+        a.clone(),
+        Box::new(sim_arm(&a).unwrap()),
+        wall(),
+        Counters::default(),
+        sd1,
+    ));
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    start_session(&session, "ec1", &poses, 2).await;
+    wait_for(&seen, "two picks", 30, |s| {
+        done_objects(s, "ec1").len() >= 2
+    })
+    .await;
+    estop(&session, true, "operator pressed the button").await;
+    // The acknowledgement comes once the stop is journalled.
+    wait_for(&seen, "the e-stop status", 5, |s| estops(s) == 1).await;
+    first.abort();
+    let _ = first.await;
+    let (done_before, halted_at) = {
+        let g = seen.lock().unwrap();
+        let at = g
+            .status
+            .iter()
+            .rev()
+            .find(|x| x.state == ArmState::EmergencyStop)
+            .unwrap()
+            .joints;
+        (done_objects(&g, "ec1"), at)
+    };
+    assert!(done_before.len() < poses.len(), "{done_before:?}");
+    // Second bridge on the same journal, on the arm where the first one left it.
+    let c = Counters::default();
+    let (t2, sd2) = urs_bus::shutdown_pair();
+    let second = tokio::spawn(urs_arm_bridge::run(
+        session.clone(),
+        a.clone(),
+        Box::new(SimArm::new(Planner::default().home(), 0.1).at(halted_at)),
+        wall(),
+        c.clone(),
+        sd2,
+    ));
+    // It comes up stopped and says so.
+    wait_for(&seen, "the restarted bridge's e-stop status", 10, |s| {
+        estops(s) == 2
+    })
+    .await;
+    // A decision is refused; by then the bridge is past its start-up (which resumes a session
+    // it is allowed to) and nothing moved.
+    let before = seen.lock().unwrap().commands.len();
+    send_decision(&session, "ec1", poses.len() as u32, 2).await;
+    wait_for(&seen, "the refusal", 10, |s| {
+        s.errors
+            .iter()
+            .any(|e| e.session == "ec1" && e.reason.contains("emergency-stopped"))
+    })
+    .await;
+    {
+        let g = seen.lock().unwrap();
+        assert_eq!(g.commands.len(), before, "no motion before the reset");
+        assert_eq!(done_objects(&g, "ec1"), done_before);
+    }
+    assert_eq!(c.get(counters::RESUMED), 0, "held, not resumed");
+    assert_eq!(c.get(counters::REFUSED_STOPPED), 1);
+    // The reset (journalled too) resumes the session from the journal, from where the arm is.
+    estop(&session, false, "").await;
+    wait_for(&seen, "completion", 60, |s| complete(s, "ec1")).await;
+    assert_eq!(c.get(counters::RESUMED), 1);
+    t2.trigger();
+    second.await.unwrap().unwrap();
+    let g = seen.lock().unwrap();
+    assert!(g.status.iter().any(|x| x.state == ArmState::Reset));
+    let mut done = done_objects(&g, "ec1");
+    done.sort_unstable();
+    assert_eq!(
+        done,
+        vec![0, 1, 2, 3, 4],
+        "every object placed exactly once"
+    );
+    // The first command after the restart was planned from the arm's real joints.
+    let planner = Planner::default();
+    let resumed = &g.commands[before];
+    let from_halt = planner
+        .plan(&resumed.pick, &resumed.place, &halted_at)
+        .unwrap();
+    assert_eq!(resumed.joints, from_halt.joint_targets());
+    assert_eq!(resumed.motion_ms, from_halt.duration_ms());
+    // And the journal, reopened, says the arm is free.
+    drop(g);
+    assert_eq!(
+        urs_arm_bridge::Journal::open(&journal).unwrap().estop(),
+        None
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_restart_while_idle_and_stopped_stays_stopped_until_reset() {
+    let dir = tempfile::tempdir().unwrap();
+    let journal = dir.path().join("arm.journal");
+    let session = open_session().await;
+    let seen = watch_arm(&session).await;
+    let a = ArmConfig {
+        journal: Some(journal.clone()),
+        ..config()
+    };
+    let (_t1, sd1) = urs_bus::shutdown_pair();
+    let first = tokio::spawn(urs_arm_bridge::run(
+        session.clone(),
+        a.clone(),
+        Box::new(sim_arm(&a).unwrap()),
+        wall(),
+        Counters::default(),
+        sd1,
+    ));
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    estop(&session, true, "maintenance").await;
+    wait_for(&seen, "the e-stop status", 5, |s| estops(s) == 1).await;
+    first.abort();
+    let _ = first.await;
+    let c = Counters::default();
+    let (t2, sd2) = urs_bus::shutdown_pair();
+    let second = tokio::spawn(urs_arm_bridge::run(
+        session.clone(),
+        a.clone(),
+        Box::new(sim_arm(&a).unwrap()),
+        wall(),
+        c.clone(),
+        sd2,
+    ));
+    wait_for(&seen, "the restarted bridge's e-stop status", 10, |s| {
+        estops(s) == 2
+            && s.status
+                .last()
+                .is_some_and(|x| x.detail.contains("maintenance"))
+    })
+    .await;
+    start_session(&session, "idle1", &[pose(0.4, 0.0, 0.0)], 1).await;
+    wait_for(&seen, "the refusal", 10, |s| {
+        s.errors
+            .iter()
+            .any(|e| e.reason.contains("emergency-stopped"))
+    })
+    .await;
+    assert!(seen.lock().unwrap().commands.is_empty());
+    estop(&session, false, "").await;
+    wait_for(&seen, "the reset", 5, |s| {
+        s.status.iter().any(|x| x.state == ArmState::Reset)
+    })
+    .await;
+    send_decision(&session, "idle1", 1, 1).await;
+    wait_for(&seen, "completion", 30, |s| complete(s, "idle1")).await;
+    t2.trigger();
+    second.await.unwrap().unwrap();
+    assert_eq!(
+        c.get(counters::ESTOPS),
+        0,
+        "the stop was the first bridge's"
+    );
+    assert_eq!(c.get(counters::EXECUTED), 1);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_decision_waits_for_its_manifest_on_the_injected_clock() {
+    let session = open_session().await;
+    let seen = watch_arm(&session).await;
+    let clock = Arc::new(urs_core::ManualClock::new(1_000));
+    let c = Counters::default();
+    let (trigger, shutdown) = urs_bus::shutdown_pair();
+    let a = config();
+    let bridge = tokio::spawn(urs_arm_bridge::run(
+        session.clone(),
+        a.clone(),
+        Box::new(sim_arm(&a).unwrap()),
+        clock.clone(),
+        c.clone(),
+        shutdown,
+    ));
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    // A decision whose manifest has not come: it waits (5 s on the bridge's clock).
+    send_decision(&session, "late", 1, 1).await;
+    clock.advance(Duration::from_millis(4_900));
+    // Another session runs meanwhile (the bridge's loop turns, its ticks read the clock).
+    start_session(&session, "other", &[pose(0.4, 0.0, 0.0)], 1).await;
+    wait_for(&seen, "the other session", 10, |s| complete(s, "other")).await;
+    assert!(
+        seen.lock().unwrap().errors.is_empty(),
+        "not given up before its time"
+    );
+    // Past the wait on the bridge's clock (not on the wall): given up at once.
+    clock.advance(Duration::from_millis(200));
+    wait_for(&seen, "the unknown-manifest error", 2, |s| {
+        s.errors
+            .iter()
+            .any(|e| e.session == "late" && e.reason.contains("manifest is unknown"))
+    })
+    .await;
+    assert_eq!(c.get(counters::UNKNOWN_SESSION), 1);
+    // A manifest after that moves nothing.
+    put(
+        &session,
+        Key::Manifest {
+            cell: CELL.into(),
+            session: "late".into(),
+        },
+        &manifest("late", &[pose(0.4, 0.0, 0.0)], 1),
+    )
+    .await;
+    start_session(&session, "marker", &[pose(0.4, 0.0, 0.0)], 1).await;
+    wait_for(&seen, "the marker session", 10, |s| complete(s, "marker")).await;
+    trigger.trigger();
+    bridge.await.unwrap().unwrap();
+    assert!(seen
+        .lock()
+        .unwrap()
+        .commands
+        .iter()
+        .all(|c| c.session != "late"));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_bridge_publishes_its_configuration_with_the_bins_it_read() {
+    let dir = tempfile::tempdir().unwrap();
+    let bins_file = dir.path().join("bins.json");
+    let bins = vec![pose(0.25, 0.4, 0.0), pose(0.5, 0.4, 0.0)];
+    std::fs::write(&bins_file, serde_json::to_string(&bins).unwrap()).unwrap();
+    let session = open_session().await;
+    let seen = watch_arm(&session).await;
+    let (trigger, shutdown) = urs_bus::shutdown_pair();
+    let a = ArmConfig {
+        bins_file: Some(bins_file.clone()),
+        tool_m: 0.2,
+        ..config()
+    };
+    let bridge = tokio::spawn(urs_arm_bridge::run(
+        session.clone(),
+        a.clone(),
+        Box::new(sim_arm(&a).unwrap()),
+        wall(),
+        Counters::default(),
+        shutdown,
+    ));
+    wait_for(&seen, "the configuration", 10, |s| !s.configs.is_empty()).await;
+    trigger.trigger();
+    bridge.await.unwrap().unwrap();
+    let g = seen.lock().unwrap();
+    let nc = &g.configs[0];
+    assert_eq!((nc.role.as_str(), nc.id.as_str()), ("arm-bridge", "arm0"));
+    let published: ArmConfig = serde_json::from_str(&nc.config_json).unwrap();
+    assert_eq!(published.bins.as_deref(), Some(&bins[..]));
+    assert_eq!(published.tool_m, 0.2);
+    // What `urs verify` needs: the published value re-plans without the file.
+    std::fs::remove_file(&bins_file).unwrap();
+    assert_eq!(published.bin_poses(2).unwrap(), bins);
 }

@@ -29,4 +29,3 @@ pub enum BusError {
         reason: String,
     },
 }
-

@@ -18,4 +18,3 @@ pub fn init_tracing_with(default_filter: &str) {
         .with_writer(std::io::stderr)
         .try_init();
 }
-

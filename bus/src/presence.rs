@@ -98,4 +98,3 @@ pub async fn wait_for_roles(
     }
     Ok(())
 }
-

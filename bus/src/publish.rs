@@ -35,7 +35,6 @@ pub async fn publish_bytes(session: &Session, key: &str, bytes: Vec<u8>) -> Resu
         })
 }
 
-
 /// How a node retries a publish that Zenoh refused (a session closing, a link being rebuilt): the
 /// one policy of every node. Encoding errors are not retried (the message is wrong, not the bus).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -77,8 +76,14 @@ pub async fn publish_with_retry<M: Message>(
     counters: &Counters,
 ) -> Result<(), BusError> {
     let bytes = encode(message)?;
-    publish_bytes_with_retry(session, &key.to_string(), bytes, counters, RetryPolicy::default())
-        .await
+    publish_bytes_with_retry(
+        session,
+        &key.to_string(),
+        bytes,
+        counters,
+        RetryPolicy::default(),
+    )
+    .await
 }
 
 /// [`publish_with_retry`] for bytes already encoded, under an explicit policy.

@@ -70,4 +70,3 @@ pub async fn ctrl_c_or_term() {
         let _ = tokio::signal::ctrl_c().await;
     }
 }
-

@@ -12,7 +12,7 @@ use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use urs_camera_edge::camera::{self, CameraSettings, PixelFormat, Region};
+use urs_camera::{self as camera, CameraSettings, PixelFormat, Region};
 use urs_protocol::{Frame, ImageEncoding, Key};
 
 fn proc_field(file: &str, key: &str) -> u64 {

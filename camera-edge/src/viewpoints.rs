@@ -14,12 +14,12 @@ use serde::{Deserialize, Serialize};
 use tracing::{info, warn};
 use urs_bus::zenoh::Session;
 use urs_bus::Counters;
+use urs_camera::{Camera, CameraError, CameraInfo, CameraKind, CapturedFrame};
 use urs_protocol::keys::select;
-use urs_protocol::{decode, encode, ImageEncoding, Pose, ViewReply, ViewRequest};
+use urs_protocol::{decode_keyed, encode, ImageEncoding, Inbound, Pose, ViewReply, ViewRequest};
+use urs_vision::{SourceObject, ViewImage};
 
-use crate::camera::Camera;
-use crate::source::{SourceObject, ViewImage};
-use crate::CameraError;
+use crate::EdgeError;
 
 /// One viewpoint, relative to the object: the camera above it, looking down.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -83,8 +83,11 @@ impl Default for ViewpointPlan {
 
 impl ViewpointPlan {
     /// Reads and checks a viewpoints file.
-    pub fn load(path: &Path) -> Result<Self, CameraError> {
-        let bad = |why: String| CameraError::Session(format!("{}: {why}", path.display()));
+    pub fn load(path: &Path) -> Result<Self, EdgeError> {
+        let bad = |reason: String| EdgeError::Viewpoints {
+            path: path.to_path_buf(),
+            reason,
+        };
         let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
         let plan: ViewpointPlan = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
         plan.check().map_err(bad)?;
@@ -174,8 +177,15 @@ pub async fn request_view(
             timeout.as_millis()
         )),
         Ok(Ok(reply)) => match reply.result() {
-            Ok(sample) => decode::<ViewReply>(&sample.payload().to_bytes())
-                .map_err(|e| format!("malformed view reply: {e}")),
+            Ok(sample) => {
+                match decode_keyed(sample.key_expr().as_str(), &sample.payload().to_bytes()) {
+                    Ok((_, Inbound::ViewReply(r))) => Ok(r),
+                    Ok((_, other)) => {
+                        Err(format!("a {:?} in reply to a view request", other.kind()))
+                    }
+                    Err(e) => Err(format!("malformed view reply: {e}")),
+                }
+            }
             Err(e) => Err(format!(
                 "arm {} answered with an error: {}",
                 request.arm,
@@ -190,21 +200,15 @@ async fn capture_jpeg(
     camera: Box<dyn Camera>,
     drop_first: u32,
     quality: u8,
-) -> (Box<dyn Camera>, Result<ViewImage, CameraError>) {
+) -> (Box<dyn Camera>, Result<ViewImage, EdgeError>) {
     let joined = tokio::task::spawn_blocking(move || {
         let mut camera = camera;
-        let result = (|| {
+        let result = (|| -> Result<ViewImage, EdgeError> {
             for _ in 0..drop_first {
-                camera
-                    .capture()
-                    .map_err(|e| CameraError::Source(e.to_string()))?;
+                camera.capture()?;
             }
-            let frame = camera
-                .capture()
-                .map_err(|e| CameraError::Source(e.to_string()))?;
-            let data = frame
-                .to_jpeg(quality)
-                .map_err(|e| CameraError::Source(e.to_string()))?;
+            let frame = camera.capture()?;
+            let data = frame.to_jpeg(quality)?;
             Ok(ViewImage {
                 path: PathBuf::from(format!("{}#{}", camera.info().id, frame.frame_id)),
                 encoding: ImageEncoding::Jpeg,
@@ -221,10 +225,7 @@ async fn capture_jpeg(
         Err(e) => {
             // The camera went down with the thread: there is nothing left to capture with.
             let closed: Box<dyn Camera> = Box::new(Closed);
-            (
-                closed,
-                Err(CameraError::Source(format!("capture thread failed: {e}"))),
-            )
+            (closed, Err(EdgeError::Task(e)))
         }
     }
 }
@@ -233,17 +234,17 @@ async fn capture_jpeg(
 struct Closed;
 
 impl Camera for Closed {
-    fn info(&self) -> crate::camera::CameraInfo {
-        crate::camera::CameraInfo {
+    fn info(&self) -> CameraInfo {
+        CameraInfo {
             id: "closed".into(),
             vendor: String::new(),
             model: String::new(),
-            kind: crate::camera::CameraKind::File,
+            kind: CameraKind::File,
             address: String::new(),
         }
     }
-    fn capture(&mut self) -> Result<crate::camera::CapturedFrame, crate::camera::CameraError> {
-        Err(crate::camera::CameraError::Capture(
+    fn capture(&mut self) -> Result<CapturedFrame, CameraError> {
+        Err(CameraError::Capture(
             "the camera was lost with a failed capture thread".into(),
         ))
     }
@@ -258,8 +259,8 @@ pub async fn capture_views(
     mut camera: Box<dyn Camera>,
     jpeg_quality: u8,
     counters: &Counters,
-) -> Result<ArmMountedCapture, CameraError> {
-    plan.check().map_err(CameraError::Session)?;
+) -> Result<ArmMountedCapture, EdgeError> {
+    plan.check().map_err(EdgeError::Session)?;
     let timeout = Duration::from_millis(plan.timeout_ms.max(1));
     let mut objects = Vec::with_capacity(plan.objects.len());
     let mut failed = Vec::new();
@@ -310,7 +311,7 @@ pub async fn capture_views(
                 .filter(|f| f.0 == o as u32)
                 .map(|f| format!("view {}: {}", f.1, f.2))
                 .collect();
-            return Err(CameraError::Session(format!(
+            return Err(EdgeError::Session(format!(
                 "object {o}: no view could be taken ({})",
                 reasons.join("; ")
             )));

@@ -5,26 +5,42 @@ use std::path::Path;
 use std::sync::Arc;
 
 use urs_bus::{Clock, ManualClock};
-use urs_camera_edge::{prepare_from_args, CameraArgs, PreparedSession};
+use urs_camera_edge::{
+    prepare_from_config, BackgroundModel, CameraConfig, EdgeError, PoseSource, PreparedSession,
+};
 
 fn root() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
-fn prepare(extra: &[&str]) -> Result<PreparedSession, urs_camera_edge::CameraError> {
-    let source = root().join("samples/tools-blc2");
-    let source = source.to_str().unwrap();
-    let mut argv = vec!["--source", source, "--session", "s1", "--views", "1"];
-    argv.extend_from_slice(extra);
-    let args: CameraArgs = urs_bus::parse_args(&argv).unwrap();
+/// The bundled sample's first views as session `s1`, with `change` applied to the configuration.
+fn prepare(change: impl FnOnce(&mut CameraConfig)) -> Result<PreparedSession, EdgeError> {
+    let mut config = CameraConfig {
+        source: Some(root().join("samples/tools-blc2")),
+        session: Some("s1".into()),
+        views: Some(1),
+        ..CameraConfig::default()
+    };
+    change(&mut config);
     let clock: Arc<dyn Clock> = Arc::new(ManualClock::new(1_000));
-    prepare_from_args(&args, &clock)
+    prepare_from_config(&config, &clock)
+}
+
+fn located(calibration: Option<&Path>) -> impl FnOnce(&mut CameraConfig) + '_ {
+    move |c| {
+        c.poses.pose_source = PoseSource::Located;
+        c.poses.calibration = calibration.map(Path::to_path_buf);
+    }
 }
 
 #[test]
 fn grid_is_the_default_and_unchanged() {
-    let default = prepare(&[]).unwrap();
-    let grid = prepare(&["--poses", "grid", "--table-z-m", "0.5"]).unwrap();
+    let default = prepare(|_| {}).unwrap();
+    let grid = prepare(|c| {
+        c.poses.pose_source = PoseSource::Grid;
+        c.poses.table_z_m = 0.5;
+    })
+    .unwrap();
     assert_eq!(
         urs_protocol::encode(&default.manifest).unwrap(),
         urs_protocol::encode(&grid.manifest).unwrap()
@@ -40,15 +56,10 @@ fn grid_is_the_default_and_unchanged() {
 #[test]
 fn located_poses_lie_on_the_calibrated_table() {
     let cal = root().join("deploy/calibration.example.json");
-    let cal = cal.to_str().unwrap();
-    let p = prepare(&[
-        "--poses",
-        "located",
-        "--calibration",
-        cal,
-        "--table-z-m",
-        "0.02",
-    ])
+    let p = prepare(|c| {
+        located(Some(&cal))(c);
+        c.poses.table_z_m = 0.02;
+    })
     .unwrap();
     let n = p.manifest.objects.len();
     assert_eq!(n, 28);
@@ -63,27 +74,23 @@ fn located_poses_lie_on_the_calibrated_table() {
         assert!(l.plausible(320, 240));
     }
     // The frames are the same as with grid poses: only the manifest changes.
-    let grid = prepare(&[]).unwrap();
+    let grid = prepare(|_| {}).unwrap();
     assert_eq!(p.frames.len(), grid.frames.len());
     for (k, f) in &p.frames {
         assert_eq!(f.data, grid.frames[k].data);
     }
     // The border model works too on this plain table.
-    let b = prepare(&[
-        "--poses",
-        "located",
-        "--calibration",
-        cal,
-        "--locate-background",
-        "border",
-    ])
+    let b = prepare(|c| {
+        located(Some(&cal))(c);
+        c.poses.locate_background = BackgroundModel::Border;
+    })
     .unwrap();
     assert!(b.located.len() >= 26, "{}", b.located.len());
 }
 
 #[test]
 fn located_poses_need_a_valid_calibration() {
-    let e = prepare(&["--poses", "located"]).unwrap_err();
+    let e = prepare(located(None)).unwrap_err();
     assert!(e.to_string().contains("--calibration"), "{e}");
     let dir = tempfile::tempdir().unwrap();
     let bad = dir.path().join("cal.json");
@@ -93,14 +100,14 @@ fn located_poses_need_a_valid_calibration() {
             {"px": [2, 2], "table_m": [2, 2]}, {"px": [3, 3], "table_m": [3, 3]}]}"#,
     )
     .unwrap();
-    let e = prepare(&["--poses", "located", "--calibration", bad.to_str().unwrap()]).unwrap_err();
+    let e = prepare(located(Some(&bad))).unwrap_err();
     assert!(e.to_string().contains("degenerate"), "{e}");
 }
 
 #[test]
 fn a_session_larger_than_the_frame_buffer_is_refused_before_publishing() {
     // The bundled sample's 28 first views hold about 0.4 MiB.
-    prepare(&["--max-buffer-mb", "1"]).unwrap();
-    let err = prepare(&["--max-buffer-mb", "0"]).unwrap_err().to_string();
+    prepare(|c| c.max_buffer_mb = 1).unwrap();
+    let err = prepare(|c| c.max_buffer_mb = 0).unwrap_err().to_string();
     assert!(err.contains("more than --max-buffer-mb 0"), "{err}");
 }

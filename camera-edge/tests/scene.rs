@@ -7,9 +7,10 @@
 use std::path::{Path, PathBuf};
 
 use image::{Rgb, RgbImage};
-use urs_camera_edge::calibration::{Calibration, PointPair};
-use urs_camera_edge::locate::{self, fold_half_turn, Background, LocateParams};
-use urs_camera_edge::plan::{overhead_objects, OverheadCapture, OverheadOptions};
+use urs_camera::plan::{overhead_objects, OverheadCapture, OverheadOptions};
+use urs_camera_edge::{CameraConfig, Plan};
+use urs_vision::locate::{self, fold_half_turn, Background, LocateParams};
+use urs_vision::{Calibration, PointPair, RoiExt};
 
 fn shared_data() -> Option<PathBuf> {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data");
@@ -272,17 +273,15 @@ fn tool_scene(cond: &Path, c: u32) {
         let img = load(&cond.join(pick));
         let l = locate::locate(&img, Background::Reference(&table), &params).unwrap();
         let region = locate::square_region(l.bbox_px, tw, th, 0.2);
-        let cut = |img: &RgbImage| {
-            half(&image::imageops::crop_imm(img, region.0, region.1, region.2, region.3).to_image())
-        };
+        let cut = |img: &RgbImage| half(&region.crop(img));
         // The same part of the empty table, which the learned picture shows there.
         let table_part = cut(&table);
         // One exposure for the whole scene: the photo's table, matched to the learned one.
         let patch = match_exposure(&cut(&img), &table_part);
         let (under, _, _) = rotate(&table_part, i as u32, (0.0, 0.0), 0.0);
         let c = (
-            (l.centroid_px.0 - f64::from(region.0)) / 2.0,
-            (l.centroid_px.1 - f64::from(region.1)) / 2.0,
+            (l.centroid_px.0 - f64::from(region.x)) / 2.0,
+            (l.centroid_px.1 - f64::from(region.y)) / 2.0,
         );
         let (patch, c, angle) = rotate(&patch, i as u32, c, l.angle_rad);
         let (col, row) = (i as u32 % 4, i as u32 / 4);
@@ -321,7 +320,8 @@ fn tool_scene(cond: &Path, c: u32) {
     if let Some(dir) = std::env::var_os("URS_SCENE_DEBUG") {
         let mut marked = scene.clone();
         for o in &capture.objects {
-            let (x0, y0, x1, y1) = o.located.bbox_px;
+            let b = o.located.bbox_px;
+            let (x0, y0, x1, y1) = (b.x, b.y, b.right(), b.bottom());
             for x in x0..x1 {
                 for y in [y0, y1.saturating_sub(1)] {
                     marked.put_pixel(x, y, Rgb([255, 0, 0]));
@@ -366,7 +366,10 @@ fn tool_scene(cond: &Path, c: u32) {
         assert!((pose.y_m - (-0.4 + y / 1000.0)).abs() < 1e-6);
         // Each crop holds its object: its view decodes at the crop's size.
         let img = image::load_from_memory(&o.view.data).unwrap();
-        assert_eq!((img.width(), img.height()), (o.region.2, o.region.3));
+        assert_eq!(
+            (img.width(), img.height()),
+            (o.region.width, o.region.height)
+        );
     }
     let (objects, poses) = capture.into_session_parts();
     assert_eq!(objects.len(), 8);
@@ -422,17 +425,13 @@ fn overhead_plan_finds_every_object_on_a_uniform_table() {
     let still = dir.path().join("scene.png");
     scene.save(&still).unwrap();
     let still = still.display().to_string();
-    let args: urs_camera_edge::CameraArgs = urs_bus::parse_args(&[
-        "--plan",
-        "overhead",
-        "--camera",
-        &still,
-        "--bins",
-        "4",
-        "--session",
-        "s1",
-    ])
-    .unwrap();
+    let config = CameraConfig {
+        plan: Plan::Overhead,
+        camera: Some(still),
+        bins: Some(4),
+        session: Some("s1".into()),
+        ..CameraConfig::default()
+    };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
         .enable_all()
@@ -442,7 +441,7 @@ fn overhead_plan_finds_every_object_on_a_uniform_table() {
         let session = urs_bus::open(&urs_bus::BusConfig::default()).await.unwrap();
         let clock: std::sync::Arc<dyn urs_bus::Clock> =
             std::sync::Arc::new(urs_bus::ManualClock::new(5));
-        urs_camera_edge::prepare_live(&session, &args, &clock, &Default::default())
+        urs_camera_edge::prepare_live(&session, &config, &clock, &Default::default())
             .await
             .unwrap()
     });

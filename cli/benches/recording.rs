@@ -22,14 +22,11 @@ async fn main() -> anyhow::Result<()> {
         .into_iter()
         .find(|p| std::path::Path::new(p).is_dir())
         .ok_or_else(|| anyhow::anyhow!("run from the repository root"))?;
-    let images: Vec<Vec<u8>> = urs_camera_edge::load_folder(
-        std::path::Path::new(root),
-        urs_camera_edge::Layout::Auto,
-        None,
-    )?
-    .into_iter()
-    .flat_map(|o| o.views.into_iter().map(|v| v.data))
-    .collect();
+    let images: Vec<Vec<u8>> =
+        urs_vision::load_folder(std::path::Path::new(root), urs_vision::Layout::Auto, None)?
+            .into_iter()
+            .flat_map(|o| o.views.into_iter().map(|v| v.data))
+            .collect();
     let dir = tempfile::tempdir()?;
     let file = dir.path().join("bench.mcap");
     let port = urs_bus::free_loopback_port()?;
@@ -42,14 +39,12 @@ async fn main() -> anyhow::Result<()> {
 
     // 1. Recorder throughput.
     let counters = Counters::default();
-    let args: urs_recorder::RecorderArgs = urs_bus::parse_args(&[
-        "--cell",
-        "bench",
-        "--keys",
-        "urs/bench/**",
-        "--output",
-        file.to_str().unwrap_or("bench.mcap"),
-    ])?;
+    let args = urs_recorder::RecorderConfig {
+        cell: "bench".into(),
+        keys: "urs/bench/**".into(),
+        output: file.clone(),
+        ..urs_recorder::RecorderConfig::default()
+    };
     let (trigger, shutdown) = urs_bus::shutdown_pair();
     let recorder = tokio::spawn(urs_recorder::run(
         urs_bus::open(&peer).await?,
@@ -117,7 +112,7 @@ async fn main() -> anyhow::Result<()> {
     );
 
     // 2. Replay at --rate max.
-    let rec = urs_recorder::Recording::open(&file)?;
+    let rec = urs_recording::Recording::open(&file)?;
     let listener = urs_bus::open(&peer).await?;
     let sub = listener
         .declare_subscriber("urs/bench/**")
@@ -142,7 +137,10 @@ async fn main() -> anyhow::Result<()> {
         }
         n
     });
-    let replay_args: urs_replay::ReplayArgs = urs_bus::parse_args(&["--rate", "max"])?;
+    let replay_args = urs_replay::ReplayOptions {
+        rate: urs_replay::Rate::Max,
+        ..urs_replay::ReplayOptions::default()
+    };
     let report = urs_replay::replay(&replayer, &rec, &replay_args).await?;
     let received = count.await?;
     println!(

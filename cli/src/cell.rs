@@ -11,12 +11,12 @@ use anyhow::Context;
 use tokio::task::JoinHandle;
 use urs_bus::zenoh::Session;
 use urs_bus::{BusConfig, Clock, Counters, Mode, ShutdownTrigger, SystemClock};
-use urs_inference_worker::{Backend, WorkerArgs};
+use urs_inference_worker::{Backend, WorkerConfig};
 use urs_protocol::{
     decode, peek_header, ArmCommand, ArmState, ArmStatus, Decision, Features, MessageKind,
     SessionError,
 };
-use urs_recorder::RecordingSummary;
+use urs_recording::RecordingSummary;
 
 /// Parses a node's options from command-line words, so every default is the binary's own.
 pub fn args_from<T: clap::Args>(argv: &[&str]) -> anyhow::Result<T> {
@@ -43,7 +43,7 @@ pub fn load_workers(
     cell: &str,
     count: usize,
     model: &ModelOptions,
-) -> anyhow::Result<Vec<(WorkerArgs, Backend)>> {
+) -> anyhow::Result<Vec<(WorkerConfig, Backend)>> {
     let mut out = Vec::new();
     for i in 0..count {
         let id = format!("worker-{i}");
@@ -66,11 +66,12 @@ pub fn load_workers(
         }
         argv.extend(model.extra.iter().cloned());
         let argv: Vec<&str> = argv.iter().map(String::as_str).collect();
-        let args: WorkerArgs = args_from(&argv)?;
-        let backend = args
+        let args: crate::args::worker::WorkerArgs = args_from(&argv)?;
+        let config = args.into_config()?;
+        let backend = config
             .load_backend()
             .context("loading the model (run tools/setup.sh first)")?;
-        out.push((args, backend));
+        out.push((config, backend));
     }
     Ok(out)
 }
@@ -110,7 +111,7 @@ impl LocalCell {
     /// workers given, each on its own peer session.
     pub async fn start(
         opts: CellOptions,
-        workers: Vec<(WorkerArgs, Backend)>,
+        workers: Vec<(WorkerConfig, Backend)>,
     ) -> anyhow::Result<Self> {
         let clock: Arc<dyn Clock> = Arc::new(SystemClock);
         let port = urs_bus::free_loopback_port()?;
@@ -133,17 +134,15 @@ impl LocalCell {
         let cell_id = opts.cell.as_str();
         if let Some(path) = &opts.recording {
             let c = cell.counter("recorder");
-            let args: urs_recorder::RecorderArgs = args_from(&[
-                "--cell",
-                cell_id,
-                "--keys",
-                &format!("urs/{cell_id}/**"),
-                "--output",
-                &path.display().to_string(),
-            ])?;
+            let config = urs_recorder::RecorderConfig {
+                cell: cell_id.to_string(),
+                keys: format!("urs/{cell_id}/**"),
+                output: path.clone(),
+                ..urs_recorder::RecorderConfig::default()
+            };
             cell.recorder = Some(tokio::spawn(urs_recorder::run(
                 hub.clone(),
-                args,
+                config,
                 opts.metadata.clone(),
                 clock.clone(),
                 c,
@@ -153,25 +152,30 @@ impl LocalCell {
 
         let mut argv = vec!["--cell", cell_id];
         argv.extend(opts.consensus_argv.iter().map(String::as_str));
-        let args: urs_consensus::ConsensusArgs = args_from(&argv)?;
+        let args: crate::args::consensus::ConsensusArgs = args_from(&argv)?;
+        let config = args.into_config()?;
         let c = cell.counter("consensus");
         let s = cell.peer().await?;
         let sd = shutdown.clone();
         cell.nodes.push((
             "consensus".into(),
-            tokio::spawn(async move { Ok(urs_consensus::run(s, args, c, sd).await?) }),
+            tokio::spawn(async move { Ok(urs_consensus::run(s, config, c, sd).await?) }),
         ));
 
         let mut argv = vec!["--cell", cell_id];
         argv.extend(opts.arm_argv.iter().map(String::as_str));
-        let args: urs_arm_bridge::ArmArgs = args_from(&argv)?;
-        let arm = Box::new(args.sim_arm()?);
+        let args: crate::args::arm::ArmArgs = args_from(&argv)?;
+        let config = args.into_config()?;
+        let arm = Box::new(urs_arm_bridge::sim_arm(&config)?);
         let c = cell.counter("arm-bridge");
         let s = cell.peer().await?;
         let sd = shutdown.clone();
+        let arm_clock = clock.clone();
         cell.nodes.push((
             "arm-bridge".into(),
-            tokio::spawn(async move { Ok(urs_arm_bridge::run(s, args, arm, c, sd).await?) }),
+            tokio::spawn(async move {
+                Ok(urs_arm_bridge::run(s, config, arm, arm_clock, c, sd).await?)
+            }),
         ));
 
         for (args, embedder) in workers {

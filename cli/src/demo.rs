@@ -6,10 +6,11 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use crate::args::camera::CameraArgs;
 use anyhow::{bail, Context};
 use serde::Serialize;
 use urs_bus::{Clock, SystemClock};
-use urs_camera_edge::{CameraArgs, MethodArg};
+use urs_protocol::Method;
 
 use crate::cell::{args_from, CellOptions, LocalCell, ModelOptions, Observer};
 
@@ -50,9 +51,9 @@ pub struct DemoArgs {
     /// Session id (default: demo-<seed>).
     #[arg(long)]
     pub session: Option<String>,
-    /// Clustering method.
-    #[arg(long, value_enum, default_value_t = MethodArg::Auto)]
-    pub method: MethodArg,
+    /// Clustering method (auto, single-view, mvec).
+    #[arg(long, default_value = "auto")]
+    pub method: Method,
     /// Shrink views to at most this many pixels on their longer side (camera-edge re-encodes).
     #[arg(long)]
     pub max_side: Option<u32>,
@@ -162,7 +163,7 @@ pub async fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     let sample = args
         .sample
         .clone()
-        .unwrap_or_else(urs_camera_edge::bundled_sample_dir);
+        .unwrap_or_else(urs_vision::bundled_sample_dir);
     let mut camera_argv = vec![
         "--cell".to_string(),
         cell.clone(),
@@ -179,16 +180,11 @@ pub async fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     if let Some(s) = args.max_side {
         camera_argv.extend(["--max-side".to_string(), s.to_string()]);
     }
-    let method = match args.method {
-        MethodArg::Auto => "auto",
-        MethodArg::SingleView => "single-view",
-        MethodArg::Mvec => "mvec",
-    };
-    camera_argv.extend(["--method".to_string(), method.to_string()]);
+    camera_argv.extend(["--method".to_string(), args.method.arg_name().to_string()]);
     let camera_argv: Vec<&str> = camera_argv.iter().map(String::as_str).collect();
-    let camera_args: CameraArgs = args_from(&camera_argv)?;
-    let objects = urs_camera_edge::load_folder(&sample, camera_args.layout, args.views)
-        .with_context(|| {
+    let camera_args = args_from::<CameraArgs>(&camera_argv)?.into_config()?;
+    let objects =
+        urs_vision::load_folder(&sample, camera_args.layout, args.views).with_context(|| {
             format!(
                 "loading the sample {} (run from the repository root)",
                 sample.display()

@@ -29,7 +29,7 @@ enum Command {
         #[command(flatten)]
         bus: BusConfig,
         #[command(flatten)]
-        args: urs_recorder::RecorderArgs,
+        args: urs::args::recorder::RecorderArgs,
         /// A recording whose recorder died (e.g. kill -9): save its complete chunks to --output.
         #[arg(long, value_name = "FILE")]
         recover: Option<PathBuf>,
@@ -68,7 +68,7 @@ enum Command {
         #[command(flatten)]
         bus: BusConfig,
         #[command(flatten)]
-        args: urs_replay::ReplayArgs,
+        args: urs::args::replay::ReplayArgs,
     },
     /// Re-runs each recording's manifests and frames through fresh inference, consensus and
     /// arm-bridge code and compares every output: exit 0 when identical, 1 with a diff otherwise.
@@ -82,7 +82,8 @@ enum Command {
         /// One JSON object per recording instead of text.
         #[arg(long)]
         json: bool,
-        /// Model id (default: the one each recording's features name, with their recipe).
+        /// Feature space (model id and recipe, e.g. `efficientnet_lite0+flip+sqrt+l2`) to embed
+        /// with (default: what each recording's workers published, else what its features name).
         #[arg(long)]
         model: Option<String>,
         /// Folder of model manifests (default: $URS_MODEL_DIR or ./models).
@@ -109,28 +110,35 @@ enum Node {
         #[command(flatten)]
         bus: BusConfig,
         #[command(flatten)]
-        args: urs_camera_edge::CameraArgs,
+        args: urs::args::camera::CameraArgs,
     },
     /// Runs the CNN on the frames assigned to it.
     InferenceWorker {
         #[command(flatten)]
         bus: BusConfig,
         #[command(flatten)]
-        args: urs_inference_worker::WorkerArgs,
+        args: urs::args::worker::WorkerArgs,
     },
     /// Decides the bins of each session.
     Consensus {
         #[command(flatten)]
         bus: BusConfig,
         #[command(flatten)]
-        args: urs_consensus::ConsensusArgs,
+        args: urs::args::consensus::ConsensusArgs,
     },
     /// Executes decisions on the (simulated) arm.
     ArmBridge {
         #[command(flatten)]
         bus: BusConfig,
         #[command(flatten)]
-        args: urs_arm_bridge::ArmArgs,
+        args: urs::args::arm::ArmArgs,
+    },
+    /// Records every urs message to MCAP until Ctrl-C (what `urs record` runs).
+    Recorder {
+        #[command(flatten)]
+        bus: BusConfig,
+        #[command(flatten)]
+        args: urs::args::recorder::RecorderArgs,
     },
     /// A Zenoh router (what zenohd does) for a site: the other nodes connect to it.
     Router {
@@ -157,22 +165,35 @@ async fn main() -> anyhow::Result<()> {
             urs_bus::init_tracing();
             match node {
                 Node::CameraEdge { args, .. } if args.list_cameras => {
-                    for camera in urs_camera_edge::camera::list_cameras() {
+                    for camera in urs_camera::list_cameras() {
                         println!("{camera}");
                     }
                 }
                 Node::CameraEdge { bus, args } => {
-                    let report = urs_camera_edge::serve(&bus, &args).await?;
+                    let report = urs_camera_edge::serve(&bus, &args.into_config()?).await?;
                     println!("{}", serde_json::to_string(&report)?);
                 }
                 Node::InferenceWorker { bus, args } => {
-                    urs_inference_worker::serve(&bus, args, urs_bus::stop_on_signal()).await?
+                    urs_inference_worker::serve(
+                        &bus,
+                        args.into_config()?,
+                        urs_bus::stop_on_signal(),
+                    )
+                    .await?
                 }
                 Node::Consensus { bus, args } => {
-                    urs_consensus::serve(&bus, args, urs_bus::stop_on_signal()).await?
+                    urs_consensus::serve(&bus, args.into_config()?, urs_bus::stop_on_signal())
+                        .await?
                 }
                 Node::ArmBridge { bus, args } => {
-                    urs_arm_bridge::serve(&bus, args, urs_bus::stop_on_signal()).await?
+                    urs_arm_bridge::serve(&bus, args.into_config()?, urs_bus::stop_on_signal())
+                        .await?
+                }
+                Node::Recorder { bus, args } => {
+                    let summary =
+                        urs_recorder::serve(&bus, args.into_config()?, urs_bus::stop_on_signal())
+                            .await?;
+                    println!("{}", serde_json::to_string(&summary)?);
                 }
                 Node::Router { bus } => {
                     let bus = BusConfig {
@@ -191,12 +212,13 @@ async fn main() -> anyhow::Result<()> {
         }
         Command::Record { bus, args, recover } => {
             urs_bus::init_tracing();
+            let config = args.into_config()?;
             if let Some(src) = recover {
-                let report = urs_recorder::recover(&src, &args.output)?;
+                let report = urs_recording::recover(&src, &config.output)?;
                 println!("{}", serde_json::to_string(&report)?);
                 return Ok(());
             }
-            let summary = urs_recorder::serve(&bus, args, urs_bus::stop_on_signal()).await?;
+            let summary = urs_recorder::serve(&bus, config, urs_bus::stop_on_signal()).await?;
             println!("{}", serde_json::to_string(&summary)?);
         }
         Command::Watch { bus, args } => {
@@ -228,7 +250,7 @@ async fn main() -> anyhow::Result<()> {
             anyhow::ensure!(report.lost == 0, "{} messages lost", report.lost);
         }
         Command::Info { file, json } => {
-            let rec = urs_recorder::Recording::open(&file)?;
+            let rec = urs_recording::Recording::open(&file)?;
             let info = urs_replay::info(&rec);
             if json {
                 println!("{}", serde_json::to_string(&info)?);
@@ -238,9 +260,9 @@ async fn main() -> anyhow::Result<()> {
         }
         Command::Replay { file, bus, args } => {
             urs_bus::init_tracing();
-            let rec = urs_recorder::Recording::open(&file)?;
+            let rec = urs_recording::Recording::open(&file)?;
             let session = urs_bus::open(&bus).await?;
-            let report = urs_replay::replay(&session, &rec, &args).await?;
+            let report = urs_replay::replay(&session, &rec, &args.into_options()).await?;
             println!("{}", serde_json::to_string(&report)?);
             session
                 .close()
@@ -260,39 +282,26 @@ async fn main() -> anyhow::Result<()> {
                 tolerance,
                 ..urs_replay::VerifyOptions::default()
             };
-            let mut loaded: Option<(String, urs_inference_worker::Embedder)> = None;
+            // One embedder per configuration, loaded again only when a recording needs another.
+            let mut loaded: Option<(urs_embed::EmbedConfig, urs_embed::Embedder)> = None;
             let mut all_identical = true;
             for file in files {
-                let rec = urs_recorder::Recording::open(&file)?;
-                let space = match &model {
-                    Some(m) => m.clone(),
-                    None => urs_replay::recorded_feature_space(&rec)
-                        .unwrap_or_else(|| "efficientnet_lite2_300+flip+sqrt+l2".into()),
+                let rec = urs_recording::Recording::open(&file)?;
+                let config = match &model {
+                    Some(space) => {
+                        urs_embed::EmbedConfig::from_feature_space(space).ok_or_else(|| {
+                            anyhow::anyhow!("--model: unknown feature space {space:?}")
+                        })?
+                    }
+                    None => urs_replay::embedding_for(&rec)?.0,
                 };
-                if loaded.as_ref().map(|(s, _)| s) != Some(&space) {
-                    let (id, recipe) =
-                        urs_inference_worker::Recipe::parse(&space).ok_or_else(|| {
-                            anyhow::anyhow!("{}: unknown feature space {space:?}", file.display())
-                        })?;
-                    let mut argv = vec![
-                        "--model".to_string(),
-                        id.to_string(),
-                        "--flip".into(),
-                        recipe.flip.to_string(),
-                        "--sqrt".into(),
-                        recipe.sqrt.to_string(),
-                        "--l2".into(),
-                        recipe.l2.to_string(),
-                    ];
-                    if let Some(d) = &model_dir {
-                        argv.extend(["--model-dir".into(), d.display().to_string()]);
-                    }
-                    if let Some(l) = &ort_lib {
-                        argv.extend(["--ort-lib".into(), l.display().to_string()]);
-                    }
-                    let argv: Vec<&str> = argv.iter().map(String::as_str).collect();
-                    let worker: urs_inference_worker::WorkerArgs = urs_bus::parse_args(&argv)?;
-                    loaded = Some((space.clone(), worker.load_embedder()?));
+                if loaded.as_ref().map(|(c, _)| c) != Some(&config) {
+                    let dir = model_dir
+                        .clone()
+                        .unwrap_or_else(urs_embed::default_model_dir);
+                    let embedder =
+                        urs_embed::Embedder::from_config(&config, &dir, ort_lib.as_deref())?;
+                    loaded = Some((config, embedder));
                 }
                 let Some((_, embedder)) = loaded.as_mut() else {
                     anyhow::bail!("no model loaded");

@@ -7,10 +7,10 @@
 
 use std::time::{Duration, Instant};
 
+use crate::args::camera::CameraArgs;
 use anyhow::Context;
 use serde::Serialize;
 use urs_bus::Counters;
-use urs_camera_edge::CameraArgs;
 
 use crate::cell::{args_from, load_workers, CellOptions, LocalCell, ModelOptions, Observer};
 
@@ -130,17 +130,18 @@ pub async fn run(args: &ScaleArgs) -> anyhow::Result<ScaleReport> {
         let mut lost = 0;
         for s in 0..args.sessions {
             let sid = format!("s{s}");
-            let camera_args: CameraArgs = args_from(&[
+            let camera_args = args_from::<CameraArgs>(&[
                 "--cell",
                 &cell,
                 "--session",
                 &sid,
                 "--require",
                 "consensus,arm-bridge,observer",
-            ])?;
+            ])?
+            .into_config()?;
             let clock: std::sync::Arc<dyn urs_bus::Clock> =
                 std::sync::Arc::new(urs_bus::SystemClock);
-            let prepared = urs_camera_edge::prepare_from_args(&camera_args, &clock)
+            let prepared = urs_camera_edge::prepare_from_config(&camera_args, &clock)
                 .context("the bundled sample (run from the repository root)")?;
             let observer = Observer::start(local.peer().await?, &cell, &sid, false, 0).await?;
             let t = Instant::now();

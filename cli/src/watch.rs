@@ -8,10 +8,7 @@ use std::time::Duration;
 
 use serde::Serialize;
 use urs_bus::BusConfig;
-use urs_protocol::{
-    decode, peek_header, ArmCommand, ArmState, ArmStatus, Decision, Features, FrameRejected,
-    MessageKind, SessionError, SessionManifest,
-};
+use urs_protocol::{decode_keyed, ArmState, Inbound};
 
 /// Options of `urs watch`.
 #[derive(Debug, Clone, clap::Args)]
@@ -200,79 +197,74 @@ pub async fn run(bus: &BusConfig, args: &WatchArgs) -> anyhow::Result<Ending> {
             },
         };
         let bytes = sample.payload().to_bytes();
-        let Ok(header) = peek_header(&bytes) else {
+        // A message its key disowns is not an event of the cell.
+        let Ok((_, message)) = decode_keyed(sample.key_expr().as_str(), &bytes) else {
             continue;
         };
         let wanted = |s: &str| args.session.as_deref().is_none_or(|w| w == s);
-        let event = match header.kind {
-            MessageKind::Manifest => {
-                decode::<SessionManifest>(&bytes)
-                    .ok()
-                    .map(|m| Event::Manifest {
-                        objects: m.objects.len(),
-                        frames: m.frame_count(),
-                        bins: m.bins,
-                        session: m.session,
-                    })
-            }
-            MessageKind::Features => decode::<Features>(&bytes).ok().map(|f| {
+        let event = match message {
+            Inbound::Manifest(m) => Some(Event::Manifest {
+                objects: m.objects.len(),
+                frames: m.frame_count(),
+                bins: m.bins,
+                session: m.session,
+            }),
+            Inbound::Features(f) => {
                 let n = features.entry(f.session.clone()).or_default();
                 *n += 1;
-                Event::Features {
+                Some(Event::Features {
                     n: *n,
                     session: f.session,
                     object: f.object,
                     view: f.view,
                     worker: f.worker,
-                }
-            }),
-            MessageKind::FrameRejected => {
-                decode::<FrameRejected>(&bytes)
-                    .ok()
-                    .map(|r| Event::Rejected {
-                        session: r.session,
-                        object: r.object,
-                        view: r.view,
-                        reason: r.reason,
-                    })
+                })
             }
-            MessageKind::Decision => decode::<Decision>(&bytes).ok().map(|d| {
+            Inbound::Rejected(r) => Some(Event::Rejected {
+                session: r.session,
+                object: r.object,
+                view: r.view,
+                reason: r.reason,
+            }),
+            Inbound::Decision(d) => {
                 let n = decisions.entry(d.session.clone()).or_default();
                 *n += 1;
-                Event::Decision {
+                Some(Event::Decision {
                     n: *n,
                     method: d.method.to_string(),
                     bins: d.bins,
                     bin_of: d.assignments.iter().map(|a| (a.object, a.bin)).collect(),
                     session: d.session,
-                }
-            }),
-            MessageKind::ArmCommand => decode::<ArmCommand>(&bytes).ok().map(|c| Event::Command {
+                })
+            }
+            Inbound::ArmCommand(c) => Some(Event::Command {
                 session: c.session,
                 seq: c.seq,
                 object: c.object,
                 bin: c.bin,
             }),
-            MessageKind::ArmStatus => decode::<ArmStatus>(&bytes).ok().map(|s| {
+            Inbound::ArmStatus(s) => {
                 if s.state == ArmState::SessionComplete && wanted(&s.session) {
                     complete = true;
                 }
-                Event::Arm {
+                Some(Event::Arm {
                     session: s.session,
                     seq: s.seq,
                     object: s.object,
                     state: format!("{:?}", s.state).to_lowercase(),
                     detail: s.detail,
-                }
-            }),
-            MessageKind::SessionError => {
-                decode::<SessionError>(&bytes).ok().map(|e| Event::Error {
-                    session: e.session,
-                    stage: e.stage,
-                    reason: e.reason,
                 })
             }
-            _ => None,
+            Inbound::SessionError(e) => Some(Event::Error {
+                session: e.session,
+                stage: e.stage,
+                reason: e.reason,
+            }),
+            Inbound::Frame(_)
+            | Inbound::EStop(_)
+            | Inbound::ViewRequest(_)
+            | Inbound::ViewReply(_)
+            | Inbound::NodeConfig(_) => None,
         };
         let Some(event) = event else { continue };
         let session_of = match &event {

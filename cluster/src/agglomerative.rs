@@ -143,7 +143,7 @@ impl Engine {
             &mut self.state,
             condensed,
             n,
-            linkage.method(),
+            crate::linkage::kodama_method(linkage),
             &mut self.dendrogram,
         );
         self.cut(n, k, labels);

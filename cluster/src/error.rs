@@ -104,7 +104,7 @@ pub enum ClusterError {
         /// The value itself.
         value: f64,
     },
-    /// A linkage name could not be parsed.
-    #[error("unknown linkage '{0}': expected one of ward, average, complete, single")]
-    UnknownLinkage(String),
+    /// The computation was cancelled by its caller (see [`crate::mvec_cancellable`]).
+    #[error("cancelled")]
+    Cancelled,
 }

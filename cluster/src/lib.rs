@@ -28,4 +28,4 @@ pub use error::{ClusterError, Location};
 pub use labels::canonical_labels;
 pub use linkage::Linkage;
 pub use metrics::{adjusted_rand_index, nmi, purity};
-pub use mvec::{mvec, MvecConfig, MvecResult};
+pub use mvec::{mvec, mvec_cancellable, MvecConfig, MvecResult};

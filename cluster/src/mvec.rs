@@ -1,3 +1,5 @@
+use std::sync::atomic::{AtomicBool, Ordering};
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -21,11 +23,12 @@ pub struct MvecConfig {
 }
 
 impl Default for MvecConfig {
+    /// N = 1000, Ward for the views and for the consensus (urs's one default linkage), seed 0.
     fn default() -> Self {
         MvecConfig {
             partitions: 1000,
             view_linkage: Linkage::Ward,
-            consensus_linkage: Linkage::Average,
+            consensus_linkage: Linkage::Ward,
             seed: 0,
         }
     }
@@ -71,6 +74,18 @@ pub fn mvec(
     objects: &[Vec<&[f32]>],
     k: usize,
     cfg: &MvecConfig,
+) -> Result<MvecResult, ClusterError> {
+    mvec_cancellable(objects, k, cfg, &AtomicBool::new(false))
+}
+
+/// [`mvec`] that gives up with [`ClusterError::Cancelled`] soon after `cancel` is set (it is
+/// read before each partition): a node that stops does not wait for a long ensemble. The result,
+/// when there is one, is bit for bit [`mvec`]'s.
+pub fn mvec_cancellable(
+    objects: &[Vec<&[f32]>],
+    k: usize,
+    cfg: &MvecConfig,
+    cancel: &AtomicBool,
 ) -> Result<MvecResult, ClusterError> {
     let n = objects.len();
     if n == 0 {
@@ -129,6 +144,9 @@ pub fn mvec(
             let mut labels = Vec::with_capacity(n);
             let mut together = vec![0usize; pairs];
             for chosen in chunk.chunks_exact(n) {
+                if cancel.load(Ordering::Relaxed) {
+                    break;
+                }
                 let mut idx = 0;
                 for p in 0..n {
                     for q in p + 1..n {
@@ -158,6 +176,9 @@ pub fn mvec(
                 a
             },
         );
+    if cancel.load(Ordering::Relaxed) {
+        return Err(ClusterError::Cancelled);
+    }
     let mut engine = Engine::new();
     let mut condensed = vec![0.0f64; pairs];
     let mut labels = Vec::with_capacity(n);

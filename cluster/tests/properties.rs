@@ -290,7 +290,7 @@ fn config_serde_defaults() {
     assert_eq!(cfg, MvecConfig::default());
     assert_eq!(cfg.partitions, 1000);
     assert_eq!(cfg.view_linkage, Linkage::Ward);
-    assert_eq!(cfg.consensus_linkage, Linkage::Average);
+    assert_eq!(cfg.consensus_linkage, Linkage::Ward);
     assert_eq!(cfg.seed, 0);
     let cfg: MvecConfig =
         serde_json::from_str(r#"{"consensus_linkage":"complete","seed":9}"#).unwrap();
@@ -482,4 +482,22 @@ fn linkage_parse_error() {
         err.to_string(),
         "unknown linkage 'median': expected one of ward, average, complete, single"
     );
+}
+
+#[test]
+fn mvec_cancelled_gives_up_and_uncancelled_matches_mvec() {
+    use std::sync::atomic::AtomicBool;
+    let data = multi_view_data(6, 12, 3, 8, 3, 5.0);
+    let objects = as_refs(&data);
+    let cfg = MvecConfig {
+        partitions: 50,
+        ..MvecConfig::default()
+    };
+    assert_eq!(
+        urs_cluster::mvec_cancellable(&objects, 3, &cfg, &AtomicBool::new(true)),
+        Err(ClusterError::Cancelled)
+    );
+    let a = urs_cluster::mvec_cancellable(&objects, 3, &cfg, &AtomicBool::new(false)).unwrap();
+    let b = mvec(&objects, 3, &cfg).unwrap();
+    assert_bit_identical(&a, &b);
 }

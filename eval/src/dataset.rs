@@ -6,7 +6,7 @@
 
 use std::path::{Path, PathBuf};
 
-use urs_camera_edge::source::{load_folder, read_view, Layout, ViewImage};
+use urs_vision::{load_folder, read_view, Layout, ViewImage};
 
 use crate::EvalError;
 
@@ -73,9 +73,7 @@ fn file_name(p: &Path) -> String {
         .to_string()
 }
 
-fn load_condition(
-    dir: &Path,
-) -> Result<(String, Vec<urs_camera_edge::source::SourceObject>), EvalError> {
+fn load_condition(dir: &Path) -> Result<(String, Vec<urs_vision::SourceObject>), EvalError> {
     let objects =
         load_folder(dir, Layout::Tool, None).map_err(|e| EvalError::Dataset(e.to_string()))?;
     Ok((file_name(dir), objects))

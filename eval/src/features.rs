@@ -11,9 +11,10 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
-use urs_camera_edge::source::ViewImage;
-use urs_inference_worker::preprocess::{crop_rgb, decode_rgb, flip_horizontal};
-use urs_inference_worker::{ort_environment, Crop, Embedder, Preprocessor, ResolvedModel};
+use urs_embed::{
+    flip_horizontal, ort_environment, Crop, EmbedError, Embedder, Preprocessor, ResolvedModel,
+};
+use urs_vision::ViewImage;
 
 use crate::EvalError;
 
@@ -29,7 +30,7 @@ pub struct FeatureOptions {
     pub flip: bool,
     /// Brightness factor on RGB before anything else (`round(v * f)` clamped to 0..255).
     pub brightness: f32,
-    /// Crop each image to its object as camera-edge locates it (`urs_camera_edge::locate`), a
+    /// Crop each image to its object as camera-edge locates it (`urs_vision::locate`), a
     /// square grown by 15 %, before `crop` applies to what is left.
     #[serde(default)]
     pub locate: Option<LocateWith>,
@@ -82,12 +83,12 @@ fn located_boxes(
     images: &[&ViewImage],
     brightness: f32,
     with: LocateWith,
-) -> Result<Vec<(u32, u32, u32, u32)>, EvalError> {
-    use urs_camera_edge::locate::{self, Background, LocateParams};
+) -> Result<Vec<urs_protocol::Roi>, EvalError> {
+    use urs_vision::{Background, LocateParams, RoiExt};
     let decoded: Vec<image::RgbImage> = images
         .par_iter()
         .map(|img| {
-            let (w, h, mut rgb) = decode_rgb(&img.data, img.encoding)?;
+            let (w, h, mut rgb) = decode(img)?;
             apply_brightness(&mut rgb, brightness);
             image::RgbImage::from_raw(w, h, rgb)
                 .ok_or_else(|| EvalError::Dataset("bad decoded buffer".into()))
@@ -95,7 +96,7 @@ fn located_boxes(
         .collect::<Result<_, EvalError>>()?;
     let refs: Vec<&image::RgbImage> = decoded.iter().collect();
     let median = match with {
-        LocateWith::Median => locate::median_background(&refs).ok(),
+        LocateWith::Median => urs_vision::median_background(&refs).ok(),
         LocateWith::Border => None,
     };
     let params = LocateParams::default();
@@ -107,9 +108,17 @@ fn located_boxes(
                 Some(m) => Background::Reference(m),
                 None => Background::Border,
             };
-            locate::object_region(img, background, &params).unwrap_or((0, 0, w, h))
+            urs_vision::object_region(img, background, &params)
+                .unwrap_or_else(|| urs_protocol::Roi::whole(w, h))
         })
         .collect())
+}
+
+/// An image's RGB8 pixels (`urs_vision::decode_rgb`) as width, height and bytes.
+fn decode(img: &ViewImage) -> Result<(u32, u32, Vec<u8>), EvalError> {
+    let rgb = urs_vision::decode_rgb(&img.data, img.encoding).map_err(EmbedError::from)?;
+    let (w, h) = rgb.dimensions();
+    Ok((w, h, rgb.into_raw()))
 }
 
 /// Multiplies every RGB byte by `factor`, rounding and clamping to 0..255.
@@ -199,10 +208,10 @@ impl Extractor {
                 .par_iter()
                 .enumerate()
                 .map(|(i, img)| {
-                    let (w, h, mut rgb) = decode_rgb(&img.data, img.encoding)?;
+                    let (w, h, mut rgb) = decode(img)?;
                     apply_brightness(&mut rgb, opts.brightness);
                     let (w, h, rgb) = match &boxes {
-                        Some(boxes) => crop_rgb(w, h, &rgb, boxes[b * BATCH + i]),
+                        Some(boxes) => urs_vision::crop_rgb(w, h, &rgb, boxes[b * BATCH + i]),
                         None => (w, h, rgb),
                     };
                     let mut pre = Preprocessor::with_crop(&spec, opts.crop);

@@ -23,7 +23,7 @@ use std::time::Instant;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 use urs_cluster::{ClusterError, Linkage, MvecResult};
-use urs_inference_worker::{default_model_dir, find_onnxruntime, Crop, ResolvedModel, WorkerError};
+use urs_embed::{default_model_dir, find_onnxruntime, Crop, EmbedError, ResolvedModel};
 
 use crate::dataset::{ClassDataset, Dataset, ToolDataset};
 use crate::features::{Extractor, FeatureOptions};
@@ -53,7 +53,7 @@ pub enum EvalError {
     Config(String),
     /// Model or ONNX Runtime failure.
     #[error(transparent)]
-    Worker(#[from] WorkerError),
+    Embed(#[from] EmbedError),
     /// Clustering or scoring failure.
     #[error(transparent)]
     Cluster(#[from] ClusterError),
@@ -83,7 +83,7 @@ pub struct EvalArgs {
     #[arg(long)]
     pub threads: Option<usize>,
     /// Region of each image fed to the network.
-    #[arg(long, value_enum, default_value_t = Crop::Whole)]
+    #[arg(long, default_value_t = Crop::Whole, value_parser = crop_parser())]
     pub crop: Crop,
     /// Average the features of each image and its mirror image.
     #[arg(long)]
@@ -144,6 +144,13 @@ pub struct EvalArgs {
     /// Write report.md, report.json and PNG plots into this folder.
     #[arg(long)]
     pub report: Option<PathBuf>,
+}
+
+/// `--crop`: one of [`Crop::ALL`], listed in the help.
+fn crop_parser() -> impl clap::builder::TypedValueParser<Value = Crop> {
+    use clap::builder::TypedValueParser;
+    clap::builder::PossibleValuesParser::new(Crop::ALL.map(Crop::as_str))
+        .try_map(|s| s.parse::<Crop>())
 }
 
 /// The model of a report.
@@ -384,7 +391,7 @@ pub fn run(args: &EvalArgs) -> Result<(Report, Option<Heatmap>), EvalError> {
 
 /// The worker's normalisation steps (`--sqrt`, `--l2`) on cached, flip-averaged features.
 fn prepare(mut features: Vec<Vec<f32>>, args: &EvalArgs) -> Vec<Vec<f32>> {
-    let recipe = urs_inference_worker::Recipe {
+    let recipe = urs_embed::Recipe {
         flip: args.flip,
         sqrt: args.sqrt,
         l2: args.l2,

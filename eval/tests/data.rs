@@ -30,7 +30,7 @@ fn shared_data() -> Option<PathBuf> {
 }
 
 fn ort_lib() -> Option<PathBuf> {
-    urs_inference_worker::onnxruntime_in_venv(&root().join(".venv"))
+    urs_embed::onnxruntime_in_venv(&root().join(".venv"))
 }
 
 fn write_png(path: &Path, shade: u8) {

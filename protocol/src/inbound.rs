@@ -249,8 +249,7 @@ mod tests {
     #[test]
     fn a_message_that_agrees_with_its_key_decodes() {
         let bytes = encode(&rejected("s1", 3, 1)).expect("encode");
-        let (key, msg) =
-            decode_keyed("urs/c/session/s1/rejected/3/1", &bytes).expect("decodes");
+        let (key, msg) = decode_keyed("urs/c/session/s1/rejected/3/1", &bytes).expect("decodes");
         assert!(matches!(key, Key::FrameRejected { .. }));
         assert_eq!(msg, Inbound::Rejected(rejected("s1", 3, 1)));
     }
@@ -264,7 +263,10 @@ mod tests {
             "urs/c/session/s1/rejected/3/0",
         ] {
             assert!(
-                matches!(decode_keyed(key, &bytes), Err(InboundError::Mismatch { .. })),
+                matches!(
+                    decode_keyed(key, &bytes),
+                    Err(InboundError::Mismatch { .. })
+                ),
                 "{key}"
             );
         }

@@ -40,48 +40,79 @@ impl Pose {
     }
 }
 
-/// Linkage criterion of agglomerative clustering.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+/// Linkage criterion of agglomerative clustering: how the distance between two clusters is
+/// derived from the distances between their members. The one linkage type of urs: on the wire
+/// (manifests, decisions) and in the clustering crate (`urs_cluster::Linkage` is this type).
+///
+/// The variants' order is the wire layout (bincode writes the variant index): never reorder.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
-pub enum LinkageName {
-    /// Minimum variance (scikit-learn's default).
+pub enum Linkage {
+    /// Minimum increase of within-cluster variance (scikit-learn's default; the default of every
+    /// urs clustering).
     #[default]
     Ward,
-    /// Mean distance between members.
+    /// Mean distance over all cross-cluster pairs (UPGMA).
     Average,
-    /// Largest distance between members.
+    /// Maximum distance over all cross-cluster pairs.
     Complete,
-    /// Smallest distance between members.
+    /// Minimum distance over all cross-cluster pairs.
     Single,
 }
 
-impl fmt::Display for LinkageName {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            LinkageName::Ward => "ward",
-            LinkageName::Average => "average",
-            LinkageName::Complete => "complete",
-            LinkageName::Single => "single",
-        })
-    }
-}
+/// The former wire name of [`Linkage`] (the same type).
+pub type LinkageName = Linkage;
 
-impl std::str::FromStr for LinkageName {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s {
-            "ward" => Ok(LinkageName::Ward),
-            "average" => Ok(LinkageName::Average),
-            "complete" => Ok(LinkageName::Complete),
-            "single" => Ok(LinkageName::Single),
-            other => Err(format!(
-                "unknown linkage {other:?} (ward, average, complete, single)"
-            )),
+impl Linkage {
+    /// All linkages, in declaration (wire) order.
+    pub const ALL: [Linkage; 4] = [
+        Linkage::Ward,
+        Linkage::Average,
+        Linkage::Complete,
+        Linkage::Single,
+    ];
+
+    /// The lowercase name used by scikit-learn, SciPy, serde, the command line and `FromStr`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Linkage::Ward => "ward",
+            Linkage::Average => "average",
+            Linkage::Complete => "complete",
+            Linkage::Single => "single",
         }
     }
 }
 
+impl fmt::Display for Linkage {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// A linkage or method name that is not one of urs's.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum UnknownName {
+    /// Not a linkage name.
+    #[error("unknown linkage '{0}': expected one of ward, average, complete, single")]
+    Linkage(String),
+    /// Not a clustering method name.
+    #[error("unknown clustering method '{0}': expected one of auto, single-view, mvec")]
+    Method(String),
+}
+
+impl std::str::FromStr for Linkage {
+    type Err = UnknownName;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Linkage::ALL
+            .into_iter()
+            .find(|l| l.as_str() == s)
+            .ok_or_else(|| UnknownName::Linkage(s.to_string()))
+    }
+}
+
 /// How a session's objects are grouped.
+///
+/// The variants' order is the wire layout (bincode writes the variant index): never reorder.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum Method {
@@ -94,6 +125,21 @@ pub enum Method {
     Mvec,
 }
 
+impl Method {
+    /// All methods, in declaration (wire) order.
+    pub const ALL: [Method; 3] = [Method::Auto, Method::SingleView, Method::Mvec];
+
+    /// The command-line spelling (`auto`, `single-view`, `mvec`); [`fmt::Display`] gives the
+    /// serde one (`single_view`), and `FromStr` accepts both.
+    pub fn arg_name(self) -> &'static str {
+        match self {
+            Method::Auto => "auto",
+            Method::SingleView => "single-view",
+            Method::Mvec => "mvec",
+        }
+    }
+}
+
 impl fmt::Display for Method {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(match self {
@@ -104,25 +150,36 @@ impl fmt::Display for Method {
     }
 }
 
+impl std::str::FromStr for Method {
+    type Err = UnknownName;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Method::ALL
+            .into_iter()
+            .find(|m| m.arg_name() == s || m.to_string() == s)
+            .ok_or_else(|| UnknownName::Method(s.to_string()))
+    }
+}
+
 /// The clustering a manifest asks for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct ClusteringSpec {
     /// Single view, MVEC, or chosen from the views.
     pub method: Method,
     /// Linkage of each single-view clustering.
-    pub linkage: LinkageName,
+    pub linkage: Linkage,
     /// Linkage of the MVEC consensus on 1 - co-association.
-    pub consensus_linkage: LinkageName,
+    pub consensus_linkage: Linkage,
     /// MVEC partitions (N).
     pub partitions: u32,
 }
 
 impl Default for ClusteringSpec {
+    /// Auto, Ward for the views and for the MVEC consensus (the command line's defaults), N = 1000.
     fn default() -> Self {
         Self {
             method: Method::Auto,
-            linkage: LinkageName::Ward,
-            consensus_linkage: LinkageName::Average,
+            linkage: Linkage::Ward,
+            consensus_linkage: Linkage::Ward,
             partitions: 1000,
         }
     }

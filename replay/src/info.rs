@@ -3,8 +3,8 @@
 use std::collections::BTreeMap;
 
 use serde::Serialize;
-use urs_protocol::{decode, ArmStatus, Decision, Key, SessionError, SessionManifest};
-use urs_recorder::Recording;
+use urs_protocol::{Inbound, Key};
+use urs_recording::Recording;
 
 /// One group of channels (all frames, all features, ...) or one viewable channel.
 #[derive(Debug, Clone, Default, Serialize)]
@@ -69,6 +69,24 @@ pub struct Info {
     pub metadata: BTreeMap<String, BTreeMap<String, String>>,
     /// Sessions.
     pub sessions: Vec<SessionInfo>,
+    /// The configurations the nodes published, in recording order (none in recordings made
+    /// before nodes published them).
+    pub configs: Vec<NodeInfo>,
+}
+
+/// A node's recorded configuration.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct NodeInfo {
+    /// Cell.
+    pub cell: String,
+    /// Role (`arm-bridge`, `inference-worker`, ...).
+    pub role: String,
+    /// Node id.
+    pub id: String,
+    /// urs version it ran.
+    pub version: String,
+    /// Its configuration, JSON.
+    pub config_json: String,
 }
 
 /// The key pattern a topic belongs to: numbers and ids of the varying segments replaced by `*`.
@@ -80,6 +98,7 @@ fn pattern_of(topic: &str) -> String {
         Ok(Key::Manifest { cell, .. }) => format!("urs/{cell}/session/*/manifest"),
         Ok(Key::Decision { cell, .. }) => format!("urs/{cell}/session/*/decision"),
         Ok(Key::SessionError { cell, .. }) => format!("urs/{cell}/session/*/error"),
+        Ok(Key::NodeConfig { cell, .. }) => format!("urs/{cell}/config/*/*"),
         _ => topic.to_string(),
     }
 }
@@ -104,6 +123,7 @@ pub fn info(rec: &Recording) -> Info {
         (ChannelGroup, std::collections::BTreeSet<String>),
     > = BTreeMap::new();
     let mut sessions: BTreeMap<String, SessionInfo> = BTreeMap::new();
+    let mut configs: Vec<NodeInfo> = Vec::new();
     for m in &rec.messages {
         let schema = m.schema.clone().unwrap_or_default();
         let entry = groups
@@ -122,44 +142,50 @@ pub fn info(rec: &Recording) -> Info {
         entry.0.messages += 1;
         entry.0.bytes += m.data.len() as u64;
         entry.1.insert(m.topic.clone());
-        match schema.as_str() {
-            "urs.SessionManifest" => {
-                if let Ok(man) = decode::<SessionManifest>(&m.data) {
-                    let s = sessions.entry(man.session.clone()).or_default();
-                    s.session = man.session.clone();
-                    s.cell = man.cell.clone();
-                    s.objects = man.objects.len();
-                    s.views = man.frame_count();
-                    s.bins = man.bins;
+        // Raw channels only (the viewable copies repeat them), each through `decode_keyed`.
+        if !m.is_urs() {
+            continue;
+        }
+        let Ok((_, message)) = m.decode() else {
+            continue;
+        };
+        match message {
+            Inbound::Manifest(man) => {
+                let s = sessions.entry(man.session.clone()).or_default();
+                s.session = man.session.clone();
+                s.cell = man.cell.clone();
+                s.objects = man.objects.len();
+                s.views = man.frame_count();
+                s.bins = man.bins;
+            }
+            Inbound::Decision(d) => {
+                let s = sessions.entry(d.session.clone()).or_default();
+                s.session = d.session.clone();
+                s.method = Some(d.method.to_string());
+                s.bins_by_object = d.assignments.iter().map(|a| a.bin).collect();
+            }
+            Inbound::ArmStatus(a) => {
+                let s = sessions.entry(a.session.clone()).or_default();
+                s.session = a.session.clone();
+                match a.state {
+                    urs_protocol::ArmState::Done => s.picks_done += 1,
+                    urs_protocol::ArmState::Rejected => s.picks_rejected += 1,
+                    _ => {}
                 }
             }
-            "urs.Decision" => {
-                if let Ok(d) = decode::<Decision>(&m.data) {
-                    let s = sessions.entry(d.session.clone()).or_default();
-                    s.session = d.session.clone();
-                    s.method = Some(d.method.to_string());
-                    s.bins_by_object = d.assignments.iter().map(|a| a.bin).collect();
-                }
+            Inbound::SessionError(e) => {
+                let s = sessions.entry(e.session.clone()).or_default();
+                s.session = e.session.clone();
+                s.errors
+                    .push(format!("{}: {:?}: {}", e.stage, e.code, e.reason));
             }
-            "urs.ArmStatus" => {
-                if let Ok(a) = decode::<ArmStatus>(&m.data) {
-                    let s = sessions.entry(a.session.clone()).or_default();
-                    s.session = a.session.clone();
-                    match a.state {
-                        urs_protocol::ArmState::Done => s.picks_done += 1,
-                        urs_protocol::ArmState::Rejected => s.picks_rejected += 1,
-                        _ => {}
-                    }
-                }
-            }
-            "urs.SessionError" => {
-                if let Ok(e) = decode::<SessionError>(&m.data) {
-                    let s = sessions.entry(e.session.clone()).or_default();
-                    s.session = e.session.clone();
-                    s.errors
-                        .push(format!("{}: {:?}: {}", e.stage, e.code, e.reason));
-                }
-            }
+            Inbound::NodeConfig(c) => configs.push(NodeInfo {
+                cell: c.cell,
+                role: c.role,
+                id: c.id,
+                version: c.version,
+                config_json: c.config_json,
+            }),
             _ => {}
         }
     }
@@ -184,6 +210,7 @@ pub fn info(rec: &Recording) -> Info {
             .collect(),
         metadata: rec.metadata.clone(),
         sessions: sessions.into_values().collect(),
+        configs,
     }
 }
 
@@ -211,6 +238,12 @@ pub fn print(info: &Info) {
         println!(
             "{:<48} {:<26} {:>5} {:>6} {:>10} {:>9.1}",
             g.pattern, g.schema, g.channels, g.messages, g.bytes, g.rate_hz
+        );
+    }
+    for c in &info.configs {
+        println!(
+            "config {}/{} (cell {}, urs {}): {}",
+            c.role, c.id, c.cell, c.version, c.config_json
         );
     }
     println!();

@@ -1,10 +1,16 @@
 //! What a recording is good for after the fact: `info` (what it holds), `replay` (republish it to
-//! Zenoh) and `verify` (re-run its inputs and compare every output, bit for bit).
+//! Zenoh) and `verify` (re-run its inputs with the recorded configuration and compare every
+//! output, bit for bit). `info` and `verify` are offline: they link the recording format and the
+//! pure crates (`urs-embed`, `urs-decide`, `urs-arm`), never a node.
 
+pub mod configs;
 pub mod info;
 pub mod replay;
 pub mod verify;
 
 pub use info::{info, Info};
-pub use replay::{replay, Rate, ReplayArgs, ReplayReport};
-pub use verify::{recorded_feature_space, verify, Verdict, VerifyError, VerifyOptions};
+pub use replay::{replay, BadRate, Rate, ReplayOptions, ReplayReport};
+pub use verify::{
+    embedding_for, recorded_feature_space, verify, ConfigUsed, EmbeddingUsed, SessionVerdict,
+    Verdict, VerifyError, VerifyOptions,
+};

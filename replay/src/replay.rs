@@ -6,7 +6,7 @@ use serde::Serialize;
 use urs_bus::zenoh::key_expr::KeyExpr;
 use urs_bus::zenoh::Session;
 use urs_bus::{publish_bytes, BusError};
-use urs_recorder::Recording;
+use urs_recording::Recording;
 
 /// Replay speed.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -17,46 +17,58 @@ pub enum Rate {
     Max,
 }
 
+/// A replay speed that is neither a positive number nor `max`.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("rate {0:?}: a positive number or `max`")]
+pub struct BadRate(pub String);
+
 impl std::str::FromStr for Rate {
-    type Err = String;
+    type Err = BadRate;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         if s == "max" {
             return Ok(Rate::Max);
         }
         match s.parse::<f64>() {
             Ok(f) if f > 0.0 && f.is_finite() => Ok(Rate::Factor(f)),
-            _ => Err(format!("rate {s:?}: a positive number or `max`")),
+            _ => Err(BadRate(s.to_string())),
         }
     }
 }
 
-/// Options of a replay.
-#[derive(Debug, Clone, clap::Args)]
-pub struct ReplayArgs {
-    /// Speed: a factor of recorded time (1.0, 2.0, ...) or `max`.
-    #[arg(long, default_value = "1.0")]
+/// Options of a replay (`urs replay`'s flags fill them in).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReplayOptions {
+    /// Speed (default 1.0: as recorded).
     pub rate: Rate,
-    /// Start over at the end, until interrupted.
-    #[arg(long = "loop")]
+    /// Start over at the end, until interrupted (default false).
     pub repeat: bool,
-    /// Only keys matching this key expression (repeatable; default: everything).
-    #[arg(long = "keys", value_name = "KEYEXPR")]
+    /// Only keys matching these key expressions (default: everything).
     pub keys: Vec<String>,
-    /// Skip keys matching this key expression (repeatable).
-    #[arg(long = "exclude", value_name = "KEYEXPR")]
+    /// Skip keys matching these key expressions (default none).
     pub exclude: Vec<String>,
-    /// Skip this many seconds from the start of the recording.
-    #[arg(long, default_value_t = 0.0)]
+    /// Skip this many seconds from the start of the recording (default 0).
     pub start_s: f64,
-    /// Replay this many seconds at most.
-    #[arg(long)]
+    /// Replay this many seconds at most (default: to the end).
     pub duration_s: Option<f64>,
-    /// Publish under another cell: `--remap-cell old=new`.
-    #[arg(long)]
+    /// Publish under another cell: `old=new` (default: the recorded cells).
     pub remap_cell: Option<String>,
-    /// Wait for Enter before each message (step mode).
-    #[arg(long)]
+    /// Wait for Enter before each message (step mode; default false).
     pub step: bool,
+}
+
+impl Default for ReplayOptions {
+    fn default() -> Self {
+        Self {
+            rate: Rate::Factor(1.0),
+            repeat: false,
+            keys: Vec::new(),
+            exclude: Vec::new(),
+            start_s: 0.0,
+            duration_s: None,
+            remap_cell: None,
+            step: false,
+        }
+    }
 }
 
 /// What a replay did.
@@ -87,7 +99,7 @@ fn key_exprs(list: &[String]) -> Result<Vec<KeyExpr<'static>>, BusError> {
 pub async fn replay(
     session: &Session,
     rec: &Recording,
-    args: &ReplayArgs,
+    args: &ReplayOptions,
 ) -> Result<ReplayReport, BusError> {
     let include = key_exprs(&args.keys)?;
     let exclude = key_exprs(&args.exclude)?;

@@ -1,12 +1,21 @@
-//! `urs verify`: re-runs a recording's inputs (manifests and frames) through fresh inference,
-//! consensus and arm-bridge code, in process, and compares every output with the recorded one.
+//! `urs verify`: re-runs a recording's inputs (manifests and frames) through fresh embedding,
+//! decision and arm planning code (the pure crates the nodes run: `urs-embed`, `urs-decide`,
+//! `urs-arm`), in process, and compares every output with the recorded one.
 //!
 //! What is compared, and how strictly:
 //! - features: every recorded vector against a fresh one from the same frame bytes, within
 //!   `tolerance` (absolute, per value; default 1e-4); a recorded rejection must be rejected again;
 //! - decisions: the encoded bytes, bit for bit, of `decide(manifest, fresh features)`;
-//! - arm commands: the encoded bytes, bit for bit, in order, of the commands the arm-bridge plans
-//!   and accepts for the fresh decision; no session may have been decided or executed twice.
+//! - arm commands: the encoded bytes, bit for bit, in order, of the commands the arm plans for the
+//!   fresh decision; no session may have been decided twice.
+//!
+//! With the configuration the cell ran: each node publishes its configuration when it starts
+//! (`urs/<cell>/config/<role>/<id>`) and the recorder records it. An arm's commands are
+//! re-planned with the arm-bridge's recorded `urs_arm::ArmConfig` (tool length, bins, limits,
+//! workspace), the features re-made by the embedder of the workers' recorded [`EmbedConfig`]
+//! ([`embedding_for`]); see [`crate::configs`].
+//! A recording without configurations (made before nodes published them) falls back to the
+//! defaults, with the feature space its features name. The [`Verdict`] says which was used.
 //!
 //! Nothing here reads a clock or depends on arrival order: views are processed in (object, view)
 //! order, MVEC draws come from the manifest's seed, and the time fields of the outputs are copied
@@ -15,13 +24,16 @@
 use std::collections::BTreeMap;
 
 use serde::Serialize;
-use urs_arm_bridge::{ArmArgs, Joints};
-use urs_inference_worker::{EmbedInput, Embedder};
+use urs_arm::Joints;
+use urs_embed::{EmbedConfig, EmbedInput, Embedder};
 use urs_protocol::{
-    decode, encode, ArmCommand, Decision, Features, Frame, FrameRejected, Key, SessionError,
+    encode, ArmCommand, Decision, Features, Frame, FrameRejected, Inbound, Key, SessionError,
     SessionManifest, ViewRef,
 };
-use urs_recorder::Recording;
+use urs_recording::Recording;
+
+use crate::configs::{arm_config_for, non_default, recorded_configs, WORKER_ROLE};
+pub use crate::configs::{embedding_for, ConfigUsed};
 
 /// Options of a verification.
 #[derive(Debug, Clone)]
@@ -41,6 +53,17 @@ impl Default for VerifyOptions {
     }
 }
 
+/// The embedding a verification ran.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct EmbeddingUsed {
+    /// Feature space: model id and recipe (`efficientnet_lite0+flip+sqrt+l2`).
+    pub feature_space: String,
+    /// sha256 of the ONNX file.
+    pub model_sha256: String,
+    /// Where the embedder's configuration came from.
+    pub config: ConfigUsed,
+}
+
 /// What verification found for one session.
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct SessionVerdict {
@@ -54,6 +77,8 @@ pub struct SessionVerdict {
     pub decision_compared: bool,
     /// Arm commands compared.
     pub commands_compared: usize,
+    /// The arm the session was re-planned for, and with which configuration.
+    pub arm: Option<(String, ConfigUsed)>,
     /// Every divergence, readable.
     pub divergences: Vec<String>,
     /// Remarks that are not divergences (e.g. a session that failed in the recording).
@@ -65,6 +90,8 @@ pub struct SessionVerdict {
 pub struct Verdict {
     /// File.
     pub path: String,
+    /// The embedding the features were re-made with.
+    pub embedding: EmbeddingUsed,
     /// Per session.
     pub sessions: Vec<SessionVerdict>,
 }
@@ -74,6 +101,40 @@ impl Verdict {
     pub fn identical(&self) -> bool {
         self.sessions.iter().all(|s| s.divergences.is_empty())
     }
+}
+
+/// Errors that stop a verification before any comparison.
+#[derive(Debug, thiserror::Error)]
+pub enum VerifyError {
+    /// The model on this machine is not the one the recording used.
+    #[error("the recording's features come from model {recorded}, this machine has {local}: verification needs the same model")]
+    ModelMismatch {
+        /// Feature space and sha256 of the recording.
+        recorded: String,
+        /// Feature space and sha256 of the embedder given.
+        local: String,
+    },
+    /// A recorded arm-bridge configuration is not an arm configuration.
+    #[error("recorded configuration of arm-bridge {id}: {source}")]
+    ArmConfig {
+        /// The node id.
+        id: String,
+        /// What parsing it said.
+        #[source]
+        source: serde_json::Error,
+    },
+    /// A recorded worker configuration does not say what it embedded with.
+    #[error("recorded configuration of inference-worker {id}: {source}")]
+    WorkerConfig {
+        /// The node id.
+        id: String,
+        /// What reading it said.
+        #[source]
+        source: urs_embed::EmbedError,
+    },
+    /// The features name a feature space whose recipe is unknown here.
+    #[error("unknown feature space {0:?} in the recording")]
+    UnknownFeatureSpace(String),
 }
 
 #[derive(Debug, Default)]
@@ -90,93 +151,67 @@ struct Recorded {
     errors: Vec<SessionError>,
 }
 
-/// Errors that stop a verification before any comparison.
-#[derive(Debug, thiserror::Error)]
-pub enum VerifyError {
-    /// The recording cannot be read.
-    #[error(transparent)]
-    Read(#[from] urs_recorder::RecorderError),
-    /// The model on this machine is not the one the recording used.
-    #[error("the recording's features come from model {recorded}, this machine has {local}: verification needs the same model")]
-    ModelMismatch { recorded: String, local: String },
-}
-
+/// The recording's sessions: every urs message through `decode_keyed` (a message its key
+/// disowns is left out, as every node leaves it out).
 fn group(rec: &Recording) -> BTreeMap<String, Recorded> {
     let mut sessions: BTreeMap<String, Recorded> = BTreeMap::new();
-    for m in rec.urs_messages() {
-        let Ok(key) = Key::parse(&m.topic) else {
+    for (m, decoded) in rec.decoded() {
+        let Ok((key, message)) = decoded else {
             continue;
         };
-        match key {
-            Key::Manifest { cell, session } => {
-                if let Ok(man) = decode::<SessionManifest>(&m.data) {
-                    let s = sessions.entry(session).or_default();
-                    s.cell = cell;
-                    s.manifest.get_or_insert(man);
-                }
+        match (key, message) {
+            (Key::Manifest { cell, session }, Inbound::Manifest(man)) => {
+                let s = sessions.entry(session).or_default();
+                s.cell = cell;
+                s.manifest.get_or_insert(man);
             }
-            Key::Frame {
-                session,
-                object,
-                view,
-                ..
-            } => {
-                if let Ok(f) = decode::<Frame>(&m.data) {
-                    // A re-dispatched frame is recorded once per dispatch, with the same bytes.
-                    sessions
-                        .entry(session)
-                        .or_default()
-                        .frames
-                        .entry(ViewRef { object, view })
-                        .or_insert(f);
-                }
+            (Key::Frame { session, .. }, Inbound::Frame(f)) => {
+                // A re-dispatched frame is recorded once per dispatch, with the same bytes.
+                let view = ViewRef {
+                    object: f.object,
+                    view: f.view,
+                };
+                sessions
+                    .entry(session)
+                    .or_default()
+                    .frames
+                    .entry(view)
+                    .or_insert(f);
             }
-            Key::Features {
-                session,
-                object,
-                view,
-                ..
-            } => {
-                if let Ok(f) = decode::<Features>(&m.data) {
-                    sessions
-                        .entry(session)
-                        .or_default()
-                        .features
-                        .entry(ViewRef { object, view })
-                        .or_insert(f);
-                }
+            (Key::Features { session, .. }, Inbound::Features(f)) => {
+                let view = ViewRef {
+                    object: f.object,
+                    view: f.view,
+                };
+                sessions
+                    .entry(session)
+                    .or_default()
+                    .features
+                    .entry(view)
+                    .or_insert(f);
             }
-            Key::FrameRejected {
-                session,
-                object,
-                view,
-                ..
-            } => {
-                if let Ok(r) = decode::<FrameRejected>(&m.data) {
-                    sessions
-                        .entry(session)
-                        .or_default()
-                        .rejected
-                        .entry(ViewRef { object, view })
-                        .or_insert(r);
-                }
+            (Key::FrameRejected { session, .. }, Inbound::Rejected(r)) => {
+                let view = ViewRef {
+                    object: r.object,
+                    view: r.view,
+                };
+                sessions
+                    .entry(session)
+                    .or_default()
+                    .rejected
+                    .entry(view)
+                    .or_insert(r);
             }
-            Key::Decision { session, .. } => {
-                if let Ok(d) = decode::<Decision>(&m.data) {
-                    sessions.entry(session).or_default().decisions.push(d);
-                }
+            (Key::Decision { session, .. }, Inbound::Decision(d)) => {
+                sessions.entry(session).or_default().decisions.push(d);
             }
-            Key::SessionError { session, .. } => {
-                if let Ok(e) = decode::<SessionError>(&m.data) {
-                    sessions.entry(session).or_default().errors.push(e);
-                }
+            (Key::SessionError { session, .. }, Inbound::SessionError(e)) => {
+                sessions.entry(session).or_default().errors.push(e);
             }
-            Key::ArmCommand { .. } => {
-                if let Ok(c) = decode::<ArmCommand>(&m.data) {
-                    let s = sessions.entry(c.session.clone()).or_default();
-                    s.first_command_ns.get_or_insert(m.log_time_ns);
-                    s.commands.push(c);
-                }
+            (Key::ArmCommand { .. }, Inbound::ArmCommand(c)) => {
+                let s = sessions.entry(c.session.clone()).or_default();
+                s.first_command_ns.get_or_insert(m.log_time_ns);
+                s.commands.push(c);
             }
             _ => {}
         }
@@ -236,23 +271,51 @@ fn diff_decisions(recorded: &Decision, fresh: &Decision) -> Vec<String> {
     out
 }
 
-/// The feature space (model id and recipe, see `urs_inference_worker::Recipe`) of the first
-/// features in a recording, if it holds any.
+/// The feature space (model id and recipe, see `urs_embed::Recipe`) of the first features in a
+/// recording, if it holds any.
 pub fn recorded_feature_space(rec: &Recording) -> Option<String> {
     group(rec)
         .into_values()
         .find_map(|r| r.features.values().next().map(|f| f.model_id.clone()))
 }
 
-/// Verifies a recording with a loaded model (whose feature space must be the recording's).
+/// Verifies a recording with a loaded embedder (whose feature space must be the recording's: see
+/// [`embedding_for`]); arms are re-planned with their recorded configurations.
 pub fn verify(
     rec: &Recording,
     embedder: &mut Embedder,
     opts: &VerifyOptions,
 ) -> Result<Verdict, VerifyError> {
     let local_sha = embedder.model().spec.sha256.clone();
+    let local_space = embedder.feature_space();
+    let configs = recorded_configs(rec)?;
+    for (worker, e) in &configs.workers {
+        if e.model_id != local_space || e.model_sha256 != local_sha {
+            return Err(VerifyError::ModelMismatch {
+                recorded: format!("{} ({}, worker {worker})", e.model_id, e.model_sha256),
+                local: format!("{local_space} ({local_sha})"),
+            });
+        }
+    }
+    let embed_used = match configs.workers.first() {
+        Some((worker, e)) => ConfigUsed {
+            recorded_by: Some(format!("{WORKER_ROLE}/{worker}")),
+            non_default: non_default(&e.embed, &EmbedConfig::default()),
+        },
+        None => ConfigUsed {
+            recorded_by: None,
+            non_default: EmbedConfig::from_feature_space(&local_space)
+                .map(|c| non_default(&c, &EmbedConfig::default()))
+                .unwrap_or_default(),
+        },
+    };
     let mut verdict = Verdict {
         path: rec.path.display().to_string(),
+        embedding: EmbeddingUsed {
+            feature_space: local_space.clone(),
+            model_sha256: local_sha.clone(),
+            config: embed_used,
+        },
         sessions: Vec::new(),
     };
     // Each arm starts a session where its previous one ended: sessions are re-planned in the
@@ -272,10 +335,10 @@ pub fn verify(
             continue;
         };
         if let Some(f) = r.features.values().next() {
-            if f.model_sha256 != local_sha || f.model_id != embedder.feature_space() {
+            if f.model_sha256 != local_sha || f.model_id != local_space {
                 return Err(VerifyError::ModelMismatch {
                     recorded: format!("{} ({})", f.model_id, f.model_sha256),
-                    local: format!("{} ({})", embedder.feature_space(), local_sha),
+                    local: format!("{local_space} ({local_sha})"),
                 });
             }
         }
@@ -294,8 +357,8 @@ pub fn verify(
                 .collect();
             for ((view, frame), result) in chunk.iter().zip(embedder.embed(&images)) {
                 v.frames += 1;
-                match (result, r.features.get(view), r.rejected.get(view)) {
-                    (Ok(values), recorded, _) => {
+                match (result, r.features.get(view)) {
+                    (Ok(values), recorded) => {
                         if let Some(rf) = recorded {
                             if rf.values.len() != values.len() {
                                 v.divergences.push(format!(
@@ -332,7 +395,7 @@ pub fn verify(
                                 session: sid.clone(),
                                 object: view.object,
                                 view: view.view,
-                                model_id: embedder.feature_space(),
+                                model_id: local_space.clone(),
                                 model_sha256: local_sha.clone(),
                                 dim: values.len() as u32,
                                 values,
@@ -342,16 +405,16 @@ pub fn verify(
                             },
                         );
                     }
-                    (Err(e), Some(_), _) => v.divergences.push(format!(
+                    (Err(e), Some(_)) => v.divergences.push(format!(
                         "frame {}/{}: features in the recording, but the replay rejects it: {e}",
                         view.object, view.view
                     )),
-                    (Err(_), None, _) => {}
+                    (Err(_), None) => {}
                 }
             }
         }
 
-        // Fresh consensus.
+        // Fresh decision.
         if r.decisions.len() > 1 {
             v.divergences.push(format!(
                 "the session was decided {} times",
@@ -373,7 +436,7 @@ pub fn verify(
         };
         // Consensus decided on the views whose features it had (rejected ones were left out).
         fresh.retain(|view, _| r.features.contains_key(view));
-        let decision = match urs_consensus::decide(manifest, &fresh) {
+        let decision = match urs_decide::decide(manifest, &fresh) {
             Ok(d) => d,
             Err(e) => {
                 v.divergences.push(format!("the replay cannot decide: {e}"));
@@ -389,50 +452,40 @@ pub fn verify(
             }
         }
 
-        // Fresh arm-bridge planning, on the replayed decision.
+        // Fresh arm planning, on the replayed decision, with the arm's recorded configuration.
         let arm_id = r
             .commands
             .first()
             .map_or("arm0".to_string(), |c| c.arm.clone());
-        let args: ArmArgs = match urs_bus::parse_args(&["--cell", &r.cell, "--arm", &arm_id]) {
-            Ok(a) => a,
-            Err(e) => {
-                v.divergences.push(format!("arm options: {e}"));
-                verdict.sessions.push(v);
-                continue;
-            }
-        };
-        let planner = match args.planner() {
+        let (config, used) = arm_config_for(&configs, &r.cell, &arm_id, r.first_command_ns);
+        v.arm = Some((arm_id.clone(), used));
+        let planner = match config.planner() {
             Ok(p) => p,
             Err(e) => {
-                v.divergences.push(format!("arm options: {e}"));
+                v.divergences.push(format!("arm configuration: {e}"));
                 verdict.sessions.push(v);
                 continue;
             }
         };
-        let start = *arm_at.get(&arm_id).unwrap_or(&planner.home());
-        let planned = args
-            .bin_poses(decision.bins)
-            .map_err(|e| e.to_string())
-            .and_then(|bins| {
-                urs_arm_bridge::expected_commands(
-                    &planner, &decision, manifest, &arm_id, &bins, start,
-                )
-            });
-        let planned: Vec<ArmCommand> = match planned {
-            Ok((cmds, end)) => {
-                arm_at.insert(arm_id.clone(), end);
-                cmds
-            }
-            Err(e) => {
-                if !r.commands.is_empty() {
-                    v.divergences.push(format!(
-                        "the replay refuses the decision the arm executed: {e}"
-                    ));
+        let start = arm_at
+            .get(&arm_id)
+            .copied()
+            .unwrap_or_else(|| planner.home());
+        let planned =
+            match urs_arm::expected_commands_for(&config, &decision, manifest, Some(start)) {
+                Ok((cmds, end)) => {
+                    arm_at.insert(arm_id.clone(), end);
+                    cmds
                 }
-                Vec::new()
-            }
-        };
+                Err(e) => {
+                    if !r.commands.is_empty() {
+                        v.divergences.push(format!(
+                            "the replay refuses the decision the arm executed: {e}"
+                        ));
+                    }
+                    Vec::new()
+                }
+            };
         if planned.len() != r.commands.len() {
             v.divergences.push(format!(
                 "arm: recorded {} commands, replayed {}",
@@ -457,6 +510,12 @@ pub fn verify(
 
 /// Prints a verdict for a person.
 pub fn print(v: &Verdict) {
+    println!(
+        "{}: features re-made in {}, configuration {}",
+        v.path,
+        v.embedding.feature_space,
+        v.embedding.config.describe()
+    );
     for s in &v.sessions {
         let status = if s.divergences.is_empty() {
             "identical"
@@ -472,6 +531,9 @@ pub fn print(v: &Verdict) {
             if s.decision_compared { "compared" } else { "not recorded" },
             s.commands_compared
         );
+        if let Some((arm, used)) = &s.arm {
+            println!("  arm {arm}: configuration {}", used.describe());
+        }
         for n in &s.notes {
             println!("  note: {n}");
         }

@@ -61,6 +61,7 @@ pub fn model_options() -> Option<ModelOptions> {
 }
 
 pub mod netns;
+pub mod process_cell;
 
 /// The options of an inference-worker node on `model`, as the multi-process tests run it: one frame
 /// per batch, two frames in flight.

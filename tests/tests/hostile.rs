@@ -6,9 +6,10 @@ use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::Duration;
 
+use urs::args::camera::CameraArgs;
 use urs::cell::{args_from, load_workers, CellOptions, LocalCell, Observed, Observer};
 use urs_bus::{publish, publish_bytes, Clock, Counters, SystemClock};
-use urs_camera_edge::CameraArgs;
+use urs_camera_edge::CameraConfig;
 use urs_protocol::{
     encode, Assignment, ClusteringSpec, Decision, ErrorCode, Features, Key, Method, ObjectSpec,
     Pose, SessionManifest,
@@ -84,7 +85,7 @@ fn decision(session: &str, objects: &[u32], bins: u32) -> Decision {
     }
 }
 
-fn camera_args(session: &str, extra: &[&str]) -> CameraArgs {
+fn camera_args(session: &str, extra: &[&str]) -> CameraConfig {
     let source = sample_dir().display().to_string();
     let mut argv = vec![
         "--cell",
@@ -97,7 +98,10 @@ fn camera_args(session: &str, extra: &[&str]) -> CameraArgs {
         "consensus,arm-bridge,observer",
     ];
     argv.extend_from_slice(extra);
-    args_from(&argv).unwrap()
+    args_from::<CameraArgs>(&argv)
+        .unwrap()
+        .into_config()
+        .unwrap()
 }
 
 async fn finish(o: Observer) -> Observed {
@@ -143,9 +147,9 @@ async fn bad_input_is_refused_and_counted_while_the_session_completes() {
 
     // The real session, and a second real one whose frame 0/1 is a truncated JPEG.
     let main_args = camera_args("main", &[]);
-    let main = urs_camera_edge::prepare_from_args(&main_args, &clock).unwrap();
+    let main = urs_camera_edge::prepare_from_config(&main_args, &clock).unwrap();
     let corrupt_args = camera_args("corrupt", &["--views", "2", "--bins", "2"]);
-    let mut corrupt = urs_camera_edge::prepare_from_args(&corrupt_args, &clock).unwrap();
+    let mut corrupt = urs_camera_edge::prepare_from_config(&corrupt_args, &clock).unwrap();
     {
         let objects: Vec<_> = corrupt.manifest.objects.drain(4..).collect();
         corrupt.frames.retain(|v, _| v.object < 4);
@@ -510,7 +514,7 @@ async fn a_frame_damaged_on_the_way_is_sent_again_from_the_buffer() {
     .await
     .unwrap();
     let source = sample_dir().display().to_string();
-    let args: CameraArgs = args_from(&[
+    let args = args_from::<CameraArgs>(&[
         "--cell",
         CELL,
         "--session",
@@ -524,9 +528,11 @@ async fn a_frame_damaged_on_the_way_is_sent_again_from_the_buffer() {
         "--require",
         "consensus,arm-bridge,observer",
     ])
+    .unwrap()
+    .into_config()
     .unwrap();
     let clock: Arc<dyn Clock> = Arc::new(SystemClock);
-    let mut prepared = urs_camera_edge::prepare_from_args(&args, &clock).unwrap();
+    let mut prepared = urs_camera_edge::prepare_from_config(&args, &clock).unwrap();
     prepared.manifest.objects.truncate(8);
     prepared.frames.retain(|v, _| v.object < 8);
     let last = *prepared.frames.keys().last().unwrap();

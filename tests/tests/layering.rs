@@ -54,7 +54,14 @@ const FORBIDDEN: &[(&str, &[&str], &str)] = &[
     ),
     (
         "urs-eval",
-        &["zenoh", "tokio", "aravis", "linuxvideo", "urs-camera", "urs-bus"],
+        &[
+            "zenoh",
+            "tokio",
+            "aravis",
+            "linuxvideo",
+            "urs-camera",
+            "urs-bus",
+        ],
         "eval is an offline tool on image folders: no bus, no camera driver",
     ),
 ];
@@ -73,7 +80,13 @@ fn metadata() -> Graph {
     let manifest = concat!(env!("CARGO_MANIFEST_DIR"), "/../Cargo.toml");
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     let out = Command::new(cargo)
-        .args(["metadata", "--format-version", "1", "--manifest-path", manifest])
+        .args([
+            "metadata",
+            "--format-version",
+            "1",
+            "--manifest-path",
+            manifest,
+        ])
         .output()
         .expect("cargo metadata runs");
     assert!(
@@ -158,7 +171,11 @@ fn violations() -> Vec<String> {
         }
     };
     for p in PURE {
-        check(p, &["zenoh", "tokio", "clap"], "a pure crate links no transport");
+        check(
+            p,
+            &["zenoh", "tokio", "clap"],
+            "a pure crate links no transport",
+        );
         check(p, NODES, "a pure crate never links a node shell");
     }
     for n in NODES {
@@ -176,5 +193,9 @@ fn violations() -> Vec<String> {
 #[test]
 fn the_workspace_keeps_its_layers() {
     let bad = violations();
-    assert!(bad.is_empty(), "forbidden dependencies:\n{}", bad.join("\n"));
+    assert!(
+        bad.is_empty(),
+        "forbidden dependencies:\n{}",
+        bad.join("\n")
+    );
 }

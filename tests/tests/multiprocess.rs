@@ -7,9 +7,9 @@ use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 use std::time::Duration;
 
+use urs::args::camera::CameraArgs;
 use urs::cell::{args_from, ModelOptions, Observer};
 use urs_bus::{BusConfig, Clock, Counters, SystemClock};
-use urs_camera_edge::CameraArgs;
 use urs_protocol::Decision;
 use urs_tests::{model_options, sample_dir, urs_bin, worker_options};
 
@@ -97,9 +97,12 @@ async fn session(
         "--worker-wait-ms",
         "60000",
     ];
-    let args: CameraArgs = args_from(&argv).unwrap();
+    let args = args_from::<CameraArgs>(&argv)
+        .unwrap()
+        .into_config()
+        .unwrap();
     let clock: Arc<dyn Clock> = Arc::new(SystemClock);
-    let prepared = urs_camera_edge::prepare_from_args(&args, &clock).unwrap();
+    let prepared = urs_camera_edge::prepare_from_config(&args, &clock).unwrap();
     let watcher = urs_bus::open(&peer).await.unwrap();
     let sub = watcher
         .declare_subscriber(format!("urs/{}/session/{sid}/features/*/*", c.cell))

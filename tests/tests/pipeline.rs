@@ -6,9 +6,9 @@ use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::Duration;
 
+use urs::args::camera::CameraArgs;
 use urs::cell::{args_from, load_workers, CellOptions, LocalCell, Observer};
 use urs_bus::{Clock, SystemClock};
-use urs_camera_edge::CameraArgs;
 use urs_protocol::{decode, Decision, Features, SessionManifest, ViewRef};
 use urs_tests::{model_options, sample_dir};
 
@@ -73,9 +73,12 @@ async fn run_sample(session: &str, views: Option<usize>) -> Option<Outcome> {
         argv.extend(["--views".into(), v.to_string()]);
     }
     let argv: Vec<&str> = argv.iter().map(String::as_str).collect();
-    let args: CameraArgs = args_from(&argv).unwrap();
+    let args = args_from::<CameraArgs>(&argv)
+        .unwrap()
+        .into_config()
+        .unwrap();
     let clock: Arc<dyn Clock> = Arc::new(SystemClock);
-    let prepared = urs_camera_edge::prepare_from_args(&args, &clock).unwrap();
+    let prepared = urs_camera_edge::prepare_from_config(&args, &clock).unwrap();
     let observer = Observer::start(local.peer().await.unwrap(), &cell, session, false, 0)
         .await
         .unwrap();

@@ -6,9 +6,9 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use urs_inference_worker::{ort_environment, Embedder, Recipe, ResolvedModel};
-use urs_protocol::{decode, encode, Decision, ImageEncoding};
-use urs_recorder::{McapSink, Recording};
+use urs_embed::Embedder;
+use urs_protocol::{decode, encode, Decision, ImageEncoding, Inbound, NodeConfig};
+use urs_recording::{McapSink, Recording};
 use urs_tests::{model_options, urs_bin, workspace_root};
 
 fn recordings() -> Vec<PathBuf> {
@@ -26,21 +26,19 @@ fn recordings() -> Vec<PathBuf> {
     files
 }
 
-/// The embedder of the feature space a recording's features were made in (model and recipe).
+/// The embedder `urs verify` runs for a recording: its workers' recorded configuration, else the
+/// feature space its features name.
 fn embedder_for(rec: &Recording) -> Option<Embedder> {
     let opts = model_options()?;
-    let space = urs_replay::recorded_feature_space(rec).unwrap();
-    let (id, recipe) = Recipe::parse(&space).unwrap();
+    let (config, _) = urs_replay::embedding_for(rec).unwrap();
     let dir = opts.model_dir.unwrap();
-    if !dir.join(format!("{id}.json")).is_file() {
-        let msg = format!("{id} is not installed: run tools/setup.sh");
+    if !dir.join(format!("{}.json", config.model)).is_file() {
+        let msg = format!("{} is not installed: run tools/setup.sh", config.model);
         assert!(std::env::var_os("URS_REQUIRE_MODEL").is_none(), "{msg}");
         eprintln!("skipped: {msg}");
         return None;
     }
-    let model = ResolvedModel::find(&dir, id).unwrap();
-    let env = ort_environment(&opts.ort_lib.unwrap()).unwrap();
-    Some(Embedder::new(&env, model, 1).unwrap().with_recipe(recipe))
+    Some(Embedder::from_config(&config, &dir, opts.ort_lib.as_deref()).unwrap())
 }
 
 #[test]
@@ -62,6 +60,12 @@ fn every_committed_recording_verifies_bit_for_bit() {
             .sessions
             .iter()
             .all(|s| s.decision_compared && s.commands_compared == 28));
+        // Recorded before nodes published their configuration: the defaults are what ran.
+        assert_eq!(verdict.embedding.config.recorded_by, None);
+        assert!(verdict
+            .sessions
+            .iter()
+            .all(|s| s.arm.as_ref().is_some_and(|(_, c)| c.recorded_by.is_none())));
     }
 }
 
@@ -237,16 +241,20 @@ async fn a_recorder_killed_with_sigkill_leaves_a_recoverable_file() {
         "a killed recorder leaves no summary"
     );
     let fixed = dir.path().join("recovered.mcap");
-    let report = urs_recorder::recover(&file, &fixed).unwrap();
+    let report = urs_recording::recover(&file, &fixed).unwrap();
     assert!(report.was_damaged);
     let rec = Recording::open(&fixed).unwrap();
-    let frames = rec.urs_messages().count() as u64;
+    // The recorder's own configuration comes first; then the frames.
+    let frames = rec
+        .urs_messages()
+        .filter(|m| m.topic.contains("/frame/"))
+        .count() as u64;
     assert!(frames >= 50, "recovered {frames} frames");
     assert!(
         report.messages >= frames,
         "viewable copies are recovered too"
     );
-    for m in rec.urs_messages() {
+    for m in rec.urs_messages().filter(|m| m.topic.contains("/frame/")) {
         decode::<urs_protocol::Frame>(&m.data).unwrap();
     }
 }
@@ -256,26 +264,21 @@ async fn recorder_splits_files_by_size_and_honours_excludes() {
     let dir = tempfile::tempdir().unwrap();
     let (port, hub) = urs_tests::router_hub().await;
     let out = dir.path().join("split.mcap");
-    let args: urs_recorder::RecorderArgs = urs_bus::parse_args(&[
-        "--cell",
-        "rot",
-        "--keys",
-        "urs/rot/**",
-        "--exclude",
-        "urs/rot/session/*/features/*/*",
-        "--split-size-mb",
-        "1",
-        "--no-viz",
-        "--output",
-        out.to_str().unwrap(),
-    ])
-    .unwrap();
+    let args = urs_recorder::RecorderConfig {
+        cell: "rot".into(),
+        keys: "urs/rot/**".into(),
+        exclude: vec!["urs/rot/session/*/features/*/*".into()],
+        split_size_mb: Some(1),
+        no_viz: true,
+        output: out.clone(),
+        ..urs_recorder::RecorderConfig::default()
+    };
     let (trigger, shutdown) = urs_bus::shutdown_pair();
     let recorder = tokio::spawn(urs_recorder::run(
         urs_bus::open(&urs_bus::BusConfig::loopback_peer(port))
             .await
             .unwrap(),
-        args,
+        args.clone(),
         Default::default(),
         std::sync::Arc::new(urs_bus::SystemClock),
         urs_bus::Counters::default(),
@@ -331,6 +334,7 @@ async fn recorder_splits_files_by_size_and_honours_excludes() {
     assert!(summary.files.len() >= 2, "{:?}", summary.files);
     assert_eq!(summary.files[0], out);
     let mut frames = 0;
+    let mut configs: Vec<NodeConfig> = Vec::new();
     for f in &summary.files {
         let rec = Recording::open(f).unwrap();
         assert!(
@@ -343,9 +347,20 @@ async fn recorder_splits_files_by_size_and_honours_excludes() {
                 .all(|m| m.encoding == urs_protocol::MESSAGE_ENCODING),
             "no viz copies"
         );
-        frames += rec.messages.len();
+        frames += rec
+            .messages
+            .iter()
+            .filter(|m| m.topic.contains("/frame/"))
+            .count();
+        configs.extend(rec.node_configs());
     }
     assert_eq!(frames, 120, "every frame in exactly one file");
+    // The recorder records its own configuration, once.
+    assert_eq!(configs.len(), 1, "{configs:?}");
+    assert_eq!(configs[0].role, "recorder");
+    let recorded: urs_recorder::RecorderConfig =
+        serde_json::from_str(&configs[0].config_json).unwrap();
+    assert_eq!(recorded, args);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -372,8 +387,9 @@ async fn replay_republishes_every_urs_message_in_order_under_a_remapped_cell() {
     )
     .await
     .unwrap();
-    let args: urs_replay::ReplayArgs =
-        urs_bus::parse_args(&["--rate", "max", "--remap-cell", "demo=rp"]).unwrap();
+    let args = urs::args::replay::ReplayArgs::into_options(
+        urs_bus::parse_args(&["--rate", "max", "--remap-cell", "demo=rp"]).unwrap(),
+    );
     let report = urs_replay::replay(&replayer, &rec, &args).await.unwrap();
     assert_eq!(report.messages as usize, expected.len());
     let mut got = Vec::new();
@@ -392,4 +408,188 @@ async fn replay_republishes_every_urs_message_in_order_under_a_remapped_cell() {
         original.try_recv().unwrap().is_none(),
         "nothing under the old cell"
     );
+}
+
+/// Rewrites a recording, passing each recorded node configuration of `role` through `edit`.
+fn with_edited_config(src: &Path, dst: &Path, role: &str, edit: impl Fn(&mut serde_json::Value)) {
+    let rec = Recording::open(src).unwrap();
+    let metadata = rec.metadata.get("urs").cloned().unwrap_or_default();
+    let mut sink = McapSink::create(dst, metadata).unwrap();
+    let mut edited = 0;
+    for m in &rec.messages {
+        let mut m = m.clone();
+        if let Ok((_, Inbound::NodeConfig(mut c))) = m.decode() {
+            if c.role == role {
+                let mut json: serde_json::Value = serde_json::from_str(&c.config_json).unwrap();
+                edit(&mut json);
+                c.config_json = json.to_string();
+                m.data = encode(&c).unwrap();
+                edited += 1;
+            }
+        }
+        sink.write_message(&m).unwrap();
+    }
+    sink.finish().unwrap();
+    assert!(edited > 0, "no {role} configuration in {}", src.display());
+}
+
+/// A cell that ran with a non-default tool length, a bins file and another model than the
+/// default one verifies identical with the configuration it recorded; the same recording with its
+/// arm configuration edited diverges in the arm commands, and nowhere else.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_cell_run_with_its_own_configuration_verifies_with_the_recorded_one() {
+    use urs::args::camera::CameraArgs;
+    use urs::cell::{args_from, load_workers, CellOptions, LocalCell, Observer};
+
+    let Some(model) = model_options() else {
+        return;
+    };
+    assert_ne!(model.model, urs_embed::EmbedConfig::DEFAULT_MODEL);
+    let dir = tempfile::tempdir().unwrap();
+    let bins = dir.path().join("bins.json");
+    let poses: Vec<serde_json::Value> = (0..8)
+        .map(|i| serde_json::json!({"x_m": 0.25 + 0.04 * f64::from(i), "y_m": 0.40, "z_m": 0.12, "yaw_rad": 0.0}))
+        .collect();
+    std::fs::write(&bins, serde_json::to_string(&poses).unwrap()).unwrap();
+    let recording = dir.path().join("run.mcap");
+    let cell = "cfg";
+    let local = LocalCell::start(
+        CellOptions {
+            cell: cell.into(),
+            recording: Some(recording.clone()),
+            arm_argv: vec![
+                "--tool-m".into(),
+                "0.2".into(),
+                "--bins-file".into(),
+                bins.display().to_string(),
+            ],
+            ..CellOptions::default()
+        },
+        load_workers(cell, 1, &model).unwrap(),
+    )
+    .await
+    .unwrap();
+    let argv = [
+        "--cell",
+        cell,
+        "--session",
+        "cfg-1",
+        "--require",
+        "consensus,arm-bridge,recorder,observer",
+        "--views",
+        "1",
+        "--source",
+    ];
+    let source = urs_tests::sample_dir().display().to_string();
+    let mut argv: Vec<&str> = argv.to_vec();
+    argv.push(&source);
+    let args = args_from::<CameraArgs>(&argv)
+        .unwrap()
+        .into_config()
+        .unwrap();
+    let clock: std::sync::Arc<dyn urs_bus::Clock> = std::sync::Arc::new(urs_bus::SystemClock);
+    let prepared = urs_camera_edge::prepare_from_config(&args, &clock).unwrap();
+    let observer = Observer::start(local.peer().await.unwrap(), cell, "cfg-1", false, 0)
+        .await
+        .unwrap();
+    let camera = local.peer().await.unwrap();
+    tokio::time::timeout(
+        Duration::from_secs(120),
+        urs_camera_edge::run_session(&camera, &prepared, &args, &urs_bus::Counters::default()),
+    )
+    .await
+    .unwrap()
+    .unwrap();
+    let observed = tokio::time::timeout(Duration::from_secs(60), observer.finish())
+        .await
+        .unwrap()
+        .unwrap();
+    assert!(observed.decision.is_some() && observed.complete.is_some());
+    local.stop().await.unwrap();
+
+    // What the nodes ran is in the recording.
+    let rec = Recording::open(&recording).unwrap();
+    let roles: Vec<String> = rec.node_configs().iter().map(|c| c.role.clone()).collect();
+    for role in ["arm-bridge", "inference-worker", "recorder"] {
+        assert!(roles.iter().any(|r| r == role), "{role} not in {roles:?}");
+    }
+    let Some(mut emb) = embedder_for(&rec) else {
+        return;
+    };
+    assert_eq!(emb.model().spec.id, model.model);
+    let verdict = urs_replay::verify(&rec, &mut emb, &Default::default()).unwrap();
+    assert!(verdict.identical(), "{:?}", verdict.sessions);
+    let s = &verdict.sessions[0];
+    assert!(s.decision_compared);
+    assert_eq!(s.commands_compared, observed.commands.len());
+    assert!(s.commands_compared > 0);
+    let (arm, used) = s.arm.clone().unwrap();
+    assert_eq!(arm, "arm0");
+    assert_eq!(used.recorded_by.as_deref(), Some("arm-bridge/arm0"));
+    for field in ["tool_m=0.2", "bins=[8 entries]"] {
+        assert!(used.non_default.iter().any(|f| f == field), "{used:?}");
+    }
+    assert_eq!(
+        verdict.embedding.config.recorded_by.as_deref(),
+        Some("inference-worker/worker-0")
+    );
+
+    // Not passing for the wrong reason: with the defaults, the arm commands differ.
+    let defaults = dir.path().join("defaults.mcap");
+    with_edited_config(&recording, &defaults, "arm-bridge", |json| {
+        let (cell, arm) = (json["cell"].clone(), json["arm"].clone());
+        *json = serde_json::json!({"cell": cell, "arm": arm});
+    });
+    let verdict = urs_replay::verify(
+        &Recording::open(&defaults).unwrap(),
+        &mut emb,
+        &Default::default(),
+    )
+    .unwrap();
+    assert!(!verdict.identical());
+
+    // An edited tool length is reported as exactly that: the arm commands, nothing else.
+    let edited = dir.path().join("edited.mcap");
+    with_edited_config(&recording, &edited, "arm-bridge", |json| {
+        json["tool_m"] = serde_json::json!(0.25);
+    });
+    let verdict = urs_replay::verify(
+        &Recording::open(&edited).unwrap(),
+        &mut emb,
+        &Default::default(),
+    )
+    .unwrap();
+    assert!(!verdict.identical());
+    let s = &verdict.sessions[0];
+    assert!(!s.divergences.is_empty());
+    assert!(
+        s.divergences.iter().all(|d| d.starts_with("arm")),
+        "{:?}",
+        s.divergences
+    );
+    assert!(s
+        .arm
+        .as_ref()
+        .unwrap()
+        .1
+        .non_default
+        .iter()
+        .any(|f| f == "tool_m=0.25"));
+
+    // And the command line says so with its exit code.
+    let opts = model_options().unwrap();
+    for (file, code) in [(&recording, 0), (&edited, 1)] {
+        let status = Command::new(urs_bin())
+            .arg("verify")
+            .arg(file)
+            .arg("--model-dir")
+            .arg(opts.model_dir.clone().unwrap())
+            .arg("--ort-lib")
+            .arg(opts.ort_lib.clone().unwrap())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status()
+            .unwrap();
+        assert_eq!(status.code(), Some(code), "{}", file.display());
+    }
 }

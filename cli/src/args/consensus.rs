@@ -1,1 +1,64 @@
-//! Command-line options of the consensus node (filled in as the node's configuration moves to serde).
+//! Command-line options of the consensus node (`urs node consensus`).
+
+use urs_consensus::ConsensusConfig;
+
+/// Options of the consensus node; the defaults are [`ConsensusConfig::default`]'s.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ConsensusArgs {
+    /// Cell id.
+    #[arg(long, default_value = "cell0")]
+    pub cell: String,
+    /// A session whose features are not all in this long after its manifest fails, milliseconds.
+    #[arg(long, default_value_t = 120_000)]
+    pub session_timeout_ms: u64,
+    /// Features of a session whose manifest never comes are dropped after this long, milliseconds.
+    #[arg(long, default_value_t = 30_000)]
+    pub orphan_timeout_ms: u64,
+    /// Sessions tracked at once; more are refused (a flood of bogus sessions cannot exhaust memory).
+    #[arg(long, default_value_t = 256)]
+    pub max_sessions: usize,
+    /// A session missing views with no input for this long has its state asked for again from
+    /// camera-edge, milliseconds (0: never; the startup query is always made).
+    #[arg(long, default_value_t = 5_000)]
+    pub requery_ms: u64,
+    /// How long a state query waits for its answers, milliseconds.
+    #[arg(long, default_value_t = 2_000)]
+    pub query_timeout_ms: u64,
+    /// How long a decided session's manifest and decision are served to an arm-bridge that
+    /// missed them, milliseconds (0: not served).
+    #[arg(long, default_value_t = 600_000)]
+    pub serve_decided_ms: u64,
+}
+
+impl ConsensusArgs {
+    /// The node's configuration; the cell must be a valid id.
+    pub fn into_config(self) -> anyhow::Result<ConsensusConfig> {
+        urs_protocol::keys::validate_id("cell", &self.cell)?;
+        Ok(ConsensusConfig {
+            cell: self.cell,
+            session_timeout_ms: self.session_timeout_ms,
+            orphan_timeout_ms: self.orphan_timeout_ms,
+            max_sessions: self.max_sessions,
+            requery_ms: self.requery_ms,
+            query_timeout_ms: self.query_timeout_ms,
+            serve_decided_ms: self.serve_decided_ms,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_flag_defaults_are_the_config_defaults() {
+        let args: ConsensusArgs = urs_bus::parse_args(&[]).unwrap();
+        assert_eq!(args.into_config().unwrap(), ConsensusConfig::default());
+        let args: ConsensusArgs =
+            urs_bus::parse_args(&["--cell", "c1", "--requery-ms", "0"]).unwrap();
+        let config = args.into_config().unwrap();
+        assert_eq!((config.cell.as_str(), config.requery_ms), ("c1", 0));
+        let args: ConsensusArgs = urs_bus::parse_args(&["--cell", "a/b"]).unwrap();
+        assert!(args.into_config().is_err());
+    }
+}

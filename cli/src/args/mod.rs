@@ -5,4 +5,5 @@ pub mod arm;
 pub mod camera;
 pub mod consensus;
 pub mod recorder;
+pub mod replay;
 pub mod worker;

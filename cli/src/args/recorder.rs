@@ -1,1 +1,74 @@
-//! Command-line options of the recorder node (filled in as the node's configuration moves to serde).
+//! Command-line options of the recorder node (`urs record`).
+
+use std::path::PathBuf;
+
+use urs_bus::zenoh::key_expr::KeyExpr;
+use urs_recorder::RecorderConfig;
+
+/// Options of the recorder; the defaults are [`RecorderConfig::default`]'s.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RecorderArgs {
+    /// Cell the recorder announces itself in.
+    #[arg(long, default_value = "cell0")]
+    pub cell: String,
+    /// Key expression to record.
+    #[arg(long, default_value = "urs/**")]
+    pub keys: String,
+    /// Output file.
+    #[arg(long, short = 'o', default_value = "urs.mcap")]
+    pub output: PathBuf,
+    /// Samples queued for the writer before new ones are dropped (and counted).
+    #[arg(long, default_value_t = 8192)]
+    pub queue: usize,
+    /// Keys not to record, even when they match --keys (repeatable key expressions).
+    #[arg(long = "exclude", value_name = "KEYEXPR")]
+    pub exclude: Vec<String>,
+    /// Start a new file (`<name>-0001.mcap`, ...) once this many megabytes of payload are written.
+    #[arg(long)]
+    pub split_size_mb: Option<u64>,
+    /// Start a new file once the current one spans this many seconds.
+    #[arg(long)]
+    pub split_duration_s: Option<u64>,
+    /// Do not write the viewable JSON copies (Foxglove images, JSON decisions).
+    #[arg(long)]
+    pub no_viz: bool,
+}
+
+impl RecorderArgs {
+    /// The recorder's configuration; `--keys` and every `--exclude` must be key expressions.
+    pub fn into_config(self) -> anyhow::Result<RecorderConfig> {
+        for (flag, k) in std::iter::once(("--keys", &self.keys))
+            .chain(self.exclude.iter().map(|k| ("--exclude", k)))
+        {
+            KeyExpr::try_from(k.as_str())
+                .map_err(|e| anyhow::anyhow!("{flag} {k:?}: not a key expression: {e}"))?;
+        }
+        Ok(RecorderConfig {
+            cell: self.cell,
+            keys: self.keys,
+            output: self.output,
+            queue: self.queue,
+            exclude: self.exclude,
+            split_size_mb: self.split_size_mb,
+            split_duration_s: self.split_duration_s,
+            no_viz: self.no_viz,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_command_line_defaults_are_the_configuration_defaults() {
+        let args: RecorderArgs = urs_bus::parse_args(&[]).unwrap();
+        assert_eq!(args.into_config().unwrap(), RecorderConfig::default());
+    }
+
+    #[test]
+    fn a_bad_exclude_is_refused_before_the_node_starts() {
+        let args: RecorderArgs = urs_bus::parse_args(&["--exclude", "urs/a//b"]).unwrap();
+        assert!(args.into_config().is_err());
+    }
+}

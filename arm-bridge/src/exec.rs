@@ -1,0 +1,283 @@
+//! Executing one decision: every command not yet journalled, in order, each planned from where
+//! the arm really is; an emergency stop interrupts it at once.
+
+use tracing::{info, warn};
+use urs_arm::{plan, ArmError, Step};
+use urs_protocol::{
+    ArmCommand, ArmState, ArmStatus, Decision, ErrorCode, Key, SessionError, SessionManifest,
+};
+
+use crate::drivers::Arm;
+use crate::estop::engaged;
+use crate::{counters, Bridge, BridgeError};
+
+/// How one command ended.
+enum Outcome {
+    Done,
+    Rejected(ArmError),
+    Halted(String),
+    Failed(ArmError),
+}
+
+async fn run_step(arm: &mut dyn Arm, step: &Step) -> Result<(), ArmError> {
+    match step {
+        Step::Move(seg) => arm.move_joints(seg).await,
+        Step::Grip { closed, ms } => arm.grip(*closed, *ms).await,
+    }
+}
+
+impl Bridge {
+    /// Reports a session this bridge cannot execute (or finish) on its error key.
+    pub(crate) async fn report_error(&self, sid: &str, reason: String) {
+        let error = SessionError {
+            session: sid.to_string(),
+            cell: self.config.cell.clone(),
+            stage: "arm-bridge".into(),
+            code: ErrorCode::ArmFailed,
+            reason: urs_protocol::limits::clip_text(reason),
+            missing: Vec::new(),
+        };
+        let key = Key::SessionError {
+            cell: self.config.cell.clone(),
+            session: sid.to_string(),
+        };
+        self.publish(&key, &error).await;
+    }
+
+    /// The status of one command.
+    fn status(&self, cmd: &ArmCommand, state: ArmState, detail: String) -> ArmStatus {
+        ArmStatus {
+            session: cmd.session.clone(),
+            arm: self.config.arm.clone(),
+            seq: cmd.seq,
+            object: cmd.object,
+            state,
+            sim_time_ms: self.arm.time_ms(),
+            detail: urs_protocol::limits::clip_text(detail),
+            joints: self.arm.joints(),
+        }
+    }
+
+    async fn publish_status(&self, cmd: &ArmCommand, state: ArmState, detail: String) {
+        let status = self.status(cmd, state, detail);
+        self.publish(&self.status_key, &status).await;
+    }
+
+    /// Executes one decision: every command not yet journalled, in order; stops at once, without
+    /// journalling the interrupted command, when the emergency stop is engaged (journalled and
+    /// acknowledged before the command's failure is reported).
+    pub(crate) async fn execute(
+        &mut self,
+        decision: &Decision,
+        manifest: &SessionManifest,
+    ) -> Result<(), BridgeError> {
+        let sid = &decision.session;
+        if self.journal.get().is_complete(sid) {
+            self.counters.incr(counters::DUPLICATE);
+            info!(session = sid, "decision already executed; ignored");
+            return Ok(());
+        }
+        if let Some(reason) = self.stop_reason() {
+            self.counters.incr(counters::REFUSED_STOPPED);
+            let reason = format!(
+                "arm {} is emergency-stopped ({reason}); decision not executed, reset on {} and send it again",
+                self.config.arm,
+                self.estop_key()
+            );
+            warn!(session = sid, "{reason}");
+            self.report_error(sid, reason).await;
+            return Ok(());
+        }
+        let planned = self
+            .config
+            .bin_poses(decision.bins)
+            .map_err(urs_arm::PlanError::from)
+            .and_then(|bins| plan(decision, manifest, &self.config.arm, &bins));
+        let commands = match planned {
+            Ok(c) => c,
+            Err(e) => {
+                self.counters.incr(counters::INVALID);
+                warn!(session = sid, "decision refused: {e}");
+                self.report_error(sid, e.to_string()).await;
+                return Ok(());
+            }
+        };
+        // From here on the session is this bridge's to finish, across restarts.
+        if !self.journal.get().is_accepted(sid) {
+            let (m, d) = (manifest.clone(), decision.clone());
+            self.journal
+                .write(move |j| j.record_accepted(&m, &d))
+                .await?;
+        }
+        let resumed = self.journal.get().done_count(sid);
+        if resumed > 0 {
+            info!(
+                session = sid,
+                done = resumed,
+                "resuming a half-done session"
+            );
+        }
+        for cmd in &commands {
+            if self.journal.get().is_done(sid, cmd.seq) {
+                continue;
+            }
+            // Where the arm really is (after a restart, a halt or a failure it is not where the
+            // last plan ended).
+            let current = match self.arm.read_joints().await {
+                Ok(q) => q,
+                Err(e) => {
+                    self.fail(cmd, &e).await;
+                    return Ok(());
+                }
+            };
+            let motion = match self.planner.plan(&cmd.pick, &cmd.place, &current) {
+                Ok(m) => m,
+                Err(e) => {
+                    self.counters.incr(counters::REJECTED);
+                    warn!(
+                        session = sid,
+                        seq = cmd.seq,
+                        object = cmd.object,
+                        "command rejected: {e}"
+                    );
+                    self.publish_status(cmd, ArmState::Rejected, e.to_string())
+                        .await;
+                    // A refused command is final: journalled so a restart does not try it again.
+                    self.record_done(sid, cmd.seq).await?;
+                    continue;
+                }
+            };
+            let cmd = ArmCommand {
+                joints: motion.joint_targets(),
+                motion_ms: motion.duration_ms(),
+                ..cmd.clone()
+            };
+            // Only what the planner accepted is sent, and everything sent is published (and recorded).
+            self.publish(&self.command_key, &cmd).await;
+            self.publish_status(&cmd, ArmState::Started, String::new())
+                .await;
+            let mut outcome = Outcome::Done;
+            for step in &motion.steps {
+                let r = tokio::select! {
+                    biased;
+                    reason = engaged(&mut self.stop) => Err(ArmError::Halted(reason)),
+                    r = run_step(self.arm.as_mut(), step) => r,
+                };
+                match r {
+                    Ok(()) => {}
+                    Err(ArmError::Halted(reason)) => {
+                        outcome = Outcome::Halted(reason);
+                        break;
+                    }
+                    Err(
+                        e @ (ArmError::OutOfReach { .. }
+                        | ArmError::Unreachable { .. }
+                        | ArmError::JointLimit { .. }),
+                    ) => {
+                        outcome = Outcome::Rejected(e);
+                        break;
+                    }
+                    Err(e) => {
+                        outcome = Outcome::Failed(e);
+                        break;
+                    }
+                }
+                if matches!(step, Step::Grip { closed: true, .. }) {
+                    self.publish_status(&cmd, ArmState::Picked, String::new())
+                        .await;
+                }
+            }
+            match outcome {
+                Outcome::Done => {
+                    self.record_done(sid, cmd.seq).await?;
+                    self.counters.incr(counters::EXECUTED);
+                    self.publish_status(&cmd, ArmState::Done, format!("bin {}", cmd.bin))
+                        .await;
+                }
+                Outcome::Rejected(e) => {
+                    self.counters.incr(counters::REJECTED);
+                    self.publish_status(&cmd, ArmState::Rejected, e.to_string())
+                        .await;
+                    self.record_done(sid, cmd.seq).await?;
+                }
+                Outcome::Halted(reason) => {
+                    if let Err(e) = self.arm.halt().await {
+                        warn!(arm = self.config.arm, "halting the arm failed: {e}");
+                    }
+                    self.counters.incr(counters::HALTED);
+                    // Halted, journalled and acknowledged before the command's end is reported.
+                    self.on_estop().await?;
+                    let detail = format!("emergency stop: {reason}");
+                    warn!(session = sid, seq = cmd.seq, "{detail}");
+                    self.publish_status(&cmd, ArmState::Failed, detail.clone())
+                        .await;
+                    // Not journalled: after a reset the session resumes at this command, planned
+                    // from where the arm stopped.
+                    let reason = format!(
+                        "{detail}; halted at command {} (object {}), {} of {} done; resumes there after a reset",
+                        cmd.seq,
+                        cmd.object,
+                        self.journal.get().done_count(sid),
+                        commands.len()
+                    );
+                    self.report_error(sid, reason).await;
+                    return Ok(());
+                }
+                Outcome::Failed(e) => {
+                    self.fail(&cmd, &e).await;
+                    return Ok(());
+                }
+            }
+        }
+        self.journal
+            .write({
+                let sid = sid.clone();
+                move |j| j.record_complete(&sid)
+            })
+            .await?;
+        self.counters.incr(counters::SESSIONS);
+        let (seq, object) = commands.last().map(|c| (c.seq, c.object)).unwrap_or((0, 0));
+        let status = ArmStatus {
+            session: sid.clone(),
+            arm: self.config.arm.clone(),
+            seq,
+            object,
+            state: ArmState::SessionComplete,
+            sim_time_ms: self.arm.time_ms(),
+            detail: format!("{} commands", commands.len()),
+            joints: self.arm.joints(),
+        };
+        self.publish(&self.status_key, &status).await;
+        info!(
+            session = sid,
+            commands = commands.len(),
+            motion_ms = self.arm.time_ms(),
+            "session executed"
+        );
+        Ok(())
+    }
+
+    /// A command the arm failed (not journalled: a restart or a reset resumes at it, planned from
+    /// where the arm really is).
+    async fn fail(&self, cmd: &ArmCommand, e: &ArmError) {
+        self.counters.incr(counters::FAILED);
+        let detail = e.to_string();
+        warn!(
+            session = cmd.session,
+            seq = cmd.seq,
+            "command failed: {detail}"
+        );
+        self.publish_status(cmd, ArmState::Failed, detail.clone())
+            .await;
+        let reason = format!(
+            "command {} (object {}) failed: {detail}",
+            cmd.seq, cmd.object
+        );
+        self.report_error(&cmd.session, reason).await;
+    }
+
+    async fn record_done(&mut self, sid: &str, seq: u32) -> Result<(), BridgeError> {
+        let sid = sid.to_string();
+        self.journal.write(move |j| j.record_done(&sid, seq)).await
+    }
+}

@@ -1,0 +1,424 @@
+//! The dispatcher as a pure state machine: which worker gets which frame, acknowledgements, and
+//! re-dispatch when a worker is lost or an ack does not come in time. Time comes from an injected
+//! monotonic [`Clock`], so every rule is tested in simulated time; the session loop
+//! ([`crate::session`]) only feeds it the bus's events and publishes what it assigns.
+
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
+use std::time::Duration;
+
+use urs_core::SharedClock;
+use urs_protocol::ViewRef;
+
+/// The dispatcher's limits (from [`crate::CameraConfig`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DispatchLimits {
+    /// A frame not acknowledged after this long goes to another worker.
+    pub ack_timeout: Duration,
+    /// Dispatches of one frame before the session gives up on it.
+    pub max_attempts: u32,
+    /// Give up when no worker is alive for this long.
+    pub worker_wait: Duration,
+}
+
+/// Why the dispatcher gave up on a session.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum DispatchError {
+    /// A frame went out `attempts` times and was never acknowledged.
+    #[error("frame {}/{} was dispatched {attempts} times without an answer", .view.object, .view.view)]
+    GaveUp {
+        /// The frame.
+        view: ViewRef,
+        /// Dispatches made.
+        attempts: u32,
+    },
+    /// No worker was alive for longer than the limit.
+    #[error("no inference worker alive for {} ms ({done} of {total} frames done)", .waited.as_millis())]
+    NoWorker {
+        /// How long no worker was seen.
+        waited: Duration,
+        /// Frames acknowledged.
+        done: usize,
+        /// Frames of the session.
+        total: usize,
+    },
+}
+
+/// One frame to publish now, to one worker.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Assignment {
+    /// The frame.
+    pub view: ViewRef,
+    /// The worker it goes to.
+    pub worker: String,
+    /// Its dispatches so far, this one included (more than 1: a re-dispatch).
+    pub attempt: u32,
+}
+
+/// A frame that was not acknowledged in time and goes back to the queue.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Late {
+    /// The frame.
+    pub view: ViewRef,
+    /// The worker that did not answer.
+    pub worker: String,
+    /// Its dispatches so far.
+    pub attempt: u32,
+}
+
+#[derive(Debug)]
+struct WorkerSlot {
+    capacity: u32,
+    in_flight: BTreeSet<ViewRef>,
+}
+
+#[derive(Debug)]
+struct InFlight {
+    worker: String,
+    sent: Duration,
+    attempts: u32,
+}
+
+/// The bookkeeping of one session's frames (see the module documentation).
+pub struct Dispatcher {
+    clock: SharedClock,
+    limits: DispatchLimits,
+    total: usize,
+    workers: BTreeMap<String, WorkerSlot>,
+    pending: VecDeque<ViewRef>,
+    in_flight: BTreeMap<ViewRef, InFlight>,
+    attempts: BTreeMap<ViewRef, u32>,
+    done: BTreeSet<ViewRef>,
+    no_worker_since: Option<Duration>,
+}
+
+impl std::fmt::Debug for Dispatcher {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Dispatcher")
+            .field("limits", &self.limits)
+            .field("total", &self.total)
+            .field("workers", &self.workers)
+            .field("pending", &self.pending)
+            .field("in_flight", &self.in_flight)
+            .field("done", &self.done.len())
+            .finish()
+    }
+}
+
+impl Dispatcher {
+    /// A dispatcher of `views`, in that order, with no worker known yet (the wait for one starts
+    /// now).
+    pub fn new(
+        views: impl IntoIterator<Item = ViewRef>,
+        limits: DispatchLimits,
+        clock: SharedClock,
+    ) -> Self {
+        let pending: VecDeque<ViewRef> = views.into_iter().collect();
+        let now = clock.monotonic();
+        Dispatcher {
+            clock,
+            limits,
+            total: pending.len(),
+            workers: BTreeMap::new(),
+            pending,
+            in_flight: BTreeMap::new(),
+            attempts: BTreeMap::new(),
+            done: BTreeSet::new(),
+            no_worker_since: Some(now),
+        }
+    }
+
+    /// Whether every frame is acknowledged.
+    pub fn is_done(&self) -> bool {
+        self.done.len() >= self.total
+    }
+
+    /// Frames acknowledged.
+    pub fn done_count(&self) -> usize {
+        self.done.len()
+    }
+
+    /// Frames waiting for a worker, in the order they will go.
+    pub fn pending(&self) -> Vec<ViewRef> {
+        self.pending.iter().copied().collect()
+    }
+
+    /// The worker a frame is in flight to.
+    pub fn worker_of(&self, view: ViewRef) -> Option<&str> {
+        self.in_flight.get(&view).map(|f| f.worker.as_str())
+    }
+
+    /// A worker's liveliness token appeared (a known worker keeps its frames and capacity).
+    pub fn worker_joined(&mut self, id: &str, capacity: u32) {
+        self.workers
+            .entry(id.to_string())
+            .or_insert_with(|| WorkerSlot {
+                capacity: capacity.max(1),
+                in_flight: BTreeSet::new(),
+            });
+        self.no_worker_since = None;
+    }
+
+    /// A worker's token disappeared: its frames go back to the front of the queue, in their
+    /// order. Returns them.
+    pub fn worker_left(&mut self, id: &str) -> Vec<ViewRef> {
+        let lost: Vec<ViewRef> = self
+            .workers
+            .remove(id)
+            .map(|w| w.in_flight.into_iter().collect())
+            .unwrap_or_default();
+        for v in lost.iter().rev() {
+            self.in_flight.remove(v);
+            if !self.done.contains(v) {
+                self.pending.push_front(*v);
+            }
+        }
+        if self.workers.is_empty() {
+            self.no_worker_since = Some(self.clock.monotonic());
+        }
+        lost
+    }
+
+    /// The worker with the most free capacity (ties: the lowest id), if any has room.
+    fn pick_worker(&self) -> Option<String> {
+        self.workers
+            .iter()
+            .filter(|(_, w)| (w.in_flight.len() as u32) < w.capacity)
+            .max_by(|(ia, a), (ib, b)| {
+                let fa = a.capacity - a.in_flight.len() as u32;
+                let fb = b.capacity - b.in_flight.len() as u32;
+                fa.cmp(&fb).then_with(|| ib.cmp(ia))
+            })
+            .map(|(id, _)| id.clone())
+    }
+
+    /// The next frame to publish and its worker, marked in flight from now; `None` when no frame
+    /// waits or no worker has room. A frame past its dispatches is an error.
+    pub fn assign(&mut self) -> Option<Result<Assignment, DispatchError>> {
+        let view = self.pending.front().copied()?;
+        let worker = self.pick_worker()?;
+        self.pending.pop_front();
+        let attempts = self.attempts.entry(view).or_insert(0);
+        *attempts += 1;
+        let attempt = *attempts;
+        if attempt > self.limits.max_attempts {
+            return Some(Err(DispatchError::GaveUp {
+                view,
+                attempts: self.limits.max_attempts,
+            }));
+        }
+        if let Some(w) = self.workers.get_mut(&worker) {
+            w.in_flight.insert(view);
+        }
+        self.in_flight.insert(
+            view,
+            InFlight {
+                worker: worker.clone(),
+                sent: self.clock.monotonic(),
+                attempts: attempt,
+            },
+        );
+        Some(Ok(Assignment {
+            view,
+            worker,
+            attempt,
+        }))
+    }
+
+    /// Marks a frame acknowledged (its features or a rejection came back); false if it already
+    /// was.
+    pub fn ack(&mut self, view: ViewRef) -> bool {
+        if !self.done.insert(view) {
+            return false;
+        }
+        if let Some(f) = self.in_flight.remove(&view) {
+            if let Some(w) = self.workers.get_mut(&f.worker) {
+                w.in_flight.remove(&view);
+            }
+        }
+        self.pending.retain(|v| *v != view);
+        true
+    }
+
+    fn requeue(&mut self, view: ViewRef) {
+        if let Some(f) = self.in_flight.remove(&view) {
+            if let Some(w) = self.workers.get_mut(&f.worker) {
+                w.in_flight.remove(&view);
+            }
+        }
+        if !self.done.contains(&view) && !self.pending.contains(&view) {
+            self.pending.push_front(view);
+        }
+    }
+
+    /// What time has done: frames in flight longer than the ack timeout go back to the front of
+    /// the queue (returned); no worker for longer than the wait is an error.
+    pub fn tick(&mut self) -> Result<Vec<Late>, DispatchError> {
+        let now = self.clock.monotonic();
+        let late: Vec<Late> = self
+            .in_flight
+            .iter()
+            .filter(|(_, f)| now.saturating_sub(f.sent) > self.limits.ack_timeout)
+            .map(|(v, f)| Late {
+                view: *v,
+                worker: f.worker.clone(),
+                attempt: f.attempts,
+            })
+            .collect();
+        for l in &late {
+            self.requeue(l.view);
+        }
+        if let Some(since) = self.no_worker_since {
+            let waited = now.saturating_sub(since);
+            if waited > self.limits.worker_wait {
+                return Err(DispatchError::NoWorker {
+                    waited: self.limits.worker_wait,
+                    done: self.done.len(),
+                    total: self.total,
+                });
+            }
+        }
+        Ok(late)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use std::sync::Arc;
+
+    use urs_core::ManualClock;
+
+    use super::*;
+
+    fn v(object: u32, view: u32) -> ViewRef {
+        ViewRef { object, view }
+    }
+
+    const LIMITS: DispatchLimits = DispatchLimits {
+        ack_timeout: Duration::from_millis(100),
+        max_attempts: 3,
+        worker_wait: Duration::from_millis(1000),
+    };
+
+    fn dispatcher(views: &[ViewRef], workers: &[(&str, u32)]) -> (Dispatcher, Arc<ManualClock>) {
+        let clock = Arc::new(ManualClock::new(0));
+        let mut d = Dispatcher::new(views.iter().copied(), LIMITS, clock.clone());
+        for (id, cap) in workers {
+            d.worker_joined(id, *cap);
+        }
+        (d, clock)
+    }
+
+    fn drain(d: &mut Dispatcher) -> Vec<(ViewRef, String)> {
+        std::iter::from_fn(|| d.assign().map(|a| a.unwrap()))
+            .map(|a| (a.view, a.worker))
+            .collect()
+    }
+
+    #[test]
+    fn work_is_spread_and_bounded_by_capacity() {
+        let views: Vec<ViewRef> = (0..5).map(|i| v(i, 0)).collect();
+        let (mut d, _) = dispatcher(&views, &[("a", 2), ("b", 2)]);
+        let got: Vec<String> = drain(&mut d).into_iter().map(|(_, w)| w).collect();
+        assert_eq!(got, ["a", "b", "a", "b"], "both are full after four");
+        assert!(d.assign().is_none());
+        assert!(d.ack(v(1, 0)));
+        assert_eq!(drain(&mut d), vec![(v(4, 0), "b".to_string())]);
+        assert!(!d.ack(v(1, 0)), "second ack is a duplicate");
+    }
+
+    #[test]
+    fn frames_of_a_lost_worker_go_back_first() {
+        let views: Vec<ViewRef> = (0..4).map(|i| v(i, 0)).chain([v(9, 0)]).collect();
+        let (mut d, _) = dispatcher(&views, &[("a", 2), ("b", 2)]);
+        assert_eq!(drain(&mut d).len(), 4);
+        let lost = d.worker_left("a");
+        assert_eq!(lost, vec![v(0, 0), v(2, 0)]);
+        assert_eq!(d.pending(), vec![v(0, 0), v(2, 0), v(9, 0)]);
+        assert!(d.assign().is_none(), "b is full");
+        assert!(d.ack(v(1, 0)));
+        let again = d.assign().unwrap().unwrap();
+        assert_eq!(
+            (again.view, again.worker.as_str(), again.attempt),
+            (v(0, 0), "b", 2)
+        );
+    }
+
+    #[test]
+    fn an_acked_frame_is_never_requeued() {
+        let (mut d, clock) = dispatcher(&[v(0, 0)], &[("a", 1)]);
+        drain(&mut d);
+        assert!(d.ack(v(0, 0)));
+        clock.advance(Duration::from_secs(5));
+        d.worker_joined("a", 1);
+        assert!(d.tick().unwrap().is_empty());
+        d.worker_left("a");
+        assert!(d.pending().is_empty());
+        assert!(d.is_done());
+    }
+
+    #[test]
+    fn a_late_ack_redispatches_after_the_timeout_in_simulated_time() {
+        let (mut d, clock) = dispatcher(&[v(0, 0), v(1, 0)], &[("a", 1), ("b", 1)]);
+        assert_eq!(drain(&mut d).len(), 2);
+        clock.advance(Duration::from_millis(100));
+        assert!(
+            d.tick().unwrap().is_empty(),
+            "exactly the timeout is not late yet"
+        );
+        d.ack(v(1, 0));
+        clock.advance(Duration::from_millis(1));
+        let late = d.tick().unwrap();
+        assert_eq!(
+            late,
+            vec![Late {
+                view: v(0, 0),
+                worker: "a".into(),
+                attempt: 1
+            }]
+        );
+        // The freed worker with the most room takes it again (ties: the lowest id).
+        let a = d.assign().unwrap().unwrap();
+        assert_eq!((a.view, a.attempt), (v(0, 0), 2));
+    }
+
+    #[test]
+    fn a_frame_gives_up_after_max_attempts() {
+        let (mut d, clock) = dispatcher(&[v(3, 1)], &[("a", 1)]);
+        for attempt in 1..=3 {
+            let a = d.assign().unwrap().unwrap();
+            assert_eq!(a.attempt, attempt);
+            clock.advance(Duration::from_millis(101));
+            assert_eq!(d.tick().unwrap().len(), 1);
+        }
+        assert_eq!(
+            d.assign().unwrap(),
+            Err(DispatchError::GaveUp {
+                view: v(3, 1),
+                attempts: 3
+            })
+        );
+    }
+
+    #[test]
+    fn no_worker_for_too_long_is_an_error_and_a_join_resets_the_wait() {
+        let (mut d, clock) = dispatcher(&[v(0, 0)], &[]);
+        clock.advance(Duration::from_millis(900));
+        assert!(d.tick().is_ok());
+        d.worker_joined("a", 1);
+        clock.advance(Duration::from_millis(900));
+        assert!(d.tick().is_ok(), "a worker is alive");
+        d.worker_left("a");
+        clock.advance(Duration::from_millis(1000));
+        assert!(d.tick().is_ok());
+        clock.advance(Duration::from_millis(1));
+        assert!(matches!(
+            d.tick(),
+            Err(DispatchError::NoWorker {
+                done: 0,
+                total: 1,
+                ..
+            })
+        ));
+    }
+}

@@ -1,0 +1,279 @@
+//! urs-camera: the cameras of a cell and what a capture plan makes of their pictures; no bus, no
+//! runtime (a capture blocks: callers run it on a thread of their own).
+//!
+//! Real cameras behind one [`Camera`] trait: GigE Vision / USB3 Vision through Aravis
+//! ([`gige`], feature `gige`), V4L2 webcams ([`v4l2`], feature `v4l2`, Linux), and a
+//! [`FileCamera`] that plays still images (tests, offline runs).
+//!
+//! A capture gives a [`CapturedFrame`]: RGB pixels, or the camera's own JPEG when it sends one
+//! (MJPEG webcams), so a JPEG that is published anyway is not decoded and re-encoded.
+//!
+//! [`plan`]: how the captures of an overhead camera become the views of a session (segmentation
+//! and poses through `urs-vision`).
+
+pub mod file;
+#[cfg(feature = "gige")]
+pub mod gige;
+pub mod mjpeg;
+pub mod pixel;
+pub mod plan;
+pub mod settings;
+#[cfg(all(feature = "v4l2", target_os = "linux"))]
+pub mod v4l2;
+
+use std::fmt;
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+use urs_vision::{CalibrationError, DecodeError, LocateError};
+
+pub use file::FileCamera;
+pub use pixel::PixelFormat;
+pub use settings::{CameraSettings, Region};
+
+/// Errors of the camera drivers and the capture plans.
+#[derive(Debug, thiserror::Error)]
+pub enum CameraError {
+    /// No camera matches the id or address asked for.
+    #[error("no camera {0:?} found (run with --list-cameras to see what is connected)")]
+    NotFound(String),
+    /// The camera exists but cannot be opened or its stream cannot be created.
+    #[error("cannot open camera {id}: {reason}")]
+    Open {
+        /// The camera's id or address.
+        id: String,
+        /// What went wrong.
+        reason: String,
+    },
+    /// A setting was refused by the camera or makes no sense.
+    #[error("setting {name}: {reason}")]
+    Setting {
+        /// The setting (`exposure_us`, `region`, ...).
+        name: &'static str,
+        /// What went wrong.
+        reason: String,
+    },
+    /// The settings file cannot be read or parsed.
+    #[error("camera settings {path}: {reason}")]
+    Config {
+        /// The file.
+        path: String,
+        /// What went wrong.
+        reason: String,
+    },
+    /// No complete frame arrived in time.
+    #[error("no complete frame within {timeout_ms} ms ({detail})")]
+    Timeout {
+        /// The timeout that passed.
+        timeout_ms: u64,
+        /// What was seen meanwhile (incomplete buffers, ...).
+        detail: String,
+    },
+    /// The acquisition failed.
+    #[error("capture: {0}")]
+    Capture(String),
+    /// A pixel format this build cannot convert.
+    #[error("unsupported pixel format {0}")]
+    UnsupportedFormat(String),
+    /// A buffer whose length does not match its format and size.
+    #[error("{format} {width}x{height} needs {expected} bytes, the buffer has {actual}")]
+    BufferLength {
+        /// The pixel format.
+        format: String,
+        /// Width, pixels.
+        width: u32,
+        /// Height, pixels.
+        height: u32,
+        /// Bytes the format and size need.
+        expected: usize,
+        /// Bytes the buffer has.
+        actual: usize,
+    },
+    /// A JPEG (MJPEG frame or a file) that is not valid, or encoding failed.
+    #[error("jpeg: {0}")]
+    Jpeg(String),
+    /// An image that does not decode.
+    #[error(transparent)]
+    Decode(#[from] DecodeError),
+    /// An image file cannot be read or decoded.
+    #[error("{path}: {reason}")]
+    File {
+        /// The file or folder.
+        path: String,
+        /// What went wrong.
+        reason: String,
+    },
+    /// An image file or folder cannot be read.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file or folder.
+        path: String,
+        /// What went wrong.
+        #[source]
+        source: std::io::Error,
+    },
+    /// Encoding a view failed.
+    #[error("encoding {what}: {source}")]
+    Encode {
+        /// What was encoded.
+        what: &'static str,
+        /// The encoder's error.
+        #[source]
+        source: image::ImageError,
+    },
+    /// Segmentation found no object in a capture.
+    #[error("overhead capture: {0}")]
+    Locate(#[from] LocateError),
+    /// A located object has no pose on the table.
+    #[error("pose of an object: {0}")]
+    Calibration(#[from] CalibrationError),
+    /// The backend was left out of this build.
+    #[error("{0} cameras are not supported by this build (cargo feature `{0}` is off)")]
+    BackendDisabled(&'static str),
+}
+
+/// How a camera is reached.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CameraKind {
+    /// GenICam camera through Aravis (GigE Vision; USB3 Vision devices are listed too).
+    Gige,
+    /// A V4L2 device (`/dev/video*`).
+    V4l2,
+    /// Still images from disk ([`FileCamera`]).
+    File,
+}
+
+impl fmt::Display for CameraKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Self::Gige => "gige",
+            Self::V4l2 => "v4l2",
+            Self::File => "file",
+        })
+    }
+}
+
+/// What identifies a camera.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct CameraInfo {
+    /// The id to open it by (`settings.device`): Aravis device id, `/dev/videoN`, or a path.
+    pub id: String,
+    /// Vendor (V4L2: the driver).
+    pub vendor: String,
+    /// Model (V4L2: the card name).
+    pub model: String,
+    /// Backend.
+    pub kind: CameraKind,
+    /// Where it is: IP address (GigE), bus info (V4L2), path (file); empty when unknown.
+    pub address: String,
+}
+
+impl fmt::Display for CameraInfo {
+    /// One line, as `--list-cameras` prints it: `kind id vendor model address`.
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "{}\t{}\t{}\t{}\t{}",
+            self.kind, self.id, self.vendor, self.model, self.address
+        )
+    }
+}
+
+/// The pixels of a captured frame.
+#[derive(Debug, Clone)]
+pub enum FramePixels {
+    /// Converted to RGB.
+    Rgb(RgbImage),
+    /// The camera's own JPEG (MJPEG passthrough), already validated and with Huffman tables.
+    Jpeg(Vec<u8>),
+}
+
+/// One frame from a camera.
+#[derive(Debug, Clone)]
+pub struct CapturedFrame {
+    /// The pixels.
+    pub pixels: FramePixels,
+    /// Width, pixels.
+    pub width: u32,
+    /// Height, pixels.
+    pub height: u32,
+    /// Capture time, nanoseconds: the camera's own clock when `timestamp_from_camera`, else the
+    /// host's wall clock (Unix epoch) when the frame was received.
+    pub timestamp_ns: u64,
+    /// Whether `timestamp_ns` comes from the camera (its clock, not the host's epoch).
+    pub timestamp_from_camera: bool,
+    /// The host's wall clock (Unix epoch, nanoseconds) when the frame was received.
+    pub received_ns: u64,
+    /// The frame's id: the camera's block/frame id when it gives one, else a counter from 0.
+    pub frame_id: u64,
+}
+
+impl CapturedFrame {
+    /// The frame as RGB (a JPEG frame is decoded).
+    pub fn to_rgb(&self) -> Result<RgbImage, CameraError> {
+        match &self.pixels {
+            FramePixels::Rgb(img) => Ok(img.clone()),
+            FramePixels::Jpeg(bytes) => pixel::decode_jpeg(bytes),
+        }
+    }
+
+    /// The frame as JPEG: a JPEG frame as it came, an RGB frame encoded at `quality` (1-100).
+    pub fn to_jpeg(&self, quality: u8) -> Result<Vec<u8>, CameraError> {
+        match &self.pixels {
+            FramePixels::Rgb(img) => pixel::encode_jpeg(img, quality),
+            FramePixels::Jpeg(bytes) => Ok(bytes.clone()),
+        }
+    }
+}
+
+/// A camera that captures frames one at a time.
+pub trait Camera: Send {
+    /// What the camera is.
+    fn info(&self) -> CameraInfo;
+    /// The next frame (blocks up to the camera's timeout).
+    fn capture(&mut self) -> Result<CapturedFrame, CameraError>;
+}
+
+/// Every camera the enabled backends can see (Aravis discovery takes about a second), GigE
+/// first, each backend's list sorted by id. A backend that fails is logged and contributes none.
+pub fn list_cameras() -> Vec<CameraInfo> {
+    #[allow(unused_mut)] // Both backends may be compiled out.
+    let mut all = Vec::new();
+    #[cfg(feature = "gige")]
+    match gige::list() {
+        Ok(found) => all.extend(found),
+        Err(e) => tracing::warn!("gige discovery: {e}"),
+    }
+    #[cfg(all(feature = "v4l2", target_os = "linux"))]
+    all.extend(v4l2::list());
+    all
+}
+
+/// Opens the camera `settings.device` names: a `/dev/video*` path (V4L2), an existing image file
+/// or folder ([`FileCamera`]), else an Aravis device id or IP address (none: the first GigE camera).
+pub fn open(settings: &CameraSettings) -> Result<Box<dyn Camera>, CameraError> {
+    let device = settings.device.as_deref().unwrap_or("");
+    if device.starts_with("/dev/video") {
+        #[cfg(all(feature = "v4l2", target_os = "linux"))]
+        return Ok(Box::new(v4l2::V4l2Camera::open(settings)?));
+        #[cfg(not(all(feature = "v4l2", target_os = "linux")))]
+        return Err(CameraError::BackendDisabled("v4l2"));
+    }
+    if !device.is_empty() && std::path::Path::new(device).exists() {
+        return Ok(Box::new(FileCamera::open(device)?));
+    }
+    #[cfg(feature = "gige")]
+    return Ok(Box::new(gige::GigeCamera::open(settings)?));
+    #[cfg(not(feature = "gige"))]
+    Err(CameraError::BackendDisabled("gige"))
+}
+
+/// The host's wall clock, nanoseconds since the Unix epoch (0 if the clock is before it).
+pub(crate) fn now_ns() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
+        .unwrap_or(0)
+}

@@ -1,0 +1,81 @@
+//! The configuration of the consensus node: a plain serde struct (the command line in the `urs`
+//! binary fills it in; recordings carry it as JSON).
+
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+use urs_decide::TableConfig;
+
+/// Options of the consensus node. Every field has the default of the `urs node consensus` flag
+/// of the same name.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default)]
+pub struct ConsensusConfig {
+    /// Cell id (default `cell0`).
+    pub cell: String,
+    /// A session whose features are not all in this long after its manifest fails, milliseconds
+    /// (default 120 000).
+    pub session_timeout_ms: u64,
+    /// Features of a session whose manifest never comes are dropped after this long,
+    /// milliseconds (default 30 000).
+    pub orphan_timeout_ms: u64,
+    /// Sessions tracked at once; more are refused, so a flood of bogus sessions cannot exhaust
+    /// memory (default 256).
+    pub max_sessions: usize,
+    /// A session missing views with no input for this long has its state asked for again from
+    /// camera-edge, milliseconds; 0: never (the startup query is always made) (default 5 000).
+    pub requery_ms: u64,
+    /// How long a state query waits for its answers, milliseconds (default 2 000).
+    pub query_timeout_ms: u64,
+    /// How long a decided session's manifest and decision are served to whoever asks (an
+    /// arm-bridge that restarted), milliseconds; 0: not served (default 600 000).
+    pub serve_decided_ms: u64,
+}
+
+impl Default for ConsensusConfig {
+    fn default() -> Self {
+        Self {
+            cell: "cell0".into(),
+            session_timeout_ms: 120_000,
+            orphan_timeout_ms: 30_000,
+            max_sessions: 256,
+            requery_ms: 5_000,
+            query_timeout_ms: 2_000,
+            serve_decided_ms: 600_000,
+        }
+    }
+}
+
+impl ConsensusConfig {
+    /// The session table's limits.
+    pub fn table(&self) -> TableConfig {
+        TableConfig {
+            session_timeout: Duration::from_millis(self.session_timeout_ms),
+            orphan_timeout: Duration::from_millis(self.orphan_timeout_ms),
+            requery: Some(Duration::from_millis(self.requery_ms)).filter(|d| !d.is_zero()),
+            max_sessions: self.max_sessions.max(1),
+        }
+    }
+
+    /// How long a state query waits (at least 1 ms).
+    pub fn query_timeout(&self) -> Duration {
+        Duration::from_millis(self.query_timeout_ms.max(1))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_empty_json_object_is_the_default() {
+        let c: ConsensusConfig = serde_json::from_str("{}").unwrap();
+        assert_eq!(c, ConsensusConfig::default());
+        let c: ConsensusConfig = serde_json::from_str(r#"{"requery_ms":0}"#).unwrap();
+        assert_eq!(c.table().requery, None);
+        assert_eq!(
+            ConsensusConfig::default().table().requery,
+            Some(Duration::from_secs(5))
+        );
+    }
+}

@@ -1,0 +1,304 @@
+//! The session table in simulated time: no test sleeps.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use urs_core::{Counters, ManualClock};
+use urs_decide::{counters, Action, SessionTable, TableConfig};
+use urs_protocol::{
+    ClusteringSpec, ErrorCode, Features, FrameRejected, ObjectSpec, Pose, SessionManifest, ViewRef,
+};
+
+const CELL: &str = "cell0";
+
+fn manifest(session: &str, views: &[u32]) -> SessionManifest {
+    SessionManifest {
+        session: session.into(),
+        cell: CELL.into(),
+        created_ns: 1,
+        source: "test".into(),
+        bins: 2,
+        seed: 7,
+        clustering: ClusteringSpec::default(),
+        objects: views
+            .iter()
+            .enumerate()
+            .map(|(i, &views)| ObjectSpec {
+                id: i as u32,
+                views,
+                pose: Pose::default(),
+                label: None,
+            })
+            .collect(),
+    }
+}
+
+fn features(session: &str, object: u32, view: u32, values: Vec<f32>) -> Features {
+    Features {
+        session: session.into(),
+        object,
+        view,
+        model_id: "m".into(),
+        model_sha256: "ab".into(),
+        dim: values.len() as u32,
+        values,
+        worker: "w0".into(),
+        capture_ns: 0,
+        compute_us: 0,
+    }
+}
+
+fn rejected(session: &str, object: u32, view: u32) -> FrameRejected {
+    FrameRejected {
+        session: session.into(),
+        object,
+        view,
+        worker: "w0".into(),
+        reason: "blurred".into(),
+    }
+}
+
+struct Fixture {
+    clock: Arc<ManualClock>,
+    counters: Counters,
+    table: SessionTable,
+}
+
+fn fixture(requery: Option<Duration>) -> Fixture {
+    let clock = Arc::new(ManualClock::new(1_000));
+    let counters = Counters::default();
+    let table = SessionTable::new(
+        CELL,
+        TableConfig {
+            session_timeout: Duration::from_secs(120),
+            orphan_timeout: Duration::from_secs(30),
+            requery,
+            max_sessions: 4,
+        },
+        clock.clone(),
+        counters.clone(),
+    );
+    Fixture {
+        clock,
+        counters,
+        table,
+    }
+}
+
+#[test]
+fn a_complete_session_is_decided_once_whatever_the_order() {
+    let mut f = fixture(None);
+    // Features before the manifest are kept and checked when it comes.
+    assert_eq!(
+        f.table.on_features(features("s", 1, 0, vec![1.0, 0.0])),
+        None
+    );
+    assert_eq!(f.table.on_manifest(manifest("s", &[1, 2])), None);
+    assert_eq!(
+        f.table.missing("s"),
+        vec![
+            ViewRef { object: 0, view: 0 },
+            ViewRef { object: 1, view: 1 }
+        ]
+    );
+    assert_eq!(f.table.on_rejected(rejected("s", 1, 1)), None);
+    // A retried frame: counted, the first kept.
+    assert_eq!(
+        f.table.on_features(features("s", 1, 0, vec![9.0, 9.0])),
+        None
+    );
+    assert_eq!(f.counters.get(counters::DUPLICATE), 1);
+    let Some(Action::Decide(ready)) = f.table.on_features(features("s", 0, 0, vec![0.0, 1.0]))
+    else {
+        panic!("the last view completes the session");
+    };
+    assert_eq!(ready.manifest, manifest("s", &[1, 2]));
+    assert_eq!(ready.features.len(), 2, "the rejected view is absent");
+    assert_eq!(
+        ready.features[&ViewRef { object: 1, view: 0 }].values,
+        vec![1.0, 0.0]
+    );
+    assert!(f.table.is_finished("s"));
+    assert_eq!(f.table.open_sessions(), 0);
+    urs_decide::decide(&ready.manifest, &ready.features).expect("decides");
+}
+
+#[test]
+fn late_messages_after_a_decision_are_counted_and_dropped() {
+    let mut f = fixture(None);
+    f.table.on_manifest(manifest("s", &[1]));
+    assert!(matches!(
+        f.table.on_features(features("s", 0, 0, vec![1.0])),
+        Some(Action::Decide(_))
+    ));
+    assert_eq!(f.table.on_features(features("s", 0, 0, vec![1.0])), None);
+    assert_eq!(f.table.on_rejected(rejected("s", 0, 0)), None);
+    assert_eq!(f.table.on_manifest(manifest("s", &[1])), None);
+    assert_eq!(f.counters.get(counters::LATE), 3);
+    assert_eq!(f.table.open_sessions(), 0, "a late message opens nothing");
+    assert!(f.table.tick().is_empty());
+}
+
+#[test]
+fn a_different_second_manifest_is_refused() {
+    let mut f = fixture(None);
+    assert_eq!(f.table.on_manifest(manifest("s", &[1, 1])), None);
+    // The same manifest again (a recovery answer) is no news.
+    assert_eq!(f.table.on_manifest(manifest("s", &[1, 1])), None);
+    assert_eq!(f.counters.get(counters::MANIFEST_REFUSED), 0);
+    assert_eq!(f.table.on_manifest(manifest("s", &[1])), None);
+    assert_eq!(f.counters.get(counters::MANIFEST_REFUSED), 1);
+    // The first one still rules: two objects.
+    f.table.on_features(features("s", 0, 0, vec![1.0]));
+    let Some(Action::Decide(ready)) = f.table.on_features(features("s", 1, 0, vec![2.0])) else {
+        panic!("decided on the first manifest");
+    };
+    assert_eq!(ready.manifest.objects.len(), 2);
+    // Another cell's manifest is refused too.
+    let mut other = manifest("t", &[1]);
+    other.cell = "cell9".into();
+    assert_eq!(f.table.on_manifest(other), None);
+    assert_eq!(f.counters.get(counters::MANIFEST_REFUSED), 2);
+}
+
+#[test]
+fn a_session_timeout_publishes_the_error_with_the_missing_views() {
+    let mut f = fixture(None);
+    f.table.on_manifest(manifest("s", &[2, 1]));
+    f.table.on_features(features("s", 0, 1, vec![1.0]));
+    f.clock.advance(Duration::from_secs(120));
+    assert!(f.table.tick().is_empty(), "not past the timeout yet");
+    f.clock.advance(Duration::from_millis(1));
+    let actions = f.table.tick();
+    let [Action::Fail(error)] = actions.as_slice() else {
+        panic!("one error: {actions:?}");
+    };
+    assert_eq!(error.session, "s");
+    assert_eq!(error.cell, CELL);
+    assert_eq!(error.stage, "consensus");
+    assert_eq!(error.code, ErrorCode::Timeout);
+    assert_eq!(
+        error.missing,
+        vec![
+            ViewRef { object: 0, view: 0 },
+            ViewRef { object: 1, view: 0 }
+        ]
+    );
+    assert_eq!(error.reason, "2 of 3 views never arrived within 120000 ms");
+    assert_eq!(f.counters.get(counters::FAILED), 1);
+    assert!(f.table.is_finished("s"));
+    assert!(f.table.tick().is_empty(), "failed once");
+    assert_eq!(f.table.on_features(features("s", 0, 0, vec![1.0])), None);
+    assert_eq!(f.counters.get(counters::LATE), 1);
+}
+
+#[test]
+fn orphan_features_are_dropped_after_the_orphan_timeout() {
+    let mut f = fixture(None);
+    f.table.on_features(features("o", 0, 0, vec![1.0]));
+    f.table.on_features(features("o", 1, 0, vec![1.0]));
+    f.clock.advance(Duration::from_secs(30));
+    assert!(f.table.tick().is_empty());
+    assert_eq!(f.table.open_sessions(), 1, "kept until the orphan timeout");
+    f.clock.advance(Duration::from_millis(1));
+    assert!(f.table.tick().is_empty(), "no error without a manifest");
+    assert_eq!(f.table.open_sessions(), 0);
+    assert_eq!(f.counters.get(counters::UNKNOWN_SESSION), 2);
+    assert_eq!(f.counters.get(counters::FAILED), 0);
+    // Its manifest, if it ever comes, is late.
+    assert_eq!(f.table.on_manifest(manifest("o", &[1, 1])), None);
+    assert_eq!(f.counters.get(counters::LATE), 1);
+}
+
+#[test]
+fn a_stalled_session_is_asked_again_once_per_requery_interval() {
+    let mut f = fixture(Some(Duration::from_secs(5)));
+    f.table.on_manifest(manifest("s", &[1, 1]));
+    // A session without its manifest is never asked for: camera-edge would not know it.
+    f.table.on_features(features("orphan", 0, 0, vec![1.0]));
+    f.clock.advance(Duration::from_secs(5));
+    assert!(f.table.tick().is_empty(), "quiet for exactly 5 s: not yet");
+    f.clock.advance(Duration::from_millis(1));
+    assert_eq!(
+        f.table.tick(),
+        vec![Action::Requery {
+            session: "s".into()
+        }]
+    );
+    assert!(f.table.tick().is_empty(), "once per interval");
+    f.clock.advance(Duration::from_secs(3));
+    assert!(f.table.tick().is_empty());
+    // Input restarts the interval.
+    f.table.on_features(features("s", 0, 0, vec![1.0]));
+    f.clock.advance(Duration::from_secs(5));
+    assert!(f.table.tick().is_empty());
+    f.clock.advance(Duration::from_millis(1));
+    assert_eq!(
+        f.table.tick(),
+        vec![Action::Requery {
+            session: "s".into()
+        }]
+    );
+    f.clock.advance(Duration::from_millis(5_001));
+    assert_eq!(f.table.tick().len(), 1, "and again after another interval");
+}
+
+#[test]
+fn requery_disabled_never_asks() {
+    for requery in [None, Some(Duration::ZERO)] {
+        let mut f = fixture(requery);
+        f.table.on_manifest(manifest("s", &[1, 1]));
+        f.clock.advance(Duration::from_secs(60));
+        assert!(f.table.tick().is_empty());
+    }
+}
+
+#[test]
+fn bad_features_are_refused_and_counted() {
+    let mut f = fixture(None);
+    f.table.on_manifest(manifest("s", &[1, 1, 1]));
+    f.table.on_features(features("s", 0, 0, vec![1.0, 2.0]));
+    f.table.on_features(features("s", 1, 3, vec![1.0, 2.0]));
+    f.table.on_features(features("s", 7, 0, vec![1.0, 2.0]));
+    assert_eq!(f.counters.get(counters::UNKNOWN_VIEW), 2);
+    f.table.on_features(features("s", 1, 0, vec![1.0]));
+    assert_eq!(f.counters.get(counters::WRONG_DIM), 1);
+    let mut other = features("s", 1, 0, vec![1.0, 2.0]);
+    other.model_sha256 = "cd".into();
+    f.table.on_features(other);
+    assert_eq!(f.counters.get(counters::MODEL_MISMATCH), 1);
+    assert_eq!(f.table.missing("s").len(), 2);
+}
+
+#[test]
+fn too_many_sessions_are_refused() {
+    let mut f = fixture(None);
+    for i in 0..4 {
+        f.table.on_manifest(manifest(&format!("s{i}"), &[1]));
+    }
+    assert_eq!(f.table.on_manifest(manifest("s4", &[1])), None);
+    assert_eq!(f.table.on_features(features("s5", 0, 0, vec![1.0])), None);
+    assert_eq!(f.table.open_sessions(), 4);
+    assert_eq!(f.counters.get(counters::MANIFEST_REFUSED), 2);
+    // A known session still gets its input.
+    assert!(matches!(
+        f.table.on_features(features("s0", 0, 0, vec![1.0])),
+        Some(Action::Decide(_))
+    ));
+}
+
+#[test]
+fn a_session_decided_elsewhere_is_closed_here() {
+    let mut f = fixture(Some(Duration::from_secs(5)));
+    f.table.on_manifest(manifest("s", &[1, 1]));
+    f.table.on_decided("s");
+    assert_eq!(f.table.open_sessions(), 0);
+    assert!(f.table.is_finished("s"));
+    f.clock.advance(Duration::from_secs(600));
+    assert!(f.table.tick().is_empty(), "no requery, no timeout");
+    // Known as decided before its manifest came back: the manifest is late.
+    f.table.on_decided("t");
+    assert_eq!(f.table.on_manifest(manifest("t", &[1])), None);
+    assert_eq!(f.counters.get(counters::LATE), 1);
+    assert_eq!(f.table.open_sessions(), 0);
+}
