@@ -27,6 +27,9 @@ cargo build --workspace --bins --locked
 target_dir=$(cargo metadata --format-version 1 --no-deps --locked | python3 -c 'import json, sys; print(json.load(sys.stdin)["target_directory"])')
 urs="$target_dir/debug/urs"
 
+step "layering (cargo metadata: pure cores link no transport, node shells never each other)"
+cargo test -p urs-tests --test layering --locked
+
 step "cargo test"
 # A missing model fails the inference tests instead of skipping them, missing network
 # namespaces (not root) fail the multi-host tests, and a missing fake GigE camera the camera tests.

@@ -199,3 +199,22 @@ fn the_workspace_keeps_its_layers() {
         bad.join("\n")
     );
 }
+
+/// The walk itself sees edges: the `urs` binary reaches zenoh and every node shell, and a node
+/// shell reaches zenoh through the bus, so an empty list of violations means something.
+#[test]
+fn the_dependency_walk_sees_real_edges() {
+    let g = metadata();
+    let urs = g.reach("urs");
+    for n in NODES.iter().chain(["zenoh", "urs-bus"].iter()) {
+        assert!(urs.contains_key(*n), "urs should reach {n}");
+    }
+    let consensus = g.reach("urs-consensus");
+    assert_eq!(
+        consensus.get("zenoh").map(|p| p.contains(&"urs-bus".to_string())),
+        Some(true),
+        "consensus reaches zenoh through urs-bus: {:?}",
+        consensus.get("zenoh")
+    );
+    assert!(!g.reach("urs-protocol").contains_key("zenoh"));
+}
