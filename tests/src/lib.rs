@@ -158,12 +158,45 @@ pub async fn router_hub() -> (u16, urs_bus::zenoh::Session) {
 }
 
 /// A child process, killed and reaped when dropped (a failing test leaves nothing running).
-pub struct Proc(pub std::process::Child);
+pub struct Proc {
+    /// The process.
+    pub child: std::process::Child,
+}
+
+impl Proc {
+    /// Takes charge of a started process.
+    pub fn new(child: std::process::Child) -> Self {
+        Self { child }
+    }
+
+    /// Waits up to `timeout` for the process to exit on its own.
+    pub fn wait_exit(&mut self, timeout: std::time::Duration) -> Option<std::process::ExitStatus> {
+        let deadline = std::time::Instant::now() + timeout;
+        while std::time::Instant::now() < deadline {
+            if let Some(status) = self.child.try_wait().expect("try_wait") {
+                return Some(status);
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+        None
+    }
+
+    /// Asks the process to stop (SIGINT, as Ctrl-C) and waits up to `timeout` for it.
+    pub fn interrupt(&mut self, timeout: std::time::Duration) -> Option<std::process::ExitStatus> {
+        let ok = std::process::Command::new("kill")
+            .args(["-INT", &self.child.id().to_string()])
+            .status()
+            .expect("kill runs")
+            .success();
+        assert!(ok, "kill -INT failed");
+        self.wait_exit(timeout)
+    }
+}
 
 impl Drop for Proc {
     fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
+        let _ = self.child.kill();
+        let _ = self.child.wait();
     }
 }
 
@@ -171,7 +204,7 @@ impl Drop for Proc {
 pub fn spawn_logged(program: &Path, args: &[String], log: &Path, rust_log: &str) -> Proc {
     let file = std::fs::File::create(log)
         .unwrap_or_else(|e| panic!("cannot create {}: {e}", log.display()));
-    Proc(
+    Proc::new(
         std::process::Command::new(program)
             .args(args)
             .env("RUST_LOG", rust_log)

@@ -28,6 +28,16 @@ pub fn unavailable() -> Option<String> {
     }
 }
 
+/// Why the multi-host tests cannot run here (None: they can); with `URS_REQUIRE_NETNS` set, a
+/// reason is a failure instead of a skip.
+pub fn skip_reason() -> Option<String> {
+    let reason = unavailable()?;
+    if std::env::var_os("URS_REQUIRE_NETNS").is_some() {
+        panic!("{reason}");
+    }
+    Some(reason)
+}
+
 fn run(program: &str, args: &[&str]) -> Result<(), String> {
     let out = Command::new(program)
         .args(args)

@@ -196,7 +196,7 @@ async fn gige_camera_on_the_arm_to_a_decision() {
                 log_tails(logs)
             ),
             () = tokio::time::sleep(Duration::from_millis(200)) => {
-                if let Ok(Some(status)) = edge.0.try_wait() {
+                if let Ok(Some(status)) = edge.child.try_wait() {
                     assert!(
                         status.success(),
                         "camera-edge exited ({status}) before the session completed; logs:\n{}",
@@ -208,10 +208,10 @@ async fn gige_camera_on_the_arm_to_a_decision() {
     };
     let (status, out) = tokio::task::spawn_blocking(move || {
         let mut text = String::new();
-        if let Some(mut s) = edge.0.stdout.take() {
+        if let Some(mut s) = edge.child.stdout.take() {
             std::io::Read::read_to_string(&mut s, &mut text).unwrap();
         }
-        (edge.0.wait().unwrap(), text)
+        (edge.child.wait().unwrap(), text)
     })
     .await
     .unwrap();

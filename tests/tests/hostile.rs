@@ -104,6 +104,36 @@ fn camera_args(session: &str, extra: &[&str]) -> CameraConfig {
         .unwrap()
 }
 
+fn feature_key(session: &str, object: u32, view: u32) -> Key {
+    Key::Features {
+        cell: CELL.into(),
+        session: session.into(),
+        object,
+        view,
+    }
+}
+
+fn decision_key(session: &str) -> Key {
+    Key::Decision {
+        cell: CELL.into(),
+        session: session.into(),
+    }
+}
+
+fn manifest_key(session: &str) -> Key {
+    Key::Manifest {
+        cell: CELL.into(),
+        session: session.into(),
+    }
+}
+
+/// Publishes as the intruder does: the bus accepts it, the receivers must refuse it.
+async fn send<M: urs_protocol::Message>(bus: &urs_bus::zenoh::Session, key: &Key, message: &M) {
+    publish(bus, key, message)
+        .await
+        .unwrap_or_else(|e| panic!("publish on {key}: {e}"));
+}
+
 async fn finish(o: Observer) -> Observed {
     tokio::time::timeout(Duration::from_secs(90), o.finish())
         .await
@@ -223,29 +253,14 @@ async fn bad_input_is_refused_and_counted_while_the_session_completes() {
         .await
         .unwrap();
     // Features of a session that never gets a manifest.
-    publish(
+    send(
         &bad,
-        &Key::Features {
-            cell: CELL.into(),
-            session: "ghost".into(),
-            object: 0,
-            view: 0,
-        },
+        &feature_key("ghost", 0, 0),
         &features("ghost", 0, vec![1.0; 8]),
     )
-    .await
-    .unwrap();
+    .await;
     // A decision for a session nobody announced.
-    publish(
-        &bad,
-        &Key::Decision {
-            cell: CELL.into(),
-            session: "ghost2".into(),
-        },
-        &decision("ghost2", &[0], 1),
-    )
-    .await
-    .unwrap();
+    send(&bad, &decision_key("ghost2"), &decision("ghost2", &[0], 1)).await;
 
     // A session with an object out of the arm's reach (and whose features never come). Its
     // timeout error can come while the real sessions still run: listen for it from the start.
@@ -261,97 +276,44 @@ async fn bad_input_is_refused_and_counted_while_the_session_completes() {
         1,
         1,
     );
-    publish(
-        &bad,
-        &Key::Manifest {
-            cell: CELL.into(),
-            session: "reach".into(),
-        },
-        &reach,
-    )
-    .await
-    .unwrap();
+    send(&bad, &manifest_key("reach"), &reach).await;
     // A session whose decision names an object that does not exist.
     let phantom = manifest("phantom", &[pose(0.4, 0.0), pose(0.5, 0.0)], 1, 1);
-    publish(
-        &bad,
-        &Key::Manifest {
-            cell: CELL.into(),
-            session: "phantom".into(),
-        },
-        &phantom,
-    )
-    .await
-    .unwrap();
+    send(&bad, &manifest_key("phantom"), &phantom).await;
     // A session fed a feature vector of the wrong size between two good ones.
     let dims = manifest("dims", &[pose(0.4, 0.0), pose(0.5, 0.0)], 1, 1);
-    publish(
-        &bad,
-        &Key::Manifest {
-            cell: CELL.into(),
-            session: "dims".into(),
-        },
-        &dims,
-    )
-    .await
-    .unwrap();
+    send(&bad, &manifest_key("dims"), &dims).await;
     tokio::time::sleep(Duration::from_millis(200)).await;
-    publish(
+    send(
         &bad,
-        &Key::Decision {
-            cell: CELL.into(),
-            session: "reach".into(),
-        },
+        &decision_key("reach"),
         &decision("reach", &[0, 1, 2], 1),
     )
-    .await
-    .unwrap();
-    publish(
+    .await;
+    send(
         &bad,
-        &Key::Decision {
-            cell: CELL.into(),
-            session: "phantom".into(),
-        },
+        &decision_key("phantom"),
         &decision("phantom", &[0, 7], 1),
     )
-    .await
-    .unwrap();
-    publish(
+    .await;
+    send(
         &bad,
-        &Key::Features {
-            cell: CELL.into(),
-            session: "dims".into(),
-            object: 0,
-            view: 0,
-        },
+        &feature_key("dims", 0, 0),
         &features("dims", 0, vec![1.0; 8]),
     )
-    .await
-    .unwrap();
-    publish(
+    .await;
+    send(
         &bad,
-        &Key::Features {
-            cell: CELL.into(),
-            session: "dims".into(),
-            object: 1,
-            view: 0,
-        },
+        &feature_key("dims", 1, 0),
         &features("dims", 1, vec![1.0; 9]),
     )
-    .await
-    .unwrap();
-    publish(
+    .await;
+    send(
         &bad,
-        &Key::Features {
-            cell: CELL.into(),
-            session: "dims".into(),
-            object: 1,
-            view: 0,
-        },
+        &feature_key("dims", 1, 0),
         &features("dims", 1, vec![2.0; 8]),
     )
-    .await
-    .unwrap();
+    .await;
 
     // Meanwhile the real sessions run.
     let camera = local.peer().await.unwrap();
@@ -421,29 +383,9 @@ async fn bad_input_is_refused_and_counted_while_the_session_completes() {
     );
 
     // Replays of finished work change nothing.
-    publish(
-        &bad,
-        &Key::Decision {
-            cell: CELL.into(),
-            session: "main".into(),
-        },
-        &main_decision,
-    )
-    .await
-    .unwrap();
+    send(&bad, &decision_key("main"), &main_decision).await;
     let f = features("main", 0, vec![1.0; 1280]);
-    publish(
-        &bad,
-        &Key::Features {
-            cell: CELL.into(),
-            session: "main".into(),
-            object: 0,
-            view: 0,
-        },
-        &f,
-    )
-    .await
-    .unwrap();
+    send(&bad, &feature_key("main", 0, 0), &f).await;
 
     // The reach session's features never come: consensus gives up on it with a recorded error.
     // (The arm-bridge's refusal of the far pick travels on the same key.)

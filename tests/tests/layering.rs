@@ -211,7 +211,9 @@ fn the_dependency_walk_sees_real_edges() {
     }
     let consensus = g.reach("urs-consensus");
     assert_eq!(
-        consensus.get("zenoh").map(|p| p.contains(&"urs-bus".to_string())),
+        consensus
+            .get("zenoh")
+            .map(|p| p.contains(&"urs-bus".to_string())),
         Some(true),
         "consensus reaches zenoh through urs-bus: {:?}",
         consensus.get("zenoh")

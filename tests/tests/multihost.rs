@@ -14,39 +14,19 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Stdio};
+use std::process::Stdio;
 use std::sync::mpsc;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
 use urs_tests::netns::{self, Hosts};
-use urs_tests::{model_options, sample_dir, urs_bin, worker_options};
+use urs_tests::{model_options, sample_dir, urs_bin, worker_options, Proc};
 
 /// One topology at a time: the machine has two cores and the cases measure recovery, not speed.
 static SERIAL: Mutex<()> = Mutex::new(());
 
 const HOSTS: [&str; 7] = ["router", "cam", "w1", "w2", "cons", "arm", "obs"];
-
-fn skip_reason() -> Option<String> {
-    let reason = netns::unavailable()?;
-    if std::env::var_os("URS_REQUIRE_NETNS").is_some() {
-        panic!("{reason}");
-    }
-    Some(reason)
-}
-
-/// A component process, killed when dropped.
-struct Proc {
-    child: Child,
-}
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
 
 struct Cell {
     hosts: Hosts,
@@ -105,7 +85,13 @@ impl Cell {
         ]
     }
 
-    fn spawn(&mut self, name: &str, host: &str, args: &[String], stdout: bool) -> &mut Child {
+    fn spawn(
+        &mut self,
+        name: &str,
+        host: &str,
+        args: &[String],
+        stdout: bool,
+    ) -> &mut std::process::Child {
         let log_path = self.logs.path().join(format!("{name}.log"));
         let log = std::fs::OpenOptions::new()
             .create(true)
@@ -126,7 +112,7 @@ impl Cell {
             .stderr(log)
             .spawn()
             .unwrap();
-        self.procs.insert(name.to_string(), Proc { child });
+        self.procs.insert(name.to_string(), Proc::new(child));
         &mut self.procs.get_mut(name).unwrap().child
     }
 
@@ -376,7 +362,7 @@ fn check_complete(c: &Cell, sid: &str, seen: &Seen, objects: usize) {
 
 #[test]
 fn a_cell_across_hosts_survives_kills_link_cuts_and_restarts() {
-    if let Some(reason) = skip_reason() {
+    if let Some(reason) = netns::skip_reason() {
         eprintln!("skipped: {reason}");
         return;
     }
@@ -498,7 +484,7 @@ fn large_frames(dir: &Path, w: u32, h: u32) -> u64 {
 
 #[test]
 fn large_frames_cross_a_throttled_link_without_loss() {
-    if let Some(reason) = skip_reason() {
+    if let Some(reason) = netns::skip_reason() {
         eprintln!("skipped: {reason}");
         return;
     }
@@ -535,7 +521,7 @@ fn large_frames_cross_a_throttled_link_without_loss() {
 
 #[test]
 fn a_worker_that_joins_mid_session_takes_work_and_two_cameras_share_the_workers() {
-    if let Some(reason) = skip_reason() {
+    if let Some(reason) = netns::skip_reason() {
         eprintln!("skipped: {reason}");
         return;
     }

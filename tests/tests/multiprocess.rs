@@ -3,7 +3,7 @@
 #![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
 
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -11,20 +11,7 @@ use urs::args::camera::CameraArgs;
 use urs::cell::{args_from, ModelOptions, Observer};
 use urs_bus::{BusConfig, Clock, Counters, SystemClock};
 use urs_protocol::Decision;
-use urs_tests::{model_options, sample_dir, urs_bin, worker_options};
-
-/// A child process killed when dropped.
-struct Proc {
-    name: String,
-    child: Child,
-}
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
+use urs_tests::{model_options, sample_dir, urs_bin, worker_options, Proc};
 
 fn spawn(name: &str, args: &[String], logs: &Path) -> Proc {
     let log = std::fs::File::create(logs.join(format!("{name}.log"))).unwrap();
@@ -35,10 +22,7 @@ fn spawn(name: &str, args: &[String], logs: &Path) -> Proc {
         .stderr(log)
         .spawn()
         .unwrap();
-    Proc {
-        name: name.to_string(),
-        child,
-    }
+    Proc::new(child)
 }
 
 fn node(kind: &str, cell: &str, port: u16, extra: &[&str]) -> Vec<String> {
@@ -177,7 +161,7 @@ async fn nodes_as_processes_sort_the_sample_and_survive_a_killed_worker() {
                 // SIGKILL: no goodbye to Zenoh, the token vanishes with the TCP link.
                 p.child.kill().unwrap();
                 let _ = p.child.wait();
-                eprintln!("killed {}", p.name);
+                eprintln!("killed worker-a (pid {})", p.child.id());
             }
         }
     })

@@ -22,7 +22,7 @@
 use std::collections::BTreeSet;
 use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -36,7 +36,7 @@ use urs_protocol::{
     decode, ArmState, ArmStatus, Assignment, ClusteringSpec, Decision, EStop, Key, Method,
     ObjectSpec, Pose, SessionManifest,
 };
-use urs_tests::{model_options, sample_dir, urs_bin, workspace_root};
+use urs_tests::{model_options, sample_dir, urs_bin, workspace_root, Proc};
 
 /// One router and its processes at a time: the machine has two cores, and the tests measure
 /// what gets through, not speed.
@@ -159,43 +159,6 @@ fn client_config(dir: &Path, id: Identity) -> PathBuf {
 // ---------------------------------------------------------------------------------------------
 // Processes
 
-/// A process, killed when dropped.
-struct Proc {
-    child: Child,
-}
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-impl Proc {
-    /// Waits for the process to exit on its own.
-    fn wait_exit(&mut self, timeout: Duration) -> Option<ExitStatus> {
-        let deadline = Instant::now() + timeout;
-        while Instant::now() < deadline {
-            if let Some(status) = self.child.try_wait().unwrap() {
-                return Some(status);
-            }
-            std::thread::sleep(Duration::from_millis(50));
-        }
-        None
-    }
-
-    /// Asks the process to stop (SIGINT, as Ctrl-C) and waits for it.
-    fn interrupt(&mut self, timeout: Duration) -> Option<ExitStatus> {
-        let ok = Command::new("kill")
-            .args(["-INT", &self.child.id().to_string()])
-            .status()
-            .unwrap()
-            .success();
-        assert!(ok, "kill -INT failed");
-        self.wait_exit(timeout)
-    }
-}
-
 /// A router on a free loopback port with its certificates and configurations, and the logs of
 /// every process: removed after a passing test, kept (and named) after a failing one.
 struct Bed {
@@ -297,7 +260,7 @@ impl Bed {
             .stderr(log)
             .spawn()
             .unwrap();
-        self.procs.push((name.to_string(), Proc { child }));
+        self.procs.push((name.to_string(), Proc::new(child)));
         &mut self.procs.last_mut().unwrap().1
     }
 

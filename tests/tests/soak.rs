@@ -114,12 +114,12 @@ async fn sessions_back_to_back_lose_nothing_and_keep_memory_flat() {
             .unwrap();
         let out = tokio::task::spawn_blocking(move || {
             let mut camera = camera;
-            let out = camera.0.stdout.take().map(|mut s| {
+            let out = camera.child.stdout.take().map(|mut s| {
                 let mut text = String::new();
                 std::io::Read::read_to_string(&mut s, &mut text).unwrap();
                 text
             });
-            let status = camera.0.wait().unwrap();
+            let status = camera.child.wait().unwrap();
             (status, out.unwrap_or_default())
         })
         .await
@@ -136,7 +136,7 @@ async fn sessions_back_to_back_lose_nothing_and_keep_memory_flat() {
         rss.push(
             long_running
                 .iter()
-                .map(|(name, p)| (*name, rss_kb(p.0.id())))
+                .map(|(name, p)| (*name, rss_kb(p.child.id())))
                 .collect(),
         );
     }
