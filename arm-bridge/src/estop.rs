@@ -89,7 +89,7 @@ impl Bridge {
             self.estop_key()
         );
         let status = self.estop_status(ArmState::EmergencyStop, reason.to_string());
-        self.publish(&self.status_key, &status).await;
+        self.report_status(&status).await;
     }
 
     /// Reacts to a change of the emergency stop: an engaged stop halts the arm, is journalled
@@ -116,7 +116,7 @@ impl Bridge {
                     }
                 };
                 let status = self.estop_status(ArmState::EmergencyStop, detail);
-                self.publish(&self.status_key, &status).await;
+                self.report_status(&status).await;
                 Ok(false)
             }
             (None, true) => match self.journal.write(|j| j.record_estop(None)).await {
@@ -125,7 +125,7 @@ impl Bridge {
                     info!(arm = self.config.arm, "emergency stop reset");
                     let status =
                         self.estop_status(ArmState::Reset, "emergency stop reset".to_string());
-                    self.publish(&self.status_key, &status).await;
+                    self.report_status(&status).await;
                     Ok(true)
                 }
                 Err(e) => {
@@ -138,7 +138,7 @@ impl Bridge {
                         ArmState::EmergencyStop,
                         format!("reset not journalled ({e}); still stopped"),
                     );
-                    self.publish(&self.status_key, &status).await;
+                    self.report_status(&status).await;
                     Ok(false)
                 }
             },

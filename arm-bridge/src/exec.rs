@@ -29,6 +29,21 @@ async fn run_step(arm: &mut dyn Arm, step: &Step) -> Result<(), ArmError> {
 impl Bridge {
     /// Reports a session this bridge cannot execute (or finish) on its error key.
     pub(crate) async fn report_error(&self, sid: &str, reason: String) {
+        // Refused as a whole (when no command of it has a status): what the status queryable
+        // answers for the session.
+        self.book.record_refusal(
+            &ArmStatus {
+                session: sid.to_string(),
+                arm: self.config.arm.clone(),
+                seq: 0,
+                object: 0,
+                state: ArmState::Rejected,
+                sim_time_ms: self.arm.time_ms(),
+                detail: String::new(),
+                joints: self.arm.joints(),
+            },
+            &reason,
+        );
         let error = SessionError {
             session: sid.to_string(),
             cell: self.config.cell.clone(),
@@ -60,7 +75,7 @@ impl Bridge {
 
     async fn publish_status(&self, cmd: &ArmCommand, state: ArmState, detail: String) {
         let status = self.status(cmd, state, detail);
-        self.publish(&self.status_key, &status).await;
+        self.report_status(&status).await;
     }
 
     /// Executes one decision: every command not yet journalled, in order; stops at once, without
@@ -247,7 +262,7 @@ impl Bridge {
             detail: format!("{} commands", commands.len()),
             joints: self.arm.joints(),
         };
-        self.publish(&self.status_key, &status).await;
+        self.report_status(&status).await;
         info!(
             session = sid,
             commands = commands.len(),

@@ -16,13 +16,70 @@
 //! - `exec`: executes one decision, command by command, journalled.
 //! - `estop`: the emergency stop, journalled before it is acknowledged.
 //! - `view`: the viewpoint queryable for an arm-mounted camera.
-//! - [`pending`]: decisions waiting for their manifest, on the injected clock.
+//! - [`pending`]: decisions waiting for their manifest, manifests waiting for their decision, on
+//!   the injected clock.
+//! - `recover`: asking for what the bridge missed (see below).
+//! - [`status`]: the status queryable (see below).
+//!
+//! # Recovering what it missed
+//!
+//! A put published while this bridge (or the router) is down is lost for it, so it asks whoever
+//! serves sessions (consensus: the manifest and decision of every session it decided in the last
+//! `serve_decided_ms`; camera-edge: the manifest and state of the sessions it runs):
+//! - at start, when it has a journal file: `get urs/<cell>/session/*/**`; every decision served
+//!   with its manifest, whose session the journal holds neither as complete nor as accepted and
+//!   for which no [`urs_protocol::SessionError`] was served, is executed (a decision served
+//!   without its manifest waits for it as a live one does). Without a journal file nothing is
+//!   recovered at start: the bridge cannot know what a previous run executed;
+//! - when a decision comes whose manifest it does not know: `get urs/<cell>/session/<s>/manifest`,
+//!   while the decision waits its `manifest_wait_ms`;
+//! - when a manifest has been known for [`AWAIT_FIRST`] without a decision:
+//!   `get urs/<cell>/session/<s>/decision` and `.../error`, again after twice as long each time
+//!   (at most [`AWAIT_MAX`] apart), given up [`AWAIT_GIVE_UP`] after the manifest came, on the
+//!   injected clock.
+//!
+//! Every reply is decoded and checked by [`decode_keyed`]; only manifests, decisions and errors
+//! are read. Queries are bounded: [`recover::MAX_IN_FLIGHT`] at once, [`recover::QUERY_TIMEOUT`]
+//! each, [`recover::MAX_REPLIES`] replies, [`recover::MAX_REPLY_BYTES`] bytes and
+//! [`recover::MAX_SESSIONS`] sessions per query. Exactly once stays the journal's: a recovered
+//! decision for a session it holds as complete moves nothing.
+//!
+//! # The session's end, on query
+//!
+//! `get urs/<cell>/arm/<arm>/status?session=<id>` (the queryable is declared on
+//! `urs/<cell>/arm/<arm>/status`, so `urs/<cell>/arm/*/status?session=<id>` asks every arm of the
+//! cell) is answered with at most one [`urs_protocol::ArmStatus`], on key
+//! `urs/<cell>/arm/<arm>/status`, the session's latest:
+//! - `state: session_complete`: every command of the session is finished and journalled. This
+//!   is the status published at the end (`detail: "<n> commands"`), followed by
+//!   `, <k> rejected` when `k` of its commands were rejected (placed nothing); after a restart,
+//!   from the journal: `seq` 0, `object` 0, `detail: "complete (journal)"` (whether commands were
+//!   rejected is not journalled). Final.
+//! - `state: rejected`, `seq` 0, `object` 0, `detail: "refused: <reason>"`: the decision was
+//!   refused as a whole and nothing moved (it does not fit its manifest, the arm was
+//!   emergency-stopped, its manifest never came); the same reason went out as a
+//!   [`urs_protocol::SessionError`] on `urs/<cell>/session/<id>/error`. Not journalled: after a
+//!   restart such a session is unknown (no reply).
+//! - otherwise the latest status the bridge published about the session, in progress or
+//!   interrupted: `started`, `picked`, `done` (command `seq` of object `object`); `rejected`
+//!   (command `seq` refused, e.g. out of reach; the session goes on with the next one); `failed`
+//!   (command `seq` failed during motion; the session resumes at it after a restart or a reset of
+//!   the emergency stop); `emergency_stop` / `reset` (the stop engaged or was reset during the
+//!   session; it resumes after the reset).
+//! - after a restart, before it is resumed, a session the journal holds accepted and unfinished:
+//!   `started` (or `emergency_stop` when the bridge came up stopped), `seq` 0,
+//!   `detail: "accepted before a restart; <n> commands done"`.
+//! - no reply at all: the session is unknown to this bridge (never decided for this arm, or
+//!   forgotten: statuses of the last [`status::STATUS_SESSIONS`] sessions and the journal's
+//!   complete ids are kept), or the selector has no valid `session` parameter.
 
 pub mod drivers;
 mod durable;
 mod estop;
 mod exec;
 pub mod pending;
+pub mod recover;
+pub mod status;
 mod view;
 
 use std::time::Duration;
@@ -32,7 +89,9 @@ use tracing::{info, warn};
 use urs_bus::zenoh::Session;
 use urs_bus::{BusError, Counters, SharedClock, Shutdown};
 use urs_protocol::keys::select;
-use urs_protocol::{decode_keyed, Decision, InboundError, Key, SessionManifest};
+use urs_protocol::{
+    decode_keyed, ArmState, ArmStatus, Decision, InboundError, Key, SessionManifest,
+};
 
 pub use drivers::{Arm, ArmFuture, SimArm};
 pub use urs_arm::{
@@ -42,7 +101,9 @@ pub use urs_arm::{
 };
 
 use durable::Durable;
-use pending::{Manifests, Pending};
+use pending::{Awaiting, Manifests, Pending};
+use recover::{Asker, Recovered};
+use status::StatusBook;
 
 /// Errors of the arm-bridge node.
 #[derive(Debug, thiserror::Error)]
@@ -103,12 +164,31 @@ pub mod counters {
     pub const VIEWS_REFUSED: &str = "viewpoints_refused";
     /// Changes of the emergency stop the journal could not record (the bridge stays stopped).
     pub const ESTOP_NOT_JOURNALLED: &str = "estop_not_journalled";
+    /// Recovery queries sent (at start, for a missing manifest, for a missing decision).
+    pub const RECOVERY_QUERIES: &str = "recovery_queries";
+    /// Recovery replies dropped (over a bound, or not a manifest, decision or error).
+    pub const RECOVERY_DROPPED: &str = "recovery_replies_dropped";
+    /// Decisions recovered by a query and taken to execution.
+    pub const RECOVERED: &str = "decisions_recovered";
+    /// Recovered decisions not executed because an error was served for their session.
+    pub const RECOVERED_FAILED: &str = "decisions_recovered_with_error";
 }
 
 /// Manifests remembered for decisions that come later.
 const KNOWN_MANIFESTS: usize = 1024;
 /// Decisions that may wait for their manifest at once.
 const WAITING_DECISIONS: usize = 64;
+/// How long a manifest is known without a decision before the bridge asks for the decision.
+pub const AWAIT_FIRST: Duration = Duration::from_secs(10);
+/// The longest time between two asks for a missing decision.
+pub const AWAIT_MAX: Duration = Duration::from_secs(60);
+/// How long after its manifest the bridge stops asking for a session's decision.
+pub const AWAIT_GIVE_UP: Duration = Duration::from_secs(30 * 60);
+/// Sessions asked for at most per tick.
+const ASK_PER_TICK: usize = 4;
+
+/// The session named by an emergency stop before the bridge worked on any.
+const IDLE: &str = "idle";
 
 /// The simulated arm of a configuration, at the planner's home.
 pub fn sim_arm(config: &ArmConfig) -> Result<SimArm, ConfigError> {
@@ -131,6 +211,8 @@ struct Bridge {
     last_session: String,
     command_key: Key,
     status_key: Key,
+    /// What the status queryable answers.
+    book: StatusBook,
 }
 
 impl Bridge {
@@ -142,6 +224,14 @@ impl Bridge {
         {
             warn!(arm = self.config.arm, %key, "not published: {e}");
         }
+    }
+
+    /// Records a status for the status queryable, then publishes it.
+    async fn report_status(&self, status: &ArmStatus) {
+        if status.session != IDLE {
+            self.book.record(status);
+        }
+        self.publish(&self.status_key, status).await;
     }
 
     /// Executes every session the journal holds unfinished, at its first unfinished command,
@@ -239,6 +329,47 @@ pub async fn run(
         .map_err(zerr("declare queryable", vk.clone()))?;
     // A bridge that went down stopped comes up stopped: the journal's state is the first one.
     let journalled_stop = journal.get().estop().map(str::to_string);
+    let book = StatusBook::new(&arm_id);
+    for id in journal.get().complete_ids() {
+        book.mark_complete(id);
+    }
+    for (_, d) in journal.get().unfinished() {
+        book.record(&ArmStatus {
+            session: d.session.clone(),
+            arm: arm_id.clone(),
+            seq: 0,
+            object: 0,
+            state: if journalled_stop.is_some() {
+                ArmState::EmergencyStop
+            } else {
+                ArmState::Started
+            },
+            sim_time_ms: arm.time_ms(),
+            detail: format!(
+                "accepted before a restart; {} commands done",
+                journal.get().done_count(&d.session)
+            ),
+            joints: arm.joints(),
+        });
+    }
+    let sk = Key::ArmStatus {
+        cell: cell.clone(),
+        arm: arm_id.clone(),
+    }
+    .to_string();
+    let _status_queryable = {
+        let (book, key) = (book.clone(), sk.clone());
+        session
+            .declare_queryable(&sk)
+            .callback(move |q| status::answer(&q, &key, &book))
+            .await
+            .map_err(zerr("declare queryable", sk.clone()))?
+    };
+    let (asker, mut recovered) = Asker::new(session.clone(), counters.clone());
+    if config.journal.is_some() {
+        // What was decided while this bridge was down (served by consensus for a while).
+        asker.ask(select::open_sessions(&cell));
+    }
     let (stop_tx, stop) = watch::channel(journalled_stop.clone());
     let _listener = AbortOnDrop(tokio::spawn(estop::listen(
         estop_sub,
@@ -279,7 +410,8 @@ pub async fn run(
         journal,
         stop,
         stopped: journalled_stop.is_some(),
-        last_session: String::from("idle"),
+        last_session: String::from(IDLE),
+        book: book.clone(),
     };
     if let Some(reason) = journalled_stop {
         bridge.come_up_stopped(&reason).await;
@@ -287,6 +419,7 @@ pub async fn run(
     let mut known = Manifests::new(KNOWN_MANIFESTS);
     let manifest_wait = Duration::from_millis(bridge.config.manifest_wait_ms);
     let mut waiting = Pending::new(manifest_wait, WAITING_DECISIONS);
+    let mut awaiting = Awaiting::new(AWAIT_FIRST, AWAIT_MAX, AWAIT_GIVE_UP, KNOWN_MANIFESTS);
     let mut tick = tokio::time::interval(Duration::from_millis(100));
     info!(cell, arm = arm_id, "arm-bridge ready");
     // Sessions a previous run accepted and did not finish: resumed now, from the journal, without
@@ -312,21 +445,34 @@ pub async fn run(
             s = manifests.recv_async() => {
                 let Ok(s) = s else { break };
                 if let Some(m) = bridge.inbound_manifest(&s) {
-                    known.insert(m);
+                    bridge.learn_manifest(m, &mut known, &mut awaiting, clock.monotonic());
                     ready.extend(waiting.ready(&known));
                 }
             }
             s = decisions.recv_async() => {
                 let Ok(s) = s else { break };
                 if let Some(d) = bridge.inbound_decision(&s) {
-                    if known.contains(&d.session) {
-                        ready.push(d);
-                    } else if !waiting.push(d, clock.monotonic()) {
-                        bridge.counters.incr(counters::UNKNOWN_SESSION);
-                    }
+                    awaiting.remove(&d.session);
+                    bridge.take_decision(d, &known, &mut waiting, &asker, clock.monotonic(), &mut ready);
                 }
             }
+            b = recovered.recv() => {
+                let Some(b) = b else { break };
+                bridge.take_recovered(b, &mut known, &mut waiting, &mut awaiting, &asker, clock.monotonic(), &mut ready);
+            }
             _ = tick.tick() => {
+                for sid in awaiting.due(clock.monotonic(), ASK_PER_TICK) {
+                    if bridge.journal.get().is_complete(&sid) || bridge.journal.get().is_accepted(&sid) {
+                        awaiting.remove(&sid);
+                        continue;
+                    }
+                    for key in [
+                        Key::Decision { cell: cell.clone(), session: sid.clone() },
+                        Key::SessionError { cell: cell.clone(), session: sid.clone() },
+                    ] {
+                        asker.ask(key.to_string());
+                    }
+                }
                 for d in waiting.expire(clock.monotonic()) {
                     bridge.counters.incr(counters::UNKNOWN_SESSION);
                     let reason = format!("decision for session {} whose manifest is unknown; not executed", d.session);
@@ -350,6 +496,102 @@ pub async fn run(
 }
 
 impl Bridge {
+    /// Remembers a manifest (live or recovered); its decision is awaited unless the journal
+    /// already holds the session.
+    fn learn_manifest(
+        &self,
+        m: SessionManifest,
+        known: &mut Manifests,
+        awaiting: &mut Awaiting,
+        now: Duration,
+    ) {
+        let j = self.journal.get();
+        if !(j.is_complete(&m.session) || j.is_accepted(&m.session)) {
+            awaiting.insert(&m.session, now);
+        }
+        known.insert(m);
+    }
+
+    /// A decision (live or recovered): ready when its manifest is known, else waiting for it
+    /// while the manifest is asked for.
+    fn take_decision(
+        &self,
+        d: Decision,
+        known: &Manifests,
+        waiting: &mut Pending,
+        asker: &Asker,
+        now: Duration,
+        ready: &mut Vec<Decision>,
+    ) {
+        if known.contains(&d.session) {
+            ready.push(d);
+            return;
+        }
+        let key = Key::Manifest {
+            cell: self.config.cell.clone(),
+            session: d.session.clone(),
+        };
+        if waiting.push(d, now) {
+            if !asker.ask(key.to_string()) {
+                warn!(%key, "too many recovery queries in flight; waiting for the manifest to be published");
+            }
+        } else {
+            self.counters.incr(counters::UNKNOWN_SESSION);
+        }
+    }
+
+    /// What a recovery query brought: its manifests remembered, its decisions taken unless the
+    /// journal holds their session (complete, or accepted and resumed from the journal) or an
+    /// error was served for it.
+    #[allow(clippy::too_many_arguments)]
+    fn take_recovered(
+        &self,
+        b: Recovered,
+        known: &mut Manifests,
+        waiting: &mut Pending,
+        awaiting: &mut Awaiting,
+        asker: &Asker,
+        now: Duration,
+        ready: &mut Vec<Decision>,
+    ) {
+        for sid in &b.errors {
+            awaiting.remove(sid);
+        }
+        for m in b.manifests {
+            if self.journal.get().is_complete(&m.session) || known.contains(&m.session) {
+                continue;
+            }
+            self.learn_manifest(m, known, awaiting, now);
+        }
+        ready.extend(waiting.ready(known));
+        for d in b.decisions {
+            awaiting.remove(&d.session);
+            let j = self.journal.get();
+            if j.is_complete(&d.session) || j.is_accepted(&d.session) {
+                continue;
+            }
+            if b.errors.contains(&d.session) {
+                self.counters.incr(counters::RECOVERED_FAILED);
+                warn!(
+                    session = d.session,
+                    selector = b.selector,
+                    "recovered decision not executed: an error was served for its session"
+                );
+                continue;
+            }
+            if waiting.contains(&d.session) || ready.iter().any(|r| r.session == d.session) {
+                continue;
+            }
+            info!(
+                session = d.session,
+                selector = b.selector,
+                "decision recovered"
+            );
+            self.counters.incr(counters::RECOVERED);
+            self.take_decision(d, known, waiting, asker, now, ready);
+        }
+    }
+
     /// A manifest from a sample, or `None` (counted) when it does not decode or fit its key.
     fn inbound_manifest(&self, s: &urs_bus::zenoh::sample::Sample) -> Option<SessionManifest> {
         match self.inbound(s)? {
@@ -377,7 +619,12 @@ fn inbound(
     counters: &Counters,
     s: &urs_bus::zenoh::sample::Sample,
 ) -> Option<urs_protocol::Inbound> {
-    match decode_keyed(s.key_expr().as_str(), &s.payload().to_bytes()) {
+    decode(counters, s.key_expr().as_str(), &s.payload().to_bytes())
+}
+
+/// [`inbound`] of a key and its payload (a sample's, or a query reply's).
+fn decode(counters: &Counters, key: &str, payload: &[u8]) -> Option<urs_protocol::Inbound> {
+    match decode_keyed(key, payload) {
         Ok((_, m)) => Some(m),
         Err(e @ InboundError::Mismatch { .. }) => {
             counters.incr(counters::INVALID);

@@ -1,5 +1,7 @@
 //! Decisions that came before their session's manifest wait here for it, a bounded time on the
-//! injected clock; and the manifests the bridge knows, the newest [`Manifests::new`]`(cap)`.
+//! injected clock; the manifests the bridge knows, the newest [`Manifests::new`]`(cap)`; and the
+//! sessions whose manifest came without a decision yet ([`Awaiting`]), asked for again now and
+//! then.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::time::Duration;
@@ -85,6 +87,11 @@ impl Pending {
         self.take(|_, since| now.saturating_sub(since) > wait)
     }
 
+    /// Whether a decision of a session waits.
+    pub fn contains(&self, session: &str) -> bool {
+        self.waiting.iter().any(|(d, _)| d.session == session)
+    }
+
     /// Decisions waiting.
     pub fn len(&self) -> usize {
         self.waiting.len()
@@ -102,6 +109,95 @@ impl Pending {
             .partition(|(d, since)| pick(d, *since));
         self.waiting = kept;
         taken.into_iter().map(|(d, _)| d).collect()
+    }
+}
+
+/// Sessions whose manifest is known and whose decision has not come: each is due to be asked for
+/// again `first` after its manifest came, then after twice as long each time up to `max`, and is
+/// given up `give_up` after its manifest came; at most `cap` at once (the oldest given up first).
+#[derive(Debug)]
+pub struct Awaiting {
+    /// Session -> (manifest seen at, next ask at, interval).
+    sessions: BTreeMap<String, (Duration, Duration, Duration)>,
+    order: VecDeque<String>,
+    first: Duration,
+    max: Duration,
+    give_up: Duration,
+    cap: usize,
+}
+
+impl Awaiting {
+    /// Asks first after `first`, then backs off to `max`, gives up after `give_up`; `cap` sessions.
+    pub fn new(first: Duration, max: Duration, give_up: Duration, cap: usize) -> Self {
+        Self {
+            sessions: BTreeMap::new(),
+            order: VecDeque::new(),
+            first,
+            max: max.max(first),
+            give_up,
+            cap: cap.max(1),
+        }
+    }
+
+    /// A session whose manifest came at `now` (a session already awaited keeps its times).
+    pub fn insert(&mut self, session: &str, now: Duration) {
+        if self.sessions.contains_key(session) {
+            return;
+        }
+        self.sessions
+            .insert(session.to_string(), (now, now + self.first, self.first));
+        self.order.push_back(session.to_string());
+        while self.order.len() > self.cap {
+            if let Some(old) = self.order.pop_front() {
+                self.sessions.remove(&old);
+            }
+        }
+    }
+
+    /// The session's decision (or its end) came: no more asking.
+    pub fn remove(&mut self, session: &str) {
+        if self.sessions.remove(session).is_some() {
+            self.order.retain(|s| s != session);
+        }
+    }
+
+    /// The sessions due to be asked for at `now`, at most `max_n` (each then due again after
+    /// its doubled interval); the sessions past `give_up` are forgotten.
+    pub fn due(&mut self, now: Duration, max_n: usize) -> Vec<String> {
+        let give_up = self.give_up;
+        let expired: Vec<String> = self
+            .sessions
+            .iter()
+            .filter(|(_, (since, _, _))| now.saturating_sub(*since) > give_up)
+            .map(|(s, _)| s.clone())
+            .collect();
+        for s in &expired {
+            self.remove(s);
+        }
+        let mut due = Vec::new();
+        for s in &self.order {
+            if due.len() >= max_n {
+                break;
+            }
+            if let Some((_, next, interval)) = self.sessions.get_mut(s) {
+                if now >= *next {
+                    *interval = (*interval * 2).min(self.max);
+                    *next = now + *interval;
+                    due.push(s.clone());
+                }
+            }
+        }
+        due
+    }
+
+    /// Sessions awaited.
+    pub fn len(&self) -> usize {
+        self.sessions.len()
+    }
+
+    /// Whether none is awaited.
+    pub fn is_empty(&self) -> bool {
+        self.sessions.is_empty()
     }
 }
 
@@ -179,5 +275,39 @@ mod tests {
             known.insert(manifest(s));
         }
         assert!(!known.contains("a") && known.contains("b") && known.contains("c"));
+    }
+
+    #[test]
+    fn awaited_sessions_are_asked_with_backoff_then_given_up() {
+        let clock = ManualClock::new(0);
+        let s = Duration::from_secs;
+        let mut a = Awaiting::new(s(10), s(40), s(100), 8);
+        a.insert("x", clock.monotonic());
+        assert!(a.due(clock.monotonic(), 8).is_empty());
+        clock.advance(s(10));
+        assert_eq!(a.due(clock.monotonic(), 8), ["x"]);
+        assert!(a.due(clock.monotonic(), 8).is_empty());
+        clock.advance(s(19));
+        assert!(a.due(clock.monotonic(), 8).is_empty(), "backed off to 20 s");
+        clock.advance(s(1));
+        assert_eq!(a.due(clock.monotonic(), 8), ["x"]);
+        clock.advance(s(40));
+        assert_eq!(a.due(clock.monotonic(), 8), ["x"], "at most 40 s apart");
+        clock.advance(s(40));
+        assert!(
+            a.due(clock.monotonic(), 8).is_empty(),
+            "given up after 100 s"
+        );
+        assert!(a.is_empty());
+        a.insert("y", clock.monotonic());
+        a.remove("y");
+        clock.advance(s(10));
+        assert!(a.due(clock.monotonic(), 8).is_empty());
+        for i in 0..10 {
+            a.insert(&format!("z{i}"), clock.monotonic());
+        }
+        assert_eq!(a.len(), 8);
+        clock.advance(s(10));
+        assert_eq!(a.due(clock.monotonic(), 3), ["z2", "z3", "z4"]);
     }
 }

@@ -130,6 +130,17 @@ async fn wait_for(seen: &Arc<Mutex<Seen>>, what: &str, secs: u64, f: impl Fn(&Se
     }
 }
 
+async fn wait_until(what: &str, secs: u64, f: impl Fn() -> bool) {
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(secs);
+    while !f() {
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "timed out waiting for {what}"
+        );
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+}
+
 async fn open_session() -> Session {
     let port = urs_bus::free_loopback_port().unwrap();
     urs_bus::open(&BusConfig::loopback_hub(port)).await.unwrap()
@@ -982,8 +993,13 @@ async fn a_decision_waits_for_its_manifest_on_the_injected_clock() {
         shutdown,
     ));
     tokio::time::sleep(Duration::from_millis(200)).await;
-    // A decision whose manifest has not come: it waits (5 s on the bridge's clock).
+    // A decision whose manifest has not come: it waits (5 s on the bridge's clock), and the
+    // bridge asks for the manifest (nobody serves it here).
     send_decision(&session, "late", 1, 1).await;
+    wait_until("the manifest asked for", 10, || {
+        c.get(counters::RECOVERY_QUERIES) == 1
+    })
+    .await;
     clock.advance(Duration::from_millis(4_900));
     // Another session runs meanwhile (the bridge's loop turns, its ticks read the clock).
     start_session(&session, "other", &[pose(0.4, 0.0, 0.0)], 1).await;

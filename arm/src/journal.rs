@@ -414,6 +414,11 @@ impl Journal {
         self.complete.contains(session)
     }
 
+    /// The finished sessions remembered (the last [`Limits::keep_complete`]), oldest first.
+    pub fn complete_ids(&self) -> impl Iterator<Item = &str> {
+        self.complete_order.iter().map(String::as_str)
+    }
+
     /// Records that the emergency stop engaged (`Some(reason)`) or was reset (`None`), synced
     /// before it returns: the bridge acknowledges a stop only once this is done, and a bridge
     /// restarted on this journal comes up in the same state.

@@ -192,8 +192,20 @@ pub struct CameraConfig {
     pub worker_wait_ms: u64,
     /// After the last acknowledgement, wait this long for the session's decision (or error),
     /// serving the session's state to a consensus that restarts meanwhile, milliseconds (0:
-    /// return at once; default 60000).
+    /// return at once, the session's end unknown: reported failed, timed out; default 60000).
     pub decision_wait_ms: u64,
+    /// After the decision, wait this long for the arm-bridge's `session_complete` (or a
+    /// failure), still serving the session's state, milliseconds; past it the session fails as
+    /// timed out, and a `SessionError` says so (default 600000).
+    pub execution_wait_ms: u64,
+    /// While waiting, ask the cell (consensus for the decision, the arm-bridges for the
+    /// session's latest status) this often, milliseconds: what went out while the router was
+    /// down is lost (default 2000).
+    pub query_interval_ms: u64,
+    /// The folder of the crash-safe record of open sessions (`<dir>/<cell>/<session>.open`,
+    /// fsync'd), settled by the next start after a crash. Default: none (no record; `urs node
+    /// camera-edge` defaults to `$XDG_STATE_HOME/urs/camera-edge`).
+    pub state_dir: Option<PathBuf>,
     /// Node roles that must be present before the manifest is published (default: consensus,
     /// arm-bridge).
     pub require: Vec<String>,
@@ -229,6 +241,9 @@ impl Default for CameraConfig {
             max_attempts: 5,
             worker_wait_ms: 30_000,
             decision_wait_ms: 60_000,
+            execution_wait_ms: 600_000,
+            query_interval_ms: 2_000,
+            state_dir: None,
             require: vec!["consensus".into(), "arm-bridge".into()],
             max_buffer_mb: 1024,
         }

@@ -1,6 +1,6 @@
 //! The dispatcher as a pure state machine: which worker gets which frame, acknowledgements, and
 //! re-dispatch when a worker is lost or an ack does not come in time. Time comes from an injected
-//! monotonic [`Clock`], so every rule is tested in simulated time; the session loop
+//! monotonic [`Clock`](urs_core::Clock), so every rule is tested in simulated time; the session loop
 //! ([`crate::session`]) only feeds it the bus's events and publishes what it assigns.
 
 use std::collections::{BTreeMap, BTreeSet, VecDeque};

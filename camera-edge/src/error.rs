@@ -52,6 +52,9 @@ pub enum EdgeError {
         #[source]
         source: DispatchError,
     },
+    /// The state folder (the record of open sessions) cannot be used.
+    #[error(transparent)]
+    State(#[from] crate::record::RecordError),
     /// A blocking task (loading, decoding, localisation, capture) died.
     #[error("blocking task: {0}")]
     Task(#[from] tokio::task::JoinError),

@@ -18,12 +18,16 @@
 //! - [`prepare`]: the session's manifest and frames, from a folder or a camera (off the runtime);
 //! - [`dispatch`]: which worker gets which frame, acks and re-dispatch (pure, clock injected);
 //! - [`session`]: the session on the bus; [`state`]: its state served to a late consensus;
+//! - [`lifecycle`]: a session's end (executed only on the arm-bridge's `session_complete`);
+//! - [`record`]: the crash-safe record of open sessions, for a restart to settle;
 //! - [`viewpoints`]: the arm-mounted plan (asks the arm-bridge for each viewpoint).
 
 pub mod config;
 pub mod dispatch;
 mod error;
+pub mod lifecycle;
 pub mod prepare;
+pub mod record;
 pub mod session;
 pub mod state;
 pub mod viewpoints;
@@ -35,11 +39,15 @@ use urs_core::{SharedClock, SystemClock};
 pub use config::{BackgroundModel, CameraConfig, GridLayout, Plan, PoseConfig, PoseSource};
 pub use dispatch::{DispatchError, DispatchLimits, Dispatcher};
 pub use error::EdgeError;
+pub use lifecycle::{End, Failure, Lifecycle, Outcome, Phase};
 pub use prepare::{
     located_poses, open_camera, prepare_from_config, prepare_live, prepare_session,
     prepare_session_with, PreparedSession,
 };
-pub use session::{run_session, run_session_with_clock, DispatchReport};
+pub use record::{RecordError, StateDir};
+pub use session::{
+    recover_open_sessions, run_session, run_session_with_clock, DispatchReport, Recovered,
+};
 
 /// The role camera-edge announces its configuration under.
 pub const ROLE: &str = "camera-edge";
@@ -58,10 +66,33 @@ pub mod counters {
     pub const BAD_ACKS: &str = "bad_acks";
     /// Frames sent again because a worker asked for one it had received damaged.
     pub const RESENT: &str = "frames_resent_on_request";
+    /// Samples on a session's decision, error or arm-status keys that could not be decoded (or
+    /// broke the protocol's rules): ignored, they do not move the session on.
+    pub const BAD_OUTCOMES: &str = "bad_outcome_samples";
+    /// Times the cell was asked for a session's end (decision, arm status).
+    pub const END_QUERIES: &str = "end_queries";
 }
 
-/// Opens a Zenoh session, announces the effective configuration, builds the session `plan` says
-/// and runs it to the last acknowledgement (`urs node camera-edge`).
+/// The exit status of `urs node camera-edge` for a session that ran: 0 when it was executed,
+/// [`EXIT_FAILED`] when it failed, [`EXIT_TIMED_OUT`] when camera-edge's own deadline passed
+/// (no decision, or no `session_complete`, in time). Anything that stops camera-edge from
+/// running the session (a bad configuration, the bus, a dispatch that gave up) exits 1.
+pub fn exit_code(report: &DispatchReport) -> i32 {
+    match (report.outcome, report.failure) {
+        (Outcome::Executed, _) => 0,
+        (Outcome::Failed, Some(Failure::Timeout)) => EXIT_TIMED_OUT,
+        (Outcome::Failed, _) => EXIT_FAILED,
+    }
+}
+
+/// Exit status of a session that failed (a session error, the arm refused or failed).
+pub const EXIT_FAILED: i32 = 2;
+/// Exit status of a session whose end did not come before camera-edge's deadline.
+pub const EXIT_TIMED_OUT: i32 = 3;
+
+/// Opens a Zenoh session, announces the effective configuration, settles the sessions a dead
+/// camera-edge left open ([`recover_open_sessions`], with a state folder), builds the session
+/// `plan` says and runs it to its end (`urs node camera-edge`).
 pub async fn serve(
     bus: &urs_bus::BusConfig,
     config: &CameraConfig,
@@ -75,8 +106,14 @@ pub async fn serve(
     config.session = Some(sid.clone());
     let _announced =
         urs_bus::announce_config(&session, &config.cell, ROLE, &sid, &config, &counters).await?;
+    let recovered = recover_open_sessions(&session, &config, &counters, &clock).await?;
     let prepared = prepare_live(&session, &config, &clock, &counters).await?;
-    let report = run_session_with_clock(&session, &prepared, &config, &counters, clock).await;
+    let report = run_session_with_clock(&session, &prepared, &config, &counters, clock)
+        .await
+        .map(|mut r| {
+            r.recovered = recovered;
+            r
+        });
     // Close cleanly so the last frames leave before the process exits.
     if let Err(e) = session.close().await {
         warn!("closing the zenoh session: {e}");

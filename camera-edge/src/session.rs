@@ -1,9 +1,20 @@
 //! One session on the bus: subscribe to its results, publish the manifest once the required
-//! roles are present, hand the frames out as the [`Dispatcher`] says, and serve the session's
-//! state until its decision comes (or the wait ends).
+//! roles are present, hand the frames out as the [`Dispatcher`] says, then follow the session to
+//! its end (see [`crate::lifecycle`]): executed when the arm-bridge reports `session_complete`
+//! for it, failed on a `SessionError`, an arm `rejected`/`failed` of it, or camera-edge's own
+//! deadlines. Its state is served until that end. While it waits, camera-edge also asks (every
+//! `query_interval_ms`) consensus for the decision and the arm-bridge for the session's end, since
+//! a message published while the router is down is lost.
+//!
+//! With a state folder ([`CameraConfig::state_dir`]) the session is recorded as open before its
+//! manifest goes out and the record removed at its end; a restarted camera-edge settles the
+//! sessions a dead one left open ([`recover_open_sessions`]).
 
 use std::collections::BTreeMap;
 use std::time::Duration;
+
+use tokio::sync::mpsc;
+use tracing::error;
 
 use tracing::{debug, info, warn};
 use urs_bus::zenoh::handlers::FifoChannelHandler;
@@ -14,14 +25,22 @@ use urs_bus::zenoh::Session;
 use urs_bus::{publish_with_retry, BusError, Counters};
 use urs_core::{SharedClock, SystemClock};
 use urs_protocol::keys::select;
-use urs_protocol::{decode_keyed, Inbound, Key, ViewRef};
+use urs_protocol::{decode_keyed, ErrorCode, Inbound, Key, SessionError, ViewRef};
 
 use crate::config::CameraConfig;
 use crate::counters;
 use crate::dispatch::{DispatchLimits, Dispatcher};
+use crate::lifecycle::{End, Failure, Lifecycle, Outcome, Phase};
 use crate::prepare::PreparedSession;
+use crate::record::{OpenRecord, OpenSession, StateDir};
 use crate::state::{answer_query, SessionStore};
 use crate::EdgeError;
+
+/// The stage camera-edge's session errors name.
+pub const STAGE: &str = "camera-edge";
+
+/// The reason of the error a restarted camera-edge publishes for a session a dead one left open.
+pub const RESTARTED: &str = "camera-edge restarted mid-session; run the batch again";
 
 /// How often the dispatcher looks at its timeouts.
 const TICK: Duration = Duration::from_millis(50);
@@ -43,14 +62,56 @@ pub struct DispatchReport {
     pub per_worker: BTreeMap<String, u64>,
     /// From the manifest to the last acknowledgement, milliseconds.
     pub elapsed_ms: u64,
-    /// Whether the session's decision was seen (false when it failed, or with
-    /// `decision_wait_ms` 0).
+    /// Whether the session's decision was seen (or the arm worked on it).
     pub decided: bool,
+    /// How the session ended: `executed` only when the arm-bridge reported `session_complete`
+    /// for it; otherwise `failed`.
+    pub outcome: Outcome,
+    /// `outcome == executed`.
+    pub executed: bool,
+    /// What made it fail (none when executed): `session_error`, `arm_rejected`, `arm_failed`,
+    /// `timeout` (camera-edge's own deadline), `restarted`.
+    pub failure: Option<Failure>,
+    /// Why it failed, in words (empty when executed).
+    pub reason: String,
+    /// Where the session got to (`executed` or `failed` at the end).
+    pub phase: Phase,
+    /// Sessions a previous camera-edge left open (it died), settled at start.
+    pub recovered: Vec<Recovered>,
     /// Queries for the session's state answered (each one a consensus catching up).
     pub state_queries: u64,
     /// Frames a worker asked for again (it had received them damaged), answered from the
     /// session's buffer.
     pub frames_resent: u64,
+}
+
+/// A session a dead camera-edge left open, and what its restart made of it.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Recovered {
+    /// Session id.
+    pub session: String,
+    /// Executed (the cell finished it meanwhile) or failed (failed loudly now).
+    pub outcome: Outcome,
+    /// What made it fail.
+    pub failure: Option<Failure>,
+    /// Why, in words.
+    pub reason: String,
+    /// Whether a `SessionError` was published for it.
+    pub error_published: bool,
+}
+
+impl DispatchReport {
+    /// Copies the session's end into the report.
+    fn set_end(&mut self, lifecycle: &Lifecycle) {
+        self.decided = lifecycle.decided();
+        self.phase = lifecycle.phase();
+        if let Some(end) = lifecycle.end() {
+            self.outcome = end.outcome;
+            self.executed = end.outcome == Outcome::Executed;
+            self.failure = end.failure;
+            self.reason = end.reason.clone();
+        }
+    }
 }
 
 type Sub = Subscriber<FifoChannelHandler<Sample>>;
@@ -62,6 +123,7 @@ struct Subscriptions {
     rejected: Sub,
     decisions: Sub,
     errors: Sub,
+    arm: Sub,
     workers: Sub,
     state: Queryable<FifoChannelHandler<Query>>,
 }
@@ -98,6 +160,7 @@ async fn subscribe(session: &Session, cell: &str, sid: &str) -> Result<Subscript
             .map_err(zenoh_error("queryable", &state_key))?,
         decisions: subscriber(session, &decision_key).await?,
         errors: subscriber(session, &error_key).await?,
+        arm: subscriber(session, &select::arm_status(cell)).await?,
         workers: session
             .liveliness()
             .declare_subscriber(&workers_key)
@@ -117,6 +180,8 @@ struct Run<'a> {
     dispatcher: Dispatcher,
     store: SessionStore,
     report: DispatchReport,
+    lifecycle: Lifecycle,
+    asker: Asker,
 }
 
 impl Run<'_> {
@@ -251,11 +316,18 @@ impl Run<'_> {
         Ok(())
     }
 
-    /// Dispatches until every frame is acknowledged.
+    /// A sample on the session's decision or error key, or an arm's status: it moves the
+    /// session on only if it decodes, validates and is about this session.
+    fn on_outcome(&mut self, key: &str, bytes: &[u8]) {
+        on_outcome(&mut self.lifecycle, self.counters, key, bytes);
+    }
+
+    /// Dispatches until every frame is acknowledged (or the session ends before that: a
+    /// session error).
     async fn dispatch(&mut self, subs: &Subscriptions) -> Result<(), EdgeError> {
         let mut tick = tokio::time::interval(TICK);
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-        while !self.dispatcher.is_done() {
+        while !self.dispatcher.is_done() && !self.lifecycle.is_over() {
             self.send_assigned().await?;
             tokio::select! {
                 token = subs.workers.recv_async() => {
@@ -270,6 +342,18 @@ impl Run<'_> {
                     let Ok(s) = s else { break };
                     self.on_result(&s);
                 }
+                s = subs.decisions.recv_async() => {
+                    let Ok(s) = s else { break };
+                    self.on_outcome(s.key_expr().as_str(), &s.payload().to_bytes());
+                }
+                s = subs.errors.recv_async() => {
+                    let Ok(s) = s else { break };
+                    self.on_outcome(s.key_expr().as_str(), &s.payload().to_bytes());
+                }
+                s = subs.arm.recv_async() => {
+                    let Ok(s) = s else { break };
+                    self.on_outcome(s.key_expr().as_str(), &s.payload().to_bytes());
+                }
                 q = subs.state.recv_async() => {
                     let Ok(q) = q else { break };
                     answer_query(&q, &self.store, self.prepared, self.counters, &mut self.report).await;
@@ -280,41 +364,223 @@ impl Run<'_> {
         Ok(())
     }
 
-    /// Waits up to `wait` for the session's decision or error, serving its state meanwhile.
-    async fn await_outcome(&mut self, subs: &Subscriptions, wait: Duration) {
-        let deadline = tokio::time::sleep(wait);
-        tokio::pin!(deadline);
-        loop {
+    /// Follows the session to its end, serving its state meanwhile: up to `decision_wait` for
+    /// the decision, then up to `execution_wait` (from the decision) for the arm's end, asking
+    /// the cell every `query_interval`, on `clock`'s monotonic time.
+    async fn await_end(&mut self, subs: &Subscriptions, waits: &Waits, clock: &SharedClock) {
+        let mut tick = tokio::time::interval(TICK);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let start = clock.monotonic();
+        let decision_deadline = start + waits.decision;
+        let mut execution_deadline = None;
+        let mut next_ask = start + waits.query_interval;
+        while !self.lifecycle.is_over() {
             tokio::select! {
                 s = subs.decisions.recv_async() => {
-                    if s.is_ok() { self.report.decided = true; }
-                    break;
+                    let Ok(s) = s else { break };
+                    self.on_outcome(s.key_expr().as_str(), &s.payload().to_bytes());
                 }
                 s = subs.errors.recv_async() => {
-                    if let Ok(s) = s {
-                        if let Ok((_, Inbound::SessionError(e))) =
-                            decode_keyed(s.key_expr().as_str(), &s.payload().to_bytes())
-                        {
-                            warn!(session = %self.sid, stage = e.stage, "session failed: {}", e.reason);
-                        }
+                    let Ok(s) = s else { break };
+                    self.on_outcome(s.key_expr().as_str(), &s.payload().to_bytes());
+                }
+                s = subs.arm.recv_async() => {
+                    let Ok(s) = s else { break };
+                    self.on_outcome(s.key_expr().as_str(), &s.payload().to_bytes());
+                }
+                item = self.asker.rx.recv() => {
+                    if let Some((key, bytes)) = item {
+                        self.on_outcome(&key, &bytes);
                     }
-                    break;
                 }
                 q = subs.state.recv_async() => {
                     let Ok(q) = q else { break };
                     answer_query(&q, &self.store, self.prepared, self.counters, &mut self.report).await;
                 }
-                _ = &mut deadline => {
-                    warn!(session = %self.sid, ms = wait.as_millis() as u64, "no decision in time");
-                    break;
+                _ = tick.tick() => {
+                    let now = clock.monotonic();
+                    if self.lifecycle.decided() {
+                        let deadline = *execution_deadline.get_or_insert(now + waits.execution);
+                        if now >= deadline {
+                            self.lifecycle.time_out(waits.execution.as_millis() as u64);
+                        }
+                    } else if now >= decision_deadline {
+                        self.lifecycle.time_out(waits.decision.as_millis() as u64);
+                    }
+                    if now >= next_ask && !self.lifecycle.is_over() {
+                        next_ask = now + waits.query_interval;
+                        self.counters.incr(counters::END_QUERIES);
+                        self.asker.ask(!self.lifecycle.decided());
+                    }
                 }
             }
         }
     }
 }
 
+/// Applies one (key, payload) of the session's outcome channels to its lifecycle.
+fn on_outcome(lifecycle: &mut Lifecycle, counters: &Counters, key: &str, bytes: &[u8]) {
+    match decode_keyed(key, bytes) {
+        Ok((_, message)) => {
+            if lifecycle.on_message(&message) {
+                match lifecycle.end() {
+                    Some(end) if end.outcome == Outcome::Executed => {
+                        info!(session = lifecycle.session(), "session executed");
+                    }
+                    Some(end) => {
+                        warn!(
+                            session = lifecycle.session(),
+                            "session failed: {}", end.reason
+                        );
+                    }
+                    None => {
+                        info!(session = lifecycle.session(), phase = ?lifecycle.phase(), "session moved on")
+                    }
+                }
+            }
+        }
+        Err(e) => {
+            counters.incr(counters::BAD_OUTCOMES);
+            warn!("undecodable sample on {key}, ignored: {e}");
+        }
+    }
+}
+
+/// camera-edge's deadlines after the last acknowledgement.
+struct Waits {
+    decision: Duration,
+    execution: Duration,
+    query_interval: Duration,
+}
+
+impl Waits {
+    fn of(config: &CameraConfig) -> Self {
+        Waits {
+            decision: Duration::from_millis(config.decision_wait_ms),
+            execution: Duration::from_millis(config.execution_wait_ms),
+            query_interval: Duration::from_millis(config.query_interval_ms.max(1)),
+        }
+    }
+}
+
+/// Asks the cell for what a session's end may have been missed: consensus for its decision,
+/// the arm-bridges for its latest status. Answers come back on `rx` as (key, bytes), to go
+/// through the same checks as live messages.
+struct Asker {
+    session: Session,
+    decision: String,
+    arm: String,
+    timeout: Duration,
+    tx: mpsc::Sender<(String, Vec<u8>)>,
+    rx: mpsc::Receiver<(String, Vec<u8>)>,
+}
+
+impl Asker {
+    fn new(session: &Session, cell: &str, sid: &str, timeout: Duration) -> Self {
+        let (tx, rx) = mpsc::channel(64);
+        let [decision, _] = select::session_outcome(cell, sid);
+        Asker {
+            session: session.clone(),
+            decision,
+            arm: format!("{}?session={sid}", select::arm_status(cell)),
+            timeout,
+            tx,
+            rx,
+        }
+    }
+
+    /// Sends the queries (the decision's only when `decision`), off this task.
+    fn ask(&self, decision: bool) {
+        if decision {
+            self.query(self.decision.clone());
+        }
+        self.query(self.arm.clone());
+    }
+
+    fn query(&self, selector: String) {
+        use urs_bus::zenoh::query::{ConsolidationMode, QueryTarget};
+        use urs_bus::zenoh::sample::Locality;
+        let (session, timeout, tx) = (self.session.clone(), self.timeout, self.tx.clone());
+        tokio::spawn(async move {
+            let replies = match session
+                .get(&selector)
+                .target(QueryTarget::All)
+                .consolidation(ConsolidationMode::None)
+                // Not this node's own state queryable.
+                .allowed_destination(Locality::Remote)
+                .timeout(timeout)
+                .await
+            {
+                Ok(r) => r,
+                Err(e) => {
+                    debug!("query {selector}: {e}");
+                    return;
+                }
+            };
+            while let Ok(reply) = replies.recv_async().await {
+                if let Ok(sample) = reply.result() {
+                    let item = (
+                        sample.key_expr().to_string(),
+                        sample.payload().to_bytes().to_vec(),
+                    );
+                    if tx.send(item).await.is_err() {
+                        return;
+                    }
+                }
+            }
+        });
+    }
+}
+
+/// Publishes the error that tells every node a session failed at camera-edge.
+async fn publish_error(
+    session: &Session,
+    cell: &str,
+    sid: &str,
+    code: ErrorCode,
+    reason: &str,
+    counters: &Counters,
+) -> bool {
+    let key = Key::SessionError {
+        cell: cell.to_string(),
+        session: sid.to_string(),
+    };
+    let error = SessionError {
+        session: sid.to_string(),
+        cell: cell.to_string(),
+        stage: STAGE.into(),
+        code,
+        reason: reason.to_string(),
+        missing: Vec::new(),
+    };
+    match publish_with_retry(session, &key, &error, counters).await {
+        Ok(()) => true,
+        Err(e) => {
+            error!(
+                session = sid,
+                "the session's error could not be published: {e}"
+            );
+            false
+        }
+    }
+}
+
+/// Closes a session's record (if it has one); a failure to is logged (the next start would
+/// find the session open and ask the cell for its end again).
+fn close_record(record: Option<OpenRecord>) {
+    if let Some(r) = record {
+        let sid = r.session.session.clone();
+        if let Err(e) = r.close() {
+            error!(
+                session = sid,
+                "the session's open record could not be removed: {e}"
+            );
+        }
+    }
+}
+
 /// Publishes a session and dispatches its frames to the live workers until every frame is
-/// acknowledged. Returns when consensus has all it needs (it decides on its own).
+/// acknowledged, then follows it to its end (executed or failed, in the report).
 pub async fn run_session(
     session: &Session,
     prepared: &PreparedSession,
@@ -351,8 +617,25 @@ pub async fn run_session_with_clock(
         Duration::from_millis(config.worker_wait_ms),
     )
     .await?;
+    // Recorded as open, durably, before anyone hears of it.
+    let record = match &config.state_dir {
+        Some(dir) => Some(
+            StateDir::new(dir)
+                .open(OpenSession {
+                    cell: cell.clone(),
+                    session: sid.clone(),
+                    opened_ns: clock.now_ns(),
+                    pid: std::process::id(),
+                })
+                .map_err(EdgeError::State)?,
+        ),
+        None => None,
+    };
     let started = clock.monotonic();
-    publish_with_retry(session, &manifest_key, manifest, counters).await?;
+    if let Err(e) = publish_with_retry(session, &manifest_key, manifest, counters).await {
+        close_record(record);
+        return Err(e.into());
+    }
     info!(
         session = %sid,
         objects = manifest.objects.len(),
@@ -365,11 +648,12 @@ pub async fn run_session_with_clock(
         max_attempts: config.max_attempts,
         worker_wait: Duration::from_millis(config.worker_wait_ms),
     };
+    let waits = Waits::of(config);
     let mut run = Run {
         session,
         prepared,
         counters,
-        cell,
+        cell: cell.clone(),
         sid: sid.clone(),
         dispatcher: Dispatcher::new(prepared.frames.keys().copied(), limits, clock.clone()),
         store,
@@ -378,13 +662,185 @@ pub async fn run_session_with_clock(
             frames: prepared.frames.len(),
             ..DispatchReport::default()
         },
+        lifecycle: Lifecycle::announced(&sid)
+            .of_manifest(manifest.created_ns, manifest.objects.len()),
+        asker: Asker::new(session, &cell, &sid, waits.query_interval),
     };
-    run.dispatch(&subs).await?;
-    run.report.elapsed_ms = clock.monotonic().saturating_sub(started).as_millis() as u64;
-    info!(session = %sid, frames = run.report.frames, sent = run.report.frames_sent, "every frame acknowledged");
-    if config.decision_wait_ms > 0 {
-        run.await_outcome(&subs, Duration::from_millis(config.decision_wait_ms))
-            .await;
+    if let Err(e) = run.dispatch(&subs).await {
+        // The session cannot go on: every node hears it failed here.
+        let reason = format!("dispatch gave up: {e}");
+        publish_error(session, &cell, &sid, ErrorCode::Timeout, &reason, counters).await;
+        close_record(record);
+        return Err(e);
     }
+    run.report.elapsed_ms = clock.monotonic().saturating_sub(started).as_millis() as u64;
+    if !run.lifecycle.is_over() {
+        run.lifecycle.featured();
+        info!(session = %sid, frames = run.report.frames, sent = run.report.frames_sent, "every frame acknowledged");
+        if config.decision_wait_ms > 0 {
+            run.await_end(&subs, &waits, &clock).await;
+        } else {
+            run.lifecycle.fail(
+                Failure::Timeout,
+                "its end was not waited for (decision_wait_ms 0)",
+            );
+        }
+    }
+    if config.decision_wait_ms > 0
+        && run.lifecycle.end().and_then(|e| e.failure) == Some(Failure::Timeout)
+    {
+        // camera-edge's own deadline: it tells the cell.
+        let reason = run
+            .lifecycle
+            .end()
+            .map(|e| e.reason.clone())
+            .unwrap_or_default();
+        publish_error(session, &cell, &sid, ErrorCode::Timeout, &reason, counters).await;
+    }
+    run.report.set_end(&run.lifecycle);
+    match run.report.outcome {
+        Outcome::Executed => info!(session = %sid, "session executed"),
+        Outcome::Failed => {
+            warn!(session = %sid, failure = ?run.report.failure, "session failed: {}", run.report.reason)
+        }
+    }
+    close_record(record);
     Ok(run.report)
+}
+
+/// Settles the sessions of `config.cell` a dead camera-edge left open in `config.state_dir`
+/// (nothing without one): each is asked for its end (consensus's decision, the arm-bridges'
+/// latest status), a few times, `query_interval_ms` apart. One the arm-bridge completed is
+/// executed (it is not run again); one that is decided and still executing is followed up to
+/// `execution_wait_ms`; any other is failed loudly: a `SessionError` (stage `camera-edge`, code
+/// `timeout`, reason [`RESTARTED`]) goes out for every node to see, and the log says so.
+/// Camera-edge fails rather than resumes them: their frames were only in the dead process's
+/// memory (a camera's captures cannot be taken again as they were), and a failed session is
+/// simply run again.
+pub async fn recover_open_sessions(
+    session: &Session,
+    config: &CameraConfig,
+    counters: &Counters,
+    clock: &SharedClock,
+) -> Result<Vec<Recovered>, EdgeError> {
+    let Some(dir) = &config.state_dir else {
+        return Ok(Vec::new());
+    };
+    let orphans = StateDir::new(dir)
+        .orphans(&config.cell)
+        .map_err(EdgeError::State)?;
+    let waits = Waits::of(config);
+    let mut settled = Vec::new();
+    for record in orphans {
+        let sid = record.session.session.clone();
+        warn!(
+            session = sid,
+            pid = record.session.pid,
+            "a session left open by a camera-edge that died; asking the cell for its end"
+        );
+        let end = settle(session, &config.cell, &sid, &waits, counters, clock).await?;
+        let mut recovered = Recovered {
+            session: sid.clone(),
+            outcome: end.outcome,
+            failure: end.failure,
+            reason: end.reason.clone(),
+            error_published: false,
+        };
+        if end.outcome == Outcome::Executed {
+            info!(
+                session = sid,
+                "the session left open was executed meanwhile"
+            );
+        } else {
+            let reason = if end.reason.is_empty() {
+                RESTARTED.to_string()
+            } else {
+                format!("{RESTARTED} ({})", end.reason)
+            };
+            recovered.error_published = publish_error(
+                session,
+                &config.cell,
+                &sid,
+                ErrorCode::Timeout,
+                &reason,
+                counters,
+            )
+            .await;
+            error!(session = sid, "session failed: {reason}");
+            recovered.failure = Some(Failure::Restarted);
+            recovered.reason = reason;
+        }
+        close_record(Some(record));
+        settled.push(recovered);
+    }
+    Ok(settled)
+}
+
+/// How many times a restarted camera-edge asks for an open session's end before it fails it.
+const RECOVERY_ASKS: u32 = 3;
+
+/// Asks the cell for one session's end (live messages heard meanwhile count too).
+async fn settle(
+    session: &Session,
+    cell: &str,
+    sid: &str,
+    waits: &Waits,
+    counters: &Counters,
+    clock: &SharedClock,
+) -> Result<End, EdgeError> {
+    let [decision_key, error_key] = select::session_outcome(cell, sid);
+    let decisions = subscriber(session, &decision_key).await?;
+    let errors = subscriber(session, &error_key).await?;
+    let arm = subscriber(session, &select::arm_status(cell)).await?;
+    let mut asker = Asker::new(session, cell, sid, waits.query_interval);
+    let mut lifecycle = Lifecycle::announced(sid);
+    let mut tick = tokio::time::interval(TICK);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let start = clock.monotonic();
+    let mut asked = 0u32;
+    let mut next_ask = start;
+    let mut execution_deadline = None;
+    while !lifecycle.is_over() {
+        tokio::select! {
+            s = decisions.recv_async() => {
+                let Ok(s) = s else { break };
+                on_outcome(&mut lifecycle, counters, s.key_expr().as_str(), &s.payload().to_bytes());
+            }
+            s = errors.recv_async() => {
+                let Ok(s) = s else { break };
+                on_outcome(&mut lifecycle, counters, s.key_expr().as_str(), &s.payload().to_bytes());
+            }
+            s = arm.recv_async() => {
+                let Ok(s) = s else { break };
+                on_outcome(&mut lifecycle, counters, s.key_expr().as_str(), &s.payload().to_bytes());
+            }
+            item = asker.rx.recv() => {
+                if let Some((key, bytes)) = item {
+                    on_outcome(&mut lifecycle, counters, &key, &bytes);
+                }
+            }
+            _ = tick.tick() => {
+                let now = clock.monotonic();
+                if lifecycle.decided() {
+                    // Decided and being executed: followed to its end.
+                    let deadline = *execution_deadline.get_or_insert(now + waits.execution);
+                    if now >= deadline {
+                        lifecycle.time_out(waits.execution.as_millis() as u64);
+                    }
+                } else if asked >= RECOVERY_ASKS && now >= next_ask {
+                    lifecycle.fail(Failure::Restarted, String::new());
+                }
+                if now >= next_ask && !lifecycle.is_over() {
+                    next_ask = now + waits.query_interval;
+                    asked += 1;
+                    counters.incr(counters::END_QUERIES);
+                    asker.ask(!lifecycle.decided());
+                }
+            }
+        }
+    }
+    Ok(lifecycle
+        .end()
+        .cloned()
+        .unwrap_or_else(|| End::failed(Failure::Restarted, String::new())))
 }

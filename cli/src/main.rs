@@ -71,11 +71,34 @@ enum Command {
         args: urs::args::replay::ReplayArgs,
     },
     /// Re-runs each recording's manifests and frames through fresh inference, consensus and
-    /// arm-bridge code and compares every output: exit 0 when identical, 1 with a diff otherwise.
+    /// arm-bridge code and compares every output.
+    ///
+    /// Each arm command is re-planned from the joints the recording shows the arm started it at
+    /// (its `started` status), and a command sent again after a recorded interruption (a failed
+    /// or emergency_stop status, a restarted arm-bridge) is compared with its own plan and counted
+    /// as re-planned. A session the recording does not hold whole (messages published while the
+    /// router or the recorder was down, or before the file began) is INCOMPLETE, with what is
+    /// missing; what is there is still compared.
+    ///
+    /// Files given together are verified as one stream (the files of a shift: split parts, a
+    /// restarted recorder), in log-time order, so a session spanning two files is whole; a file
+    /// that records other keys, or was recorded at the same time as the previous one, starts a
+    /// stream of its own (said on stderr). `--separately` verifies each file on its own.
+    ///
+    /// Exit status: 0 every session identical; 1 a session diverged; 3 no divergence, but a
+    /// session is incomplete (0 with `--allow-incomplete`); 2 verification could not run (an
+    /// unreadable file, a missing model).
+    #[command(verbatim_doc_comment)]
     Verify {
         /// Recordings.
         #[arg(required = true)]
         files: Vec<PathBuf>,
+        /// Exit 0, not 3, when sessions are incomplete but nothing diverged.
+        #[arg(long)]
+        allow_incomplete: bool,
+        /// Verify each file on its own, not the files given together as one stream.
+        #[arg(long)]
+        separately: bool,
         /// Largest absolute difference allowed per feature value.
         #[arg(long, default_value_t = 1e-4)]
         tolerance: f32,
@@ -170,8 +193,24 @@ async fn main() -> anyhow::Result<()> {
                     }
                 }
                 Node::CameraEdge { bus, args } => {
+                    // Exit 0 only when the arm-bridge executed the session; 2 failed, 3 timed
+                    // out (urs_camera_edge::exit_code); 1 when it could not run.
                     let report = urs_camera_edge::serve(&bus, &args.into_config()?).await?;
                     println!("{}", serde_json::to_string(&report)?);
+                    let code = urs_camera_edge::exit_code(&report);
+                    if code != 0 {
+                        eprintln!(
+                            "camera-edge: session {} {}: {}",
+                            report.session,
+                            if code == urs_camera_edge::EXIT_TIMED_OUT {
+                                "timed out"
+                            } else {
+                                "failed"
+                            },
+                            report.reason
+                        );
+                        std::process::exit(code);
+                    }
                 }
                 Node::InferenceWorker { bus, args } => {
                     urs_inference_worker::serve(
@@ -271,6 +310,8 @@ async fn main() -> anyhow::Result<()> {
         }
         Command::Verify {
             files,
+            allow_incomplete,
+            separately,
             tolerance,
             json,
             model,
@@ -282,41 +323,115 @@ async fn main() -> anyhow::Result<()> {
                 tolerance,
                 ..urs_replay::VerifyOptions::default()
             };
-            // One embedder per configuration, loaded again only when a recording needs another.
-            let mut loaded: Option<(urs_embed::EmbedConfig, urs_embed::Embedder)> = None;
-            let mut all_identical = true;
-            for file in files {
-                let rec = urs_recording::Recording::open(&file)?;
-                let config = match &model {
-                    Some(space) => {
-                        urs_embed::EmbedConfig::from_feature_space(space).ok_or_else(|| {
-                            anyhow::anyhow!("--model: unknown feature space {space:?}")
-                        })?
+            let verify = || -> anyhow::Result<urs_replay::Outcome> {
+                // The embedding of each file; `None` when the file does not say (no worker
+                // configuration, no features): it embeds with whatever its stream does.
+                let config_of = |rec: &urs_recording::Recording| -> anyhow::Result<_> {
+                    if let Some(space) = &model {
+                        let c =
+                            urs_embed::EmbedConfig::from_feature_space(space).ok_or_else(|| {
+                                anyhow::anyhow!("--model: unknown feature space {space:?}")
+                            })?;
+                        return Ok(Some(c));
                     }
-                    None => urs_replay::embedding_for(&rec)?.0,
+                    let (config, used) = urs_replay::embedding_for(rec)?;
+                    let says = used.recorded_by.is_some()
+                        || urs_replay::recorded_feature_space(rec).is_some();
+                    Ok(says.then_some(config))
                 };
-                if loaded.as_ref().map(|(c, _)| c) != Some(&config) {
-                    let dir = model_dir
-                        .clone()
-                        .unwrap_or_else(urs_embed::default_model_dir);
-                    let embedder =
-                        urs_embed::Embedder::from_config(&config, &dir, ort_lib.as_deref())?;
-                    loaded = Some((config, embedder));
+                let mut recs = Vec::new();
+                for file in &files {
+                    let rec = urs_recording::Recording::open(file)?;
+                    let config = config_of(&rec)?;
+                    recs.push((rec, config));
                 }
-                let Some((_, embedder)) = loaded.as_mut() else {
-                    anyhow::bail!("no model loaded");
-                };
-                let verdict = urs_replay::verify(&rec, embedder, &opts)?;
-                all_identical &= verdict.identical();
-                if json {
-                    println!("{}", serde_json::to_string(&verdict)?);
-                } else {
-                    urs_replay::verify::print(&verdict);
+                if !separately {
+                    recs.sort_by_key(|(r, _)| r.messages.iter().map(|m| m.log_time_ns).min());
                 }
-            }
-            if !all_identical {
-                eprintln!("verification failed: the replay diverged from the recording");
-                std::process::exit(1);
+                // The files of each stream, in log-time order, and the stream's embedding.
+                type Stream = (
+                    Vec<urs_recording::Recording>,
+                    Option<urs_embed::EmbedConfig>,
+                );
+                let mut streams: Vec<Stream> = Vec::new();
+                for (rec, config) in recs {
+                    let why_not = match streams.last() {
+                        _ if separately => Some(String::new()),
+                        None => Some(String::new()),
+                        Some((files, stream_config)) => {
+                            let prev = files.last().map_or(&rec, |p| p);
+                            match (stream_config, &config) {
+                                (Some(a), Some(b)) if a != b => Some(format!(
+                                    "{} embeds with another configuration than {}",
+                                    rec.path.display(),
+                                    prev.path.display()
+                                )),
+                                _ => urs_replay::joinable(prev, &rec),
+                            }
+                        }
+                    };
+                    match (why_not, streams.last_mut()) {
+                        (None, Some((files, stream_config))) => {
+                            if stream_config.is_none() {
+                                *stream_config = config;
+                            }
+                            files.push(rec);
+                        }
+                        (why, _) => {
+                            if let Some(why) = why.filter(|w| !w.is_empty()) {
+                                eprintln!("verified apart from the file before it: {why}");
+                            }
+                            streams.push((vec![rec], config));
+                        }
+                    }
+                }
+                // One embedder per configuration, loaded again only when a stream needs another.
+                let mut loaded: Option<(urs_embed::EmbedConfig, urs_embed::Embedder)> = None;
+                let mut worst = urs_replay::Outcome::Identical;
+                for (recs, config) in streams {
+                    let config = match (config, recs.first()) {
+                        (Some(c), _) => c,
+                        (None, Some(first)) => urs_replay::embedding_for(first)?.0,
+                        (None, None) => continue,
+                    };
+                    if loaded.as_ref().map(|(c, _)| c) != Some(&config) {
+                        let dir = model_dir
+                            .clone()
+                            .unwrap_or_else(urs_embed::default_model_dir);
+                        let embedder =
+                            urs_embed::Embedder::from_config(&config, &dir, ort_lib.as_deref())?;
+                        loaded = Some((config, embedder));
+                    }
+                    let Some((_, embedder)) = loaded.as_mut() else {
+                        anyhow::bail!("no model loaded");
+                    };
+                    let verdict = urs_replay::verify_joined(&recs, embedder, &opts)?;
+                    worst = worst.max(verdict.outcome());
+                    if json {
+                        println!("{}", verdict.to_json());
+                    } else {
+                        urs_replay::verify::print(&verdict);
+                    }
+                }
+                Ok(worst)
+            };
+            match verify() {
+                Ok(urs_replay::Outcome::Identical) => {}
+                Ok(urs_replay::Outcome::Incomplete) if allow_incomplete => {
+                    eprintln!("verification passed: nothing diverged, some sessions are incomplete (--allow-incomplete)");
+                }
+                Ok(urs_replay::Outcome::Incomplete) => {
+                    eprintln!("verification incomplete: nothing diverged, but the recordings do not hold every session whole (exit 3; --allow-incomplete to accept)");
+                    std::process::exit(3);
+                }
+                Ok(urs_replay::Outcome::Diverged) => {
+                    eprintln!("verification failed: the replay diverged from the recording");
+                    std::process::exit(1);
+                }
+                Err(e) => {
+                    eprintln!("verification could not run: {e:#}");
+                    std::process::exit(2);
+                }
             }
         }
         Command::Eval { args } => {

@@ -2,13 +2,17 @@
 //! line per event (`--json`: one JSON object per line), until the arm completes the session, an
 //! error ends it, or `--timeout-s` passes. Operators use it to see a cell work; the multi-host
 //! tests read its lines to know where a session is.
+//!
+//! Each session's end gets its own line (`end`: `executed`, or `failed` with the reason), by the
+//! same rule as camera-edge's (`urs_camera_edge::Lifecycle`): executed when the arm-bridge reports
+//! `session_complete`; failed on a session error or an arm `rejected`/`failed` of it.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::time::Duration;
 
 use serde::Serialize;
 use urs_bus::BusConfig;
-use urs_protocol::{decode_keyed, ArmState, Inbound};
+use urs_protocol::{decode_keyed, Inbound};
 
 /// Options of `urs watch`.
 #[derive(Debug, Clone, clap::Args)]
@@ -87,6 +91,12 @@ pub enum Event {
         stage: String,
         reason: String,
     },
+    /// A session's end: `executed` (the arm placed every object) or `failed` (with the reason).
+    End {
+        session: String,
+        outcome: urs_camera_edge::Outcome,
+        reason: String,
+    },
 }
 
 impl Event {
@@ -143,6 +153,14 @@ impl Event {
                 stage,
                 reason,
             } => format!("{session}: ERROR in {stage}: {reason}"),
+            Event::End {
+                session,
+                outcome: urs_camera_edge::Outcome::Executed,
+                ..
+            } => format!("{session}: END executed"),
+            Event::End {
+                session, reason, ..
+            } => format!("{session}: END failed: {reason}"),
         }
     }
 }
@@ -173,7 +191,9 @@ pub async fn run(bus: &BusConfig, args: &WatchArgs) -> anyhow::Result<Ending> {
     let deadline = tokio::time::Instant::now() + Duration::from_secs(args.timeout_s);
     let mut features: BTreeMap<String, usize> = BTreeMap::new();
     let mut decisions: BTreeMap<String, usize> = BTreeMap::new();
-    let mut complete = false;
+    // The session's end, by camera-edge's rule, per session.
+    let mut lifecycles: BTreeMap<String, urs_camera_edge::Lifecycle> = BTreeMap::new();
+    let mut ended: BTreeSet<String> = BTreeSet::new();
     let mut ending: Option<(Ending, tokio::time::Instant)> = None;
     let emit = |e: Event| {
         if args.json {
@@ -202,6 +222,24 @@ pub async fn run(bus: &BusConfig, args: &WatchArgs) -> anyhow::Result<Ending> {
             continue;
         };
         let wanted = |s: &str| args.session.as_deref().is_none_or(|w| w == s);
+        let end = match &message {
+            Inbound::Decision(urs_protocol::Decision { session, .. })
+            | Inbound::SessionError(urs_protocol::SessionError { session, .. })
+            | Inbound::ArmStatus(urs_protocol::ArmStatus { session, .. })
+                if wanted(session) && !ended.contains(session) =>
+            {
+                let l = lifecycles
+                    .entry(session.clone())
+                    .or_insert_with(|| urs_camera_edge::Lifecycle::announced(session));
+                l.on_message(&message);
+                l.end().map(|e| Event::End {
+                    session: session.clone(),
+                    outcome: e.outcome,
+                    reason: e.reason.clone(),
+                })
+            }
+            _ => None,
+        };
         let event = match message {
             Inbound::Manifest(m) => Some(Event::Manifest {
                 objects: m.objects.len(),
@@ -243,18 +281,13 @@ pub async fn run(bus: &BusConfig, args: &WatchArgs) -> anyhow::Result<Ending> {
                 object: c.object,
                 bin: c.bin,
             }),
-            Inbound::ArmStatus(s) => {
-                if s.state == ArmState::SessionComplete && wanted(&s.session) {
-                    complete = true;
-                }
-                Some(Event::Arm {
-                    session: s.session,
-                    seq: s.seq,
-                    object: s.object,
-                    state: format!("{:?}", s.state).to_lowercase(),
-                    detail: s.detail,
-                })
-            }
+            Inbound::ArmStatus(s) => Some(Event::Arm {
+                session: s.session,
+                seq: s.seq,
+                object: s.object,
+                state: format!("{:?}", s.state).to_lowercase(),
+                detail: s.detail,
+            }),
             Inbound::SessionError(e) => Some(Event::Error {
                 session: e.session,
                 stage: e.stage,
@@ -274,21 +307,30 @@ pub async fn run(bus: &BusConfig, args: &WatchArgs) -> anyhow::Result<Ending> {
             | Event::Decision { session, .. }
             | Event::Command { session, .. }
             | Event::Arm { session, .. }
-            | Event::Error { session, .. } => session.clone(),
+            | Event::Error { session, .. }
+            | Event::End { session, .. } => session.clone(),
         };
         if !wanted(&session_of) {
             continue;
         }
-        let failed = matches!(event, Event::Error { .. });
         emit(event);
+        let Some(end) = end else { continue };
+        let outcome = match &end {
+            Event::End { outcome, .. } => *outcome,
+            _ => continue,
+        };
+        ended.insert(session_of.clone());
+        lifecycles.remove(&session_of);
+        emit(end);
         if args.session.is_some() && ending.is_none() {
             let linger = tokio::time::Instant::now() + Duration::from_millis(args.linger_ms);
-            let decided = decisions.get(&session_of).copied().unwrap_or(0) > 0;
-            if failed {
-                ending = Some((Ending::Failed, linger));
-            } else if complete && decided {
-                ending = Some((Ending::Complete, linger));
-            }
+            ending = Some((
+                match outcome {
+                    urs_camera_edge::Outcome::Executed => Ending::Complete,
+                    urs_camera_edge::Outcome::Failed => Ending::Failed,
+                },
+                linger,
+            ));
         }
     }
 }

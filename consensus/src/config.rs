@@ -1,10 +1,11 @@
 //! The configuration of the consensus node: a plain serde struct (the command line in the `urs`
 //! binary fills it in; recordings carry it as JSON).
 
+use std::path::PathBuf;
 use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
-use urs_decide::TableConfig;
+use urs_decide::{SessionLimits, TableConfig};
 
 /// Options of the consensus node. Every field has the default of the `urs node consensus` flag
 /// of the same name.
@@ -30,10 +31,30 @@ pub struct ConsensusConfig {
     /// How long a decided session's manifest and decision are served to whoever asks (an
     /// arm-bridge that restarted), milliseconds; 0: not served (default 600 000).
     pub serve_decided_ms: u64,
+    /// Where the crash-safe record of finished session ids is kept (`decided.log`), so that a
+    /// reused id is still refused after a restart; none: the memory is lost on restart
+    /// (default none).
+    pub state_dir: Option<PathBuf>,
+    /// Objects in one session; a manifest with more fails up front (default 4096).
+    pub max_objects: usize,
+    /// Views of one object (default 64).
+    pub max_views: u32,
+    /// Views of a whole session: MVEC keeps every pair's distance (default 8192, 268 MB).
+    pub max_frames: usize,
+    /// MVEC partitions N (default 100 000).
+    pub max_partitions: u32,
+    /// Work of one MVEC decision, object pairs clustered, N x objects x (objects - 1) / 2
+    /// (default 2e9, well under a minute for a few hundred objects, refusing 4096 objects at
+    /// N = 1000, ~8 min; the bundled sample is 3.8e5).
+    pub max_mvec_pairs: u64,
+    /// Memory of one decision, bytes: N x objects x 8 of draws, the views' pairwise distances
+    /// and an object-distance matrix (default 1 GiB).
+    pub max_decision_bytes: u64,
 }
 
 impl Default for ConsensusConfig {
     fn default() -> Self {
+        let limits = SessionLimits::default();
         Self {
             cell: "cell0".into(),
             session_timeout_ms: 120_000,
@@ -42,6 +63,13 @@ impl Default for ConsensusConfig {
             requery_ms: 5_000,
             query_timeout_ms: 2_000,
             serve_decided_ms: 600_000,
+            state_dir: None,
+            max_objects: limits.max_objects,
+            max_views: limits.max_views,
+            max_frames: limits.max_frames,
+            max_partitions: limits.max_partitions,
+            max_mvec_pairs: limits.max_mvec_pairs,
+            max_decision_bytes: limits.max_decision_bytes,
         }
     }
 }
@@ -54,6 +82,19 @@ impl ConsensusConfig {
             orphan_timeout: Duration::from_millis(self.orphan_timeout_ms),
             requery: Some(Duration::from_millis(self.requery_ms)).filter(|d| !d.is_zero()),
             max_sessions: self.max_sessions.max(1),
+            limits: self.limits(),
+        }
+    }
+
+    /// What one session may ask of this cell.
+    pub fn limits(&self) -> SessionLimits {
+        SessionLimits {
+            max_objects: self.max_objects,
+            max_views: self.max_views,
+            max_frames: self.max_frames,
+            max_partitions: self.max_partitions,
+            max_mvec_pairs: self.max_mvec_pairs,
+            max_decision_bytes: self.max_decision_bytes,
         }
     }
 

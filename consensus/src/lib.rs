@@ -20,9 +20,26 @@
 //! serves the manifest and the decision of each session it decided for `serve_decided_ms`, on
 //! `urs/<cell>/session/<s>/{manifest,decision}` (a get on `urs/<cell>/session/<s>/**` or on
 //! `.../decision`), for an arm-bridge that missed them.
+//!
+//! Session ids are unique per cell. The same manifest again (camera-edge re-announcing it, a
+//! state query's answer) is a harmless duplicate. A different manifest under the id of a session
+//! this node decided or failed is refused at once with a [`urs_protocol::SessionError`] on that
+//! id's error key (stage `consensus`, code `invalid_input`, reason starting with
+//! [`urs_decide::REUSED_ID_PREFIX`] and the refused manifest's `created_ns`, then when and how the
+//! first session ended): the first session stands, and [`urs_decide::refused_reuse`] tells every
+//! node which manifest the error is about. A different manifest under the id of a session still
+//! open fails that session (the frames and features of the two cannot be told apart). With a
+//! `state_dir`, the finished ids are kept in a crash-safe record ([`DecidedRecord`]) and a
+//! restarted consensus refuses reused ids as before; a session decided before the restart and
+//! still open at camera-edge is decided again (the same decision) so that it is served again.
+//!
+//! Limits: a manifest over the cell's [`urs_decide::SessionLimits`] (objects, views, partitions,
+//! the work and memory of its decision; [`ConsensusConfig`]'s `max_*`) fails up front with the
+//! numbers, so no session can keep the node busy for hours.
 
 mod config;
 pub mod served;
+mod state;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -38,6 +55,7 @@ use urs_protocol::{decode_keyed, encode, Decision, Key, SessionError, SessionMan
 
 pub use config::ConsensusConfig;
 pub use served::Served;
+pub use state::{DecidedRecord, StateError, RECORD_FILE};
 pub use urs_decide::{counters, decide, DecideError};
 
 /// Role of the node in presence tokens and configuration keys.
@@ -49,6 +67,9 @@ pub enum ConsensusError {
     /// The bus failed.
     #[error(transparent)]
     Bus(#[from] BusError),
+    /// The record of finished sessions cannot be opened.
+    #[error(transparent)]
+    State(#[from] StateError),
 }
 
 /// A decision that finished on the blocking pool.
@@ -85,6 +106,13 @@ pub async fn run_with_clock(
     };
     let cell = config.cell.clone();
     let id = format!("consensus-{}", std::process::id());
+    let (mut record, restored) = match &config.state_dir {
+        Some(dir) => {
+            let (record, restored) = DecidedRecord::open(dir)?;
+            (Some(record), restored)
+        }
+        None => (None, Vec::new()),
+    };
     let subscribe = |key: String| {
         let session = &session;
         async move {
@@ -123,6 +151,14 @@ pub async fn run_with_clock(
         served,
     };
     let mut table = SessionTable::new(&cell, config.table(), clock, counters.clone());
+    if !restored.is_empty() {
+        info!(
+            cell,
+            sessions = restored.len(),
+            "finished sessions restored from the record"
+        );
+    }
+    table.restore(restored);
     // Sessions already under way (this node restarted): their state, from camera-edge.
     shell.query_state(select::open_sessions(&cell));
     let mut tick = tokio::time::interval(Duration::from_millis(200));
@@ -161,13 +197,26 @@ pub async fn run_with_clock(
                 }
             }
             Some(outcome) = done_rx.recv() => {
-                shell.finish(outcome).await;
+                shell.finish(&mut table, outcome).await;
                 Vec::new()
             }
             _ = tick.tick() => table.tick(),
         };
         for action in actions {
             shell.act(action).await;
+        }
+        // Every session's end is on disk before the next input is read.
+        for finished in table.take_new_finished() {
+            let Some(record) = record.as_mut() else {
+                break;
+            };
+            if let Err(e) = record.append(&finished, || table.finished_all().collect()) {
+                counters.incr(counters::RECORD_FAILURES);
+                warn!(
+                    session = finished.session,
+                    "not recorded; a restart will not know this id: {e}"
+                );
+            }
         }
     }
     // Decisions under way give up at their next partition; a restarted consensus recovers their
@@ -206,7 +255,7 @@ impl Shell {
     async fn act(&self, action: Action) {
         match action {
             Action::Decide(ready) => self.spawn_decision(ready),
-            Action::Fail(error) => self.publish_error(error).await,
+            Action::Fail(error) | Action::Refuse(error) => self.publish_error(error).await,
             Action::Requery { session } => {
                 info!(
                     session,
@@ -243,7 +292,7 @@ impl Shell {
     }
 
     /// Publishes what a decision came to.
-    async fn finish(&self, outcome: Outcome) {
+    async fn finish(&self, table: &mut SessionTable, outcome: Outcome) {
         let Outcome {
             session,
             elapsed,
@@ -277,6 +326,7 @@ impl Shell {
             ),
         };
         self.counters.incr(counters::FAILED);
+        table.decision_failed(&session);
         warn!(session, "cannot decide: {reason}");
         self.publish_error(SessionError {
             session: session.clone(),

@@ -1,11 +1,13 @@
 //! The consensus node on a real (in-process, loopback) Zenoh bus: a heavy decision runs beside
-//! the event loop, decided sessions are served, and a stop is prompt.
+//! the event loop, decided sessions are served, a stop is prompt, a reused session id is refused
+//! at once (and still after a restart on the same state), a session over the limits up front.
 
 use std::time::{Duration, Instant};
 
 use urs_bus::zenoh::query::{ConsolidationMode, QueryTarget};
 use urs_bus::{publish, BusConfig, Counters};
 use urs_consensus::{counters, ConsensusConfig};
+use urs_decide::refused_reuse;
 use urs_protocol::keys::select;
 use urs_protocol::{
     decode_keyed, ClusteringSpec, Features, Inbound, Key, Method, ObjectSpec, Pose, SessionManifest,
@@ -85,6 +87,8 @@ async fn a_heavy_session_does_not_hold_up_a_light_one_and_a_stop_is_prompt() {
     let config = ConsensusConfig {
         cell: CELL.into(),
         requery_ms: 0,
+        // The heavy session is over the default work limit on purpose.
+        max_mvec_pairs: u64::MAX,
         ..ConsensusConfig::default()
     };
     let task = tokio::spawn(urs_consensus::run(node, config, counters.clone(), shutdown));
@@ -157,4 +161,206 @@ async fn a_heavy_session_does_not_hold_up_a_light_one_and_a_stop_is_prompt() {
         2,
         "the heavy one was cancelled"
     );
+}
+
+async fn publish_manifest(hub: &urs_bus::zenoh::Session, m: &SessionManifest) {
+    let key = Key::Manifest {
+        cell: CELL.into(),
+        session: m.session.clone(),
+    };
+    publish(hub, &key, m).await.expect("manifest published");
+}
+
+/// The next session error on `errors` within `wait`, decoded.
+async fn next_error(
+    errors: &urs_bus::zenoh::pubsub::Subscriber<
+        urs_bus::zenoh::handlers::FifoChannelHandler<urs_bus::zenoh::sample::Sample>,
+    >,
+    wait: Duration,
+) -> Option<urs_protocol::SessionError> {
+    let sample = tokio::time::timeout(wait, errors.recv_async())
+        .await
+        .ok()?
+        .ok()?;
+    let (_, message) = decode_keyed(sample.key_expr().as_str(), &sample.payload().to_bytes())
+        .expect("a session error decodes");
+    let Inbound::SessionError(error) = message else {
+        panic!("a session error: {message:?}");
+    };
+    Some(error)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_reused_id_is_refused_at_once_on_the_bus_and_still_after_a_restart() {
+    let port = urs_bus::free_loopback_port().unwrap();
+    let hub = urs_bus::open(&BusConfig::loopback_hub(port)).await.unwrap();
+    let state = tempfile::tempdir().unwrap();
+    let config = ConsensusConfig {
+        cell: CELL.into(),
+        requery_ms: 0,
+        state_dir: Some(state.path().to_path_buf()),
+        ..ConsensusConfig::default()
+    };
+    let decisions = hub
+        .declare_subscriber(select::decisions(CELL))
+        .await
+        .unwrap();
+    let errors = hub
+        .declare_subscriber(select::session_errors(CELL))
+        .await
+        .unwrap();
+
+    let node = urs_bus::open(&BusConfig::loopback_peer(port))
+        .await
+        .unwrap();
+    let (trigger, shutdown) = urs_bus::shutdown_pair();
+    let counters = Counters::default();
+    let task = tokio::spawn(urs_consensus::run(
+        node,
+        config.clone(),
+        counters.clone(),
+        shutdown,
+    ));
+    urs_bus::wait_for_roles(
+        &hub,
+        CELL,
+        &["consensus".to_string()],
+        Duration::from_secs(20),
+    )
+    .await
+    .unwrap();
+    let first = manifest("batch", 4, 1, 1);
+    publish_session(&hub, &first).await;
+    let sample = tokio::time::timeout(Duration::from_secs(20), decisions.recv_async())
+        .await
+        .expect("the first session is decided")
+        .unwrap();
+    assert!(sample.key_expr().as_str().contains("/batch/"));
+
+    // Its manifest again (camera-edge re-announcing it): a harmless duplicate.
+    publish_manifest(&hub, &first).await;
+    assert_eq!(next_error(&errors, Duration::from_millis(800)).await, None);
+
+    // Another batch under the same id: refused at once, loudly, on the id's error key.
+    let mut second = manifest("batch", 6, 1, 1);
+    second.created_ns = 2;
+    publish_manifest(&hub, &second).await;
+    let error = next_error(&errors, Duration::from_secs(5))
+        .await
+        .expect("a reused id is refused at once");
+    assert_eq!(
+        (error.session.as_str(), error.stage.as_str(), error.code),
+        ("batch", "consensus", urs_protocol::ErrorCode::InvalidInput)
+    );
+    assert!(
+        error.reason.contains("already decided at"),
+        "{}",
+        error.reason
+    );
+    assert_eq!(
+        refused_reuse(&error),
+        Some(2),
+        "it names the refused manifest"
+    );
+    assert_eq!(counters.get(counters::REUSED_ID), 1);
+    assert_eq!(counters.get(counters::DECIDED), 1);
+    assert_eq!(
+        counters.get(counters::FAILED),
+        0,
+        "the first session stands"
+    );
+    assert!(
+        decisions.try_recv().unwrap().is_none(),
+        "nothing decided again"
+    );
+    trigger.trigger();
+    task.await.unwrap().unwrap();
+
+    // A new run on the same state: the id is still taken.
+    let node = urs_bus::open(&BusConfig::loopback_peer(port))
+        .await
+        .unwrap();
+    let (trigger, shutdown) = urs_bus::shutdown_pair();
+    let counters = Counters::default();
+    let task = tokio::spawn(urs_consensus::run(node, config, counters.clone(), shutdown));
+    let mut third = manifest("batch", 5, 1, 1);
+    third.created_ns = 3;
+    // Until the new node listens, a manifest finds nobody: send it again until refused.
+    let error = loop {
+        publish_manifest(&hub, &third).await;
+        if let Some(e) = next_error(&errors, Duration::from_millis(500)).await {
+            break e;
+        }
+        assert!(counters.get(counters::DECIDED) == 0);
+    };
+    assert_eq!(refused_reuse(&error), Some(3));
+    assert!(error.reason.contains("created_ns 1,"), "{}", error.reason);
+    // The first session's own manifest is still no error.
+    publish_manifest(&hub, &first).await;
+    assert_eq!(next_error(&errors, Duration::from_millis(800)).await, None);
+    assert_eq!(counters.get(counters::FAILED), 0);
+    trigger.trigger();
+    task.await.unwrap().unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_over_the_limits_is_refused_up_front_with_the_numbers() {
+    let port = urs_bus::free_loopback_port().unwrap();
+    let hub = urs_bus::open(&BusConfig::loopback_hub(port)).await.unwrap();
+    let node = urs_bus::open(&BusConfig::loopback_peer(port))
+        .await
+        .unwrap();
+    let (trigger, shutdown) = urs_bus::shutdown_pair();
+    let counters = Counters::default();
+    let config = ConsensusConfig {
+        cell: CELL.into(),
+        requery_ms: 0,
+        ..ConsensusConfig::default()
+    };
+    let task = tokio::spawn(urs_consensus::run(node, config, counters.clone(), shutdown));
+    urs_bus::wait_for_roles(
+        &hub,
+        CELL,
+        &["consensus".to_string()],
+        Duration::from_secs(20),
+    )
+    .await
+    .unwrap();
+    let errors = hub
+        .declare_subscriber(select::session_errors(CELL))
+        .await
+        .unwrap();
+    let decisions = hub
+        .declare_subscriber(select::decisions(CELL))
+        .await
+        .unwrap();
+    // The heavy session: refused on its manifest, before any frame.
+    publish_manifest(&hub, &manifest("heavy", 2000, 2, 100_000)).await;
+    let error = next_error(&errors, Duration::from_secs(5))
+        .await
+        .expect("refused up front");
+    assert_eq!(error.session, "heavy");
+    assert_eq!(error.code, urs_protocol::ErrorCode::InvalidInput);
+    assert!(
+        error
+            .reason
+            .contains("2000 objects x 100000 partitions = 2.0e8 object-partitions"),
+        "{}",
+        error.reason
+    );
+    assert!(
+        error.reason.contains("--max-mvec-pairs"),
+        "{}",
+        error.reason
+    );
+    assert_eq!(counters.get(counters::OVER_LIMITS), 1);
+    // A light session beside it is decided as usual.
+    publish_session(&hub, &manifest("light", 4, 1, 1)).await;
+    let sample = tokio::time::timeout(Duration::from_secs(20), decisions.recv_async())
+        .await
+        .expect("the light session is decided")
+        .unwrap();
+    assert!(sample.key_expr().as_str().contains("/light/"));
+    trigger.trigger();
+    task.await.unwrap().unwrap();
 }

@@ -6,12 +6,20 @@
 //! * [`SessionTable`] gathers a session's inputs as they arrive (manifest, features, rejections,
 //!   in any order, with duplicates and late messages) and says, as [`Action`]s, when a session is
 //!   ready to decide, has timed out, or should be asked for again. It reads an injected
-//!   [`urs_core::Clock`], so its timeouts are tested in simulated time.
+//!   [`urs_core::Clock`], so its timeouts are tested in simulated time. Session ids are unique
+//!   per cell: a different manifest under a finished session's id is refused ([`refused_reuse`]
+//!   tells such a refusal from a failure), and the finished ids ([`Finished`]) can be kept on
+//!   disk by the node so that the memory survives a restart.
+//! * [`SessionLimits`] bound what one session may ask (objects, views, partitions, the work and
+//!   memory of its decision, [`DecisionCost`]); a manifest over them fails up front.
 
 mod decision;
+mod limits;
 mod table;
 
 pub use decision::{decide, decide_cancellable, DecideError, InvalidInput};
+pub use limits::{DecisionCost, OverLimit, SessionLimits};
 pub use table::{
-    counters, Action, Ready, SessionTable, TableConfig, FINISHED_MEMORY, ORPHAN_FEATURES_LIMIT,
+    counters, manifest_digest, refused_reuse, Action, Finished, Outcome, Ready, SessionTable,
+    TableConfig, FINISHED_MEMORY, ORPHAN_FEATURES_LIMIT, REUSED_ID_PREFIX,
 };

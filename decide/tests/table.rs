@@ -4,7 +4,10 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use urs_core::{Counters, ManualClock};
-use urs_decide::{counters, Action, SessionTable, TableConfig};
+use urs_decide::{
+    counters, refused_reuse, Action, Finished, Outcome, SessionLimits, SessionTable, TableConfig,
+    REUSED_ID_PREFIX,
+};
 use urs_protocol::{
     ClusteringSpec, ErrorCode, Features, FrameRejected, ObjectSpec, Pose, SessionManifest, ViewRef,
 };
@@ -74,6 +77,7 @@ fn fixture(requery: Option<Duration>) -> Fixture {
             orphan_timeout: Duration::from_secs(30),
             requery,
             max_sessions: 4,
+            limits: SessionLimits::default(),
         },
         clock.clone(),
         counters.clone(),
@@ -140,25 +144,202 @@ fn late_messages_after_a_decision_are_counted_and_dropped() {
 }
 
 #[test]
-fn a_different_second_manifest_is_refused() {
+fn a_different_manifest_under_an_open_session_fails_it() {
     let mut f = fixture(None);
     assert_eq!(f.table.on_manifest(manifest("s", &[1, 1])), None);
     // The same manifest again (a recovery answer) is no news.
     assert_eq!(f.table.on_manifest(manifest("s", &[1, 1])), None);
     assert_eq!(f.counters.get(counters::MANIFEST_REFUSED), 0);
-    assert_eq!(f.table.on_manifest(manifest("s", &[1])), None);
-    assert_eq!(f.counters.get(counters::MANIFEST_REFUSED), 1);
-    // The first one still rules: two objects.
     f.table.on_features(features("s", 0, 0, vec![1.0]));
-    let Some(Action::Decide(ready)) = f.table.on_features(features("s", 1, 0, vec![2.0])) else {
-        panic!("decided on the first manifest");
+    // Another camera-edge under the same id: the features of the two cannot be told apart.
+    let mut second = manifest("s", &[1]);
+    second.created_ns = 2;
+    let Some(Action::Fail(error)) = f.table.on_manifest(second) else {
+        panic!("the open session fails");
     };
-    assert_eq!(ready.manifest.objects.len(), 2);
-    // Another cell's manifest is refused too.
+    assert_eq!(
+        (error.stage.as_str(), error.code),
+        ("consensus", ErrorCode::InvalidInput)
+    );
+    assert!(
+        error.reason.contains("created_ns 1 and 2"),
+        "{}",
+        error.reason
+    );
+    assert_eq!(refused_reuse(&error), None, "it fails both, not a refusal");
+    assert_eq!(f.counters.get(counters::REUSED_ID), 1);
+    assert_eq!(
+        f.table.finished("s").map(|r| r.outcome),
+        Some(Outcome::Failed)
+    );
+    assert_eq!(f.table.open_sessions(), 0);
+    assert_eq!(f.table.on_features(features("s", 1, 0, vec![2.0])), None);
+    assert_eq!(f.counters.get(counters::LATE), 1);
+    // Another cell's manifest is refused.
     let mut other = manifest("t", &[1]);
     other.cell = "cell9".into();
     assert_eq!(f.table.on_manifest(other), None);
     assert_eq!(f.counters.get(counters::MANIFEST_REFUSED), 2);
+}
+
+#[test]
+fn a_reused_id_is_refused_at_once_and_the_decided_session_stands() {
+    let mut f = fixture(None);
+    f.table.on_manifest(manifest("s", &[1, 1]));
+    f.table.on_features(features("s", 0, 0, vec![1.0]));
+    assert!(matches!(
+        f.table.on_features(features("s", 1, 0, vec![2.0])),
+        Some(Action::Decide(_))
+    ));
+    let first = f.table.finished("s").cloned().expect("remembered");
+    assert_eq!((first.outcome, first.created_ns), (Outcome::Decided, 1));
+    f.clock.advance(Duration::from_secs(42));
+    // The same manifest again (camera-edge re-announcing it, a state query): harmless.
+    assert_eq!(f.table.on_manifest(manifest("s", &[1, 1])), None);
+    assert_eq!(f.counters.get(counters::REUSED_ID), 0);
+    // A new session under the same id: refused at once, with the first session's end.
+    let mut second = manifest("s", &[1, 1, 1]);
+    second.created_ns = 77;
+    second.source = "folder:/b".into();
+    let Some(Action::Refuse(error)) = f.table.on_manifest(second) else {
+        panic!("a reused id is refused");
+    };
+    assert_eq!(
+        (error.session.as_str(), error.stage.as_str(), error.code),
+        ("s", "consensus", ErrorCode::InvalidInput)
+    );
+    assert!(
+        error.reason.starts_with(REUSED_ID_PREFIX),
+        "{}",
+        error.reason
+    );
+    assert!(
+        error.reason.contains("already decided at"),
+        "{}",
+        error.reason
+    );
+    assert!(error.reason.contains("(42 s ago)"), "{}", error.reason);
+    assert!(error.reason.contains("created_ns 1,"), "{}", error.reason);
+    assert!(error.reason.contains("folder:/b"), "{}", error.reason);
+    // The refusal names the refused manifest: the first session's nodes can tell it is not theirs.
+    assert_eq!(refused_reuse(&error), Some(77));
+    assert_eq!(
+        f.table.finished("s"),
+        Some(&first),
+        "the first session is untouched"
+    );
+    assert_eq!(f.counters.get(counters::REUSED_ID), 1);
+    assert_eq!(f.counters.get(counters::FAILED), 0);
+    assert_eq!(f.table.open_sessions(), 0);
+    // A timeout or an arm error is no refusal.
+    let mut timeout = error.clone();
+    timeout.code = ErrorCode::Timeout;
+    assert_eq!(refused_reuse(&timeout), None);
+}
+
+#[test]
+fn the_memory_of_finished_ids_survives_a_restart_through_its_record() {
+    let mut f = fixture(None);
+    f.table.on_manifest(manifest("s", &[1]));
+    assert!(matches!(
+        f.table.on_features(features("s", 0, 0, vec![1.0])),
+        Some(Action::Decide(_))
+    ));
+    let line = f.table.finished("s").expect("remembered").to_line();
+    assert!(line.starts_with("v1 decided s "), "{line}");
+    // A new run: an empty table, given the record.
+    let mut g = fixture(None);
+    let restored = Finished::parse_line(&line).expect("parses");
+    assert!(restored.restored);
+    assert_eq!(
+        Finished::parse_line(&line[..line.len() - 3]),
+        None,
+        "a torn line"
+    );
+    g.table.restore([restored]);
+    assert!(g.table.is_finished("s"));
+    let mut second = manifest("s", &[1, 1]);
+    second.created_ns = 9;
+    let Some(Action::Refuse(error)) = g.table.on_manifest(second) else {
+        panic!("the reused id is still refused after a restart");
+    };
+    assert_eq!(refused_reuse(&error), Some(9));
+    // Its own manifest, still served by camera-edge (not executed yet): decided again, the same,
+    // so that the decision is served again.
+    assert_eq!(g.table.on_manifest(manifest("s", &[1])), None);
+    assert!(matches!(
+        g.table.on_features(features("s", 0, 0, vec![1.0])),
+        Some(Action::Decide(_))
+    ));
+    assert_eq!(g.table.on_manifest(manifest("s", &[1])), None, "once");
+    assert_eq!(g.counters.get(counters::LATE), 1);
+    assert_eq!(
+        g.table
+            .take_new_finished()
+            .iter()
+            .map(|r| r.outcome)
+            .collect::<Vec<_>>(),
+        vec![Outcome::Decided]
+    );
+    // Reopened but its features never come back: it stays decided, no error for it.
+    let mut h = fixture(None);
+    h.table.restore(Finished::parse_line(&line));
+    assert_eq!(h.table.on_manifest(manifest("s", &[1])), None);
+    assert_eq!(h.table.open_sessions(), 1);
+    h.clock.advance(Duration::from_secs(121));
+    assert!(h.table.tick().is_empty(), "a decided session never fails");
+    assert_eq!(
+        h.table.finished("s").map(|r| r.outcome),
+        Some(Outcome::Decided)
+    );
+    assert_eq!(h.counters.get(counters::FAILED), 0);
+}
+
+#[test]
+fn a_manifest_over_the_limits_fails_up_front_with_the_numbers() {
+    let mut f = fixture(None);
+    let mut heavy = manifest("heavy", &vec![2; 2000]);
+    heavy.clustering.partitions = 100_000;
+    let Some(Action::Fail(error)) = f.table.on_manifest(heavy) else {
+        panic!("refused up front");
+    };
+    assert_eq!(error.code, ErrorCode::InvalidInput);
+    assert!(
+        error
+            .reason
+            .contains("2000 objects x 100000 partitions = 2.0e8 object-partitions"),
+        "{}",
+        error.reason
+    );
+    assert!(
+        error.reason.contains("over this cell's limit of 2.0e9"),
+        "{}",
+        error.reason
+    );
+    assert_eq!(f.counters.get(counters::OVER_LIMITS), 1);
+    assert!(f.table.is_finished("heavy"));
+    assert_eq!(
+        f.table.on_features(features("heavy", 0, 0, vec![1.0])),
+        None
+    );
+    // The sample (28 x 4, N = 1000) and a COIL-20-sized session (1440 x 1) are accepted.
+    assert_eq!(f.table.on_manifest(manifest("sample", &[4; 28])), None);
+    assert_eq!(f.table.on_manifest(manifest("coil", &vec![1; 1440])), None);
+    assert_eq!(f.table.open_sessions(), 2);
+    // Each limit names itself.
+    let limits = SessionLimits {
+        max_objects: 10,
+        ..SessionLimits::default()
+    };
+    let err = limits.check(&manifest("x", &[1; 11])).unwrap_err();
+    assert_eq!(
+        err.to_string(),
+        "11 objects, over this cell's limit of 10 per session (consensus --max-objects)"
+    );
+    let err = SessionLimits::default()
+        .check(&manifest("x", &vec![64; 200]))
+        .unwrap_err();
+    assert!(err.to_string().starts_with("12800 views in all"), "{err}");
 }
 
 #[test]

@@ -560,6 +560,40 @@ pub struct SessionError {
     pub missing: Vec<ViewRef>,
 }
 
+/// The start of the reason of a [`SessionError`] with which consensus refuses a manifest reusing
+/// the id of a finished session, followed by that manifest's `created_ns`: see
+/// [`SessionError::refused_reuse`].
+pub const REUSED_ID_PREFIX: &str = "session id reused: refused the manifest created_ns ";
+
+impl SessionError {
+    /// The `created_ns` of the manifest this error refuses for reusing a finished session's id,
+    /// or `None` when it is not such a refusal (then it fails the session).
+    ///
+    /// Session ids are unique per cell. A manifest under the id of a session consensus already
+    /// decided or failed is refused with an error on that id's error key, seen by every node,
+    /// which must not end the first session: a node that holds a manifest of this id compares
+    /// its `created_ns` with the one returned here; only the refused manifest's session is
+    /// failed, and the arm-bridge still executes the first one. The one rule every node applies.
+    pub fn refused_reuse(&self) -> Option<u64> {
+        if self.stage != "consensus" || self.code != ErrorCode::InvalidInput {
+            return None;
+        }
+        let rest = self.reason.strip_prefix(REUSED_ID_PREFIX)?;
+        let digits = rest.split(|c: char| !c.is_ascii_digit()).next()?;
+        digits.parse().ok()
+    }
+
+    /// Whether this error fails the session of a manifest created at `created_ns` (every error
+    /// does, except a reuse refusal of another manifest: see [`SessionError::refused_reuse`]).
+    /// With `created_ns` unknown (`None`), a reuse refusal fails nothing.
+    pub fn fails(&self, created_ns: Option<u64>) -> bool {
+        match self.refused_reuse() {
+            None => true,
+            Some(refused) => Some(refused) == created_ns,
+        }
+    }
+}
+
 impl Message for SessionError {
     const KIND: MessageKind = MessageKind::SessionError;
     fn validate(&self) -> Result<(), String> {

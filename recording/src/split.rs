@@ -28,7 +28,9 @@ pub struct SplitPolicy {
 }
 
 /// A recording written to one file, or to several by [`SplitPolicy`]: every file carries the same
-/// metadata record and is complete (summary and indexes) on its own.
+/// metadata record and is complete (summary and indexes) on its own. Each new file starts with the
+/// latest node configuration of every node seen so far (`urs/<cell>/config/<role>/<id>`), so that
+/// one file alone says what the nodes ran with (`urs verify` re-runs with it).
 pub struct SplitWriter {
     base: PathBuf,
     metadata: BTreeMap<String, String>,
@@ -39,6 +41,8 @@ pub struct SplitWriter {
     bytes: u64,
     first_ns: Option<u64>,
     total: RecordingSummary,
+    /// The latest node configuration of each node: key, payload, publish time.
+    configs: BTreeMap<String, (Vec<u8>, u64)>,
 }
 
 impl SplitWriter {
@@ -64,6 +68,7 @@ impl SplitWriter {
                 path: base.to_path_buf(),
                 ..RecordingSummary::default()
             },
+            configs: BTreeMap::new(),
         })
     }
 
@@ -109,10 +114,21 @@ impl SplitWriter {
             merge(&mut self.total, done);
             self.bytes = 0;
             self.first_ns = None;
+            // The configurations the nodes run with, again at the start of the new file.
+            for (k, (p, published)) in &self.configs {
+                self.sink.write(k, p, log_time_ns, *published)?;
+            }
         }
         self.first_ns.get_or_insert(log_time_ns);
         self.bytes += payload.len() as u64;
-        self.sink.write(key, payload, log_time_ns, publish_time_ns)
+        let kind = self
+            .sink
+            .write(key, payload, log_time_ns, publish_time_ns)?;
+        if kind == Some(MessageKind::NodeConfig) {
+            self.configs
+                .insert(key.to_string(), (payload.to_vec(), publish_time_ns));
+        }
+        Ok(kind)
     }
 
     /// Finishes the current file; the summary covers every file.
@@ -131,4 +147,56 @@ fn merge(total: &mut RecordingSummary, part: RecordingSummary) {
         *total.per_channel.entry(k).or_default() += v;
     }
     total.files.push(part.path);
+}
+
+#[cfg(test)]
+mod tests {
+    use urs_protocol::{encode, Key, NodeConfig};
+
+    use super::*;
+    use crate::Recording;
+
+    #[test]
+    fn every_file_starts_with_the_latest_node_configurations() {
+        let dir = tempfile::tempdir().unwrap();
+        let base = dir.path().join("r.mcap");
+        let policy = SplitPolicy {
+            max_bytes: Some(1),
+            max_span_ns: None,
+        };
+        let mut w = SplitWriter::create(&base, BTreeMap::new(), false, policy).unwrap();
+        let config = |started_ns| NodeConfig {
+            cell: "c".into(),
+            role: "arm-bridge".into(),
+            id: "arm0".into(),
+            started_ns,
+            version: "0.1.0".into(),
+            config_json: "{}".into(),
+        };
+        let key = Key::NodeConfig {
+            cell: "c".into(),
+            role: "arm-bridge".into(),
+            id: "arm0".into(),
+        }
+        .to_string();
+        // Each write past the first fills a file: three files, the last two after a restart.
+        w.write(&key, &encode(&config(1)).unwrap(), 10, 10).unwrap();
+        w.write(&key, &encode(&config(2)).unwrap(), 20, 20).unwrap();
+        w.write("urs/c/other", b"raw", 30, 30).unwrap();
+        let summary = w.finish().unwrap();
+        assert_eq!(summary.files.len(), 3);
+        let started: Vec<Vec<u64>> = summary
+            .files
+            .iter()
+            .map(|f| {
+                Recording::open(f)
+                    .unwrap()
+                    .node_configs()
+                    .iter()
+                    .map(|c| c.started_ns)
+                    .collect()
+            })
+            .collect();
+        assert_eq!(started, vec![vec![1], vec![1, 2], vec![2]]);
+    }
 }

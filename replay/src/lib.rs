@@ -3,14 +3,17 @@
 //! output, bit for bit). `info` and `verify` are offline: they link the recording format and the
 //! pure crates (`urs-embed`, `urs-decide`, `urs-arm`), never a node.
 
+mod arm_check;
 pub mod configs;
 pub mod info;
 pub mod replay;
+mod stream;
+mod verdict;
 pub mod verify;
 
 pub use info::{info, Info};
 pub use replay::{replay, BadRate, Rate, ReplayOptions, ReplayReport};
 pub use verify::{
-    embedding_for, recorded_feature_space, verify, ConfigUsed, EmbeddingUsed, SessionVerdict,
-    Verdict, VerifyError, VerifyOptions,
+    embedding_for, joinable, recorded_feature_space, verify, verify_joined, ConfigUsed,
+    EmbeddingUsed, Outcome, SessionVerdict, Verdict, VerifyError, VerifyOptions,
 };

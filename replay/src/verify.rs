@@ -6,8 +6,15 @@
 //! - features: every recorded vector against a fresh one from the same frame bytes, within
 //!   `tolerance` (absolute, per value; default 1e-4); a recorded rejection must be rejected again;
 //! - decisions: the encoded bytes, bit for bit, of `decide(manifest, fresh features)`;
-//! - arm commands: the encoded bytes, bit for bit, in order, of the commands the arm plans for the
-//!   fresh decision; no session may have been decided twice.
+//! - arm commands: the encoded bytes, bit for bit, of each recorded command against the plan for
+//!   the fresh decision from the joints the arm started it at, as the recording shows them; a
+//!   command re-sent after a recorded interruption is compared with its own plan and counted (see
+//!   `arm_check.rs`); no session may have been decided twice.
+//!
+//! A session the recording does not hold whole (messages lost while the router or the recorder
+//! was down, a file that begins or ends mid-session) is [`Outcome::Incomplete`], with what is
+//! missing, not diverged: what is there is still compared. [`verify_joined`] verifies the files of
+//! a shift as one stream, so that a session across two files is whole.
 //!
 //! With the configuration the cell ran: each node publishes its configuration when it starts
 //! (`urs/<cell>/config/<role>/<id>`) and the recorder records it. An arm's commands are
@@ -23,8 +30,6 @@
 
 use std::collections::BTreeMap;
 
-use serde::Serialize;
-use urs_arm::Joints;
 use urs_embed::{EmbedConfig, EmbedInput, Embedder};
 use urs_protocol::{
     encode, ArmCommand, Decision, Features, Frame, FrameRejected, Inbound, Key, SessionError,
@@ -32,8 +37,11 @@ use urs_protocol::{
 };
 use urs_recording::Recording;
 
-use crate::configs::{arm_config_for, non_default, recorded_configs, WORKER_ROLE};
+use crate::arm_check::{self, Timeline};
+use crate::configs::{arm_config_for, non_default, recorded_configs, RecordedConfigs, WORKER_ROLE};
 pub use crate::configs::{embedding_for, ConfigUsed};
+pub use crate::stream::{joinable, verify_joined};
+pub use crate::verdict::{print, EmbeddingUsed, Outcome, SessionVerdict, Verdict};
 
 /// Options of a verification.
 #[derive(Debug, Clone)]
@@ -50,56 +58,6 @@ impl Default for VerifyOptions {
             tolerance: 1e-4,
             batch: 8,
         }
-    }
-}
-
-/// The embedding a verification ran.
-#[derive(Debug, Clone, Default, PartialEq, Serialize)]
-pub struct EmbeddingUsed {
-    /// Feature space: model id and recipe (`efficientnet_lite0+flip+sqrt+l2`).
-    pub feature_space: String,
-    /// sha256 of the ONNX file.
-    pub model_sha256: String,
-    /// Where the embedder's configuration came from.
-    pub config: ConfigUsed,
-}
-
-/// What verification found for one session.
-#[derive(Debug, Clone, Default, Serialize)]
-pub struct SessionVerdict {
-    /// Session id.
-    pub session: String,
-    /// Frames re-run.
-    pub frames: usize,
-    /// Largest feature difference seen.
-    pub max_feature_diff: f32,
-    /// Whether a decision was recorded and compared.
-    pub decision_compared: bool,
-    /// Arm commands compared.
-    pub commands_compared: usize,
-    /// The arm the session was re-planned for, and with which configuration.
-    pub arm: Option<(String, ConfigUsed)>,
-    /// Every divergence, readable.
-    pub divergences: Vec<String>,
-    /// Remarks that are not divergences (e.g. a session that failed in the recording).
-    pub notes: Vec<String>,
-}
-
-/// The verification of one recording.
-#[derive(Debug, Clone, Default, Serialize)]
-pub struct Verdict {
-    /// File.
-    pub path: String,
-    /// The embedding the features were re-made with.
-    pub embedding: EmbeddingUsed,
-    /// Per session.
-    pub sessions: Vec<SessionVerdict>,
-}
-
-impl Verdict {
-    /// Whether everything matched.
-    pub fn identical(&self) -> bool {
-        self.sessions.iter().all(|s| s.divergences.is_empty())
     }
 }
 
@@ -318,19 +276,23 @@ pub fn verify(
         },
         sessions: Vec::new(),
     };
-    // Each arm starts a session where its previous one ended: sessions are re-planned in the
-    // order they reached the arm (the others after them, by id), from home for the first.
+    // Sessions in the order they reached the arm (the others after them, by id). Each command is
+    // re-planned from the joints the recording shows the arm started it at, whatever the order.
+    let timeline = Timeline::of(rec);
     let mut sessions: Vec<(String, Recorded)> = group(rec).into_iter().collect();
     sessions.sort_by_key(|(_, r)| r.first_command_ns.unwrap_or(u64::MAX));
-    let mut arm_at: BTreeMap<String, Joints> = BTreeMap::new();
     for (sid, r) in sessions {
         let mut v = SessionVerdict {
             session: sid.clone(),
             ..SessionVerdict::default()
         };
         let Some(manifest) = &r.manifest else {
-            v.notes
-                .push("no manifest in the recording: nothing to replay".into());
+            // Published before this recording began (or lost): what is there is still checked.
+            v.incomplete.push(
+                "no manifest recorded (published before the recording began, or lost)".into(),
+            );
+            let failed = r.errors.iter().any(|e| e.stage == "arm-bridge");
+            check_arm(&mut v, &r, None, failed, &configs, &timeline);
             verdict.sessions.push(v);
             continue;
         };
@@ -414,14 +376,16 @@ pub fn verify(
             }
         }
 
-        // Fresh decision.
+        // Fresh decision, when the recording holds what consensus decided on.
         if r.decisions.len() > 1 {
             v.divergences.push(format!(
                 "the session was decided {} times",
                 r.decisions.len()
             ));
         }
-        let Some(recorded) = r.decisions.first() else {
+        let arm_failed = r.errors.iter().any(|e| e.stage == "arm-bridge");
+        let recorded = r.decisions.first();
+        if recorded.is_none() {
             for e in &r.errors {
                 v.notes.push(format!(
                     "failed in the recording ({}: {:?}: {})",
@@ -429,116 +393,124 @@ pub fn verify(
                 ));
             }
             if r.errors.is_empty() {
-                v.notes.push("no decision in the recording".into());
-            }
-            verdict.sessions.push(v);
-            continue;
-        };
-        // Consensus decided on the views whose features it had (rejected ones were left out).
-        fresh.retain(|view, _| r.features.contains_key(view));
-        let decision = match urs_decide::decide(manifest, &fresh) {
-            Ok(d) => d,
-            Err(e) => {
-                v.divergences.push(format!("the replay cannot decide: {e}"));
-                verdict.sessions.push(v);
-                continue;
-            }
-        };
-        v.decision_compared = true;
-        let same = matches!((encode(recorded), encode(&decision)), (Ok(a), Ok(b)) if a == b);
-        if !same {
-            for d in diff_decisions(recorded, &decision) {
-                v.divergences.push(format!("decision: {d}"));
+                v.incomplete
+                    .push("no decision and no error recorded".into());
             }
         }
-
-        // Fresh arm planning, on the replayed decision, with the arm's recorded configuration.
-        let arm_id = r
-            .commands
-            .first()
-            .map_or("arm0".to_string(), |c| c.arm.clone());
-        let (config, used) = arm_config_for(&configs, &r.cell, &arm_id, r.first_command_ns);
-        v.arm = Some((arm_id.clone(), used));
-        let planner = match config.planner() {
-            Ok(p) => p,
-            Err(e) => {
-                v.divergences.push(format!("arm configuration: {e}"));
-                verdict.sessions.push(v);
-                continue;
-            }
-        };
-        let start = arm_at
-            .get(&arm_id)
-            .copied()
-            .unwrap_or_else(|| planner.home());
-        let planned =
-            match urs_arm::expected_commands_for(&config, &decision, manifest, Some(start)) {
-                Ok((cmds, end)) => {
-                    arm_at.insert(arm_id.clone(), end);
-                    cmds
+        // Consensus decided on the views whose features it had (rejected ones were left out).
+        fresh.retain(|view, _| r.features.contains_key(view));
+        let without_frames = r
+            .features
+            .keys()
+            .filter(|view| !r.frames.contains_key(view))
+            .count();
+        if without_frames > 0 {
+            v.incomplete.push(format!(
+                "{without_frames} of {} recorded features without their frame",
+                r.features.len()
+            ));
+        }
+        let features_missing = recorded
+            .map(|d| (d.features_used as usize).saturating_sub(r.features.len()))
+            .unwrap_or(0);
+        if let Some(d) = recorded.filter(|_| features_missing > 0) {
+            v.incomplete.push(format!(
+                "{} of the {} features decided on recorded",
+                r.features.len(),
+                d.features_used
+            ));
+        }
+        // The decision the arm plans from: the replayed one, or the recorded one when the replay
+        // cannot be compared (inputs missing).
+        let decision = if without_frames == 0 && features_missing == 0 {
+            match urs_decide::decide(manifest, &fresh) {
+                Ok(d) => Some(d),
+                Err(e) => {
+                    if recorded.is_some() {
+                        v.divergences.push(format!("the replay cannot decide: {e}"));
+                    }
+                    None
                 }
+            }
+        } else {
+            recorded.cloned()
+        };
+        if let (Some(recorded), Some(decision)) = (recorded, &decision) {
+            if without_frames == 0 && features_missing == 0 {
+                v.decision_compared = true;
+                let same = matches!((encode(recorded), encode(decision)), (Ok(a), Ok(b)) if a == b);
+                if !same {
+                    for d in diff_decisions(recorded, decision) {
+                        v.divergences.push(format!("decision: {d}"));
+                    }
+                }
+            }
+        }
+        let expected = decision.as_ref().map(|d| (d, manifest));
+        check_arm(&mut v, &r, expected, arm_failed, &configs, &timeline);
+        verdict.sessions.push(v);
+    }
+    Ok(verdict)
+}
+
+/// Re-plans the session's arm commands with the arm's recorded configuration, each from its own
+/// start joints (see `arm_check.rs`).
+fn check_arm(
+    v: &mut SessionVerdict,
+    r: &Recorded,
+    expected: Option<(&Decision, &SessionManifest)>,
+    arm_failed: bool,
+    configs: &RecordedConfigs,
+    timeline: &Timeline,
+) {
+    let arm_id = r
+        .commands
+        .first()
+        .map_or("arm0".to_string(), |c| c.arm.clone());
+    if expected.is_none() && r.commands.is_empty() {
+        return;
+    }
+    let (config, used) = arm_config_for(configs, &r.cell, &arm_id, r.first_command_ns);
+    v.arm = Some((arm_id.clone(), used));
+    let planner = match config.planner() {
+        Ok(p) => p,
+        Err(e) => {
+            v.divergences.push(format!("arm configuration: {e}"));
+            return;
+        }
+    };
+    let planned = match expected {
+        Some((decision, manifest)) => {
+            let plan = config
+                .bin_poses(decision.bins)
+                .map_err(urs_arm::PlanError::from)
+                .and_then(|bins| urs_arm::plan(decision, manifest, &arm_id, &bins));
+            match plan {
+                Ok(p) => Some(p),
                 Err(e) => {
                     if !r.commands.is_empty() {
                         v.divergences.push(format!(
                             "the replay refuses the decision the arm executed: {e}"
                         ));
                     }
-                    Vec::new()
+                    return;
                 }
-            };
-        if planned.len() != r.commands.len() {
-            v.divergences.push(format!(
-                "arm: recorded {} commands, replayed {}",
-                r.commands.len(),
-                planned.len()
-            ));
-        }
-        for (a, b) in r.commands.iter().zip(&planned) {
-            v.commands_compared += 1;
-            let same = matches!((encode(a), encode(b)), (Ok(x), Ok(y)) if x == y);
-            if !same {
-                v.divergences.push(format!(
-                    "arm command {}: recorded object {} -> bin {} at {:?}, replayed object {} -> bin {} at {:?}",
-                    a.seq, a.object, a.bin, a.place, b.object, b.bin, b.place
-                ));
             }
         }
-        verdict.sessions.push(v);
-    }
-    Ok(verdict)
-}
-
-/// Prints a verdict for a person.
-pub fn print(v: &Verdict) {
-    println!(
-        "{}: features re-made in {}, configuration {}",
-        v.path,
-        v.embedding.feature_space,
-        v.embedding.config.describe()
-    );
-    for s in &v.sessions {
-        let status = if s.divergences.is_empty() {
-            "identical"
-        } else {
-            "DIVERGED"
-        };
-        println!(
-            "{}: session {}: {status} ({} frames re-run, max feature diff {:e}, decision {}, {} arm commands compared)",
-            v.path,
-            s.session,
-            s.frames,
-            s.max_feature_diff,
-            if s.decision_compared { "compared" } else { "not recorded" },
-            s.commands_compared
-        );
-        if let Some((arm, used)) = &s.arm {
-            println!("  arm {arm}: configuration {}", used.describe());
+        None => {
+            v.notes.push(
+                "no decision to plan from: each recorded command re-planned from its own pick and place"
+                    .into(),
+            );
+            None
         }
-        for n in &s.notes {
-            println!("  note: {n}");
-        }
-        for d in &s.divergences {
-            println!("  - {d}");
-        }
-    }
+    };
+    let events = timeline.arms.get(&arm_id).map_or(&[][..], Vec::as_slice);
+    let check =
+        arm_check::check_session(events, &v.session, &planner, planned.as_deref(), arm_failed);
+    v.commands_compared = check.compared;
+    v.commands_replanned = check.replanned;
+    v.divergences.extend(check.divergences);
+    v.incomplete.extend(check.incomplete);
+    v.notes.extend(check.notes);
 }

@@ -959,12 +959,14 @@ impl Cell {
         Ok(out)
     }
 
-    /// Runs `urs verify` on `files` (the model of the recordings, Lite0 here): its exit code and
-    /// output.
+    /// Runs `urs verify --allow-incomplete` on `files` (the model of the recordings, Lite0 here):
+    /// its exit code and output. Sessions the recordings do not hold whole (published while the
+    /// router or the recorder was down) are reported incomplete, not failed: whether they overlap a
+    /// downtime is the caller's check.
     pub fn verify(&self, files: &[PathBuf]) -> anyhow::Result<(Option<i32>, String)> {
         let model = model_options().ok_or_else(|| anyhow!("no model"))?;
         let mut c = Command::new(urs_bin());
-        c.arg("verify").args(files);
+        c.arg("verify").arg("--allow-incomplete").args(files);
         if let Some(d) = &model.model_dir {
             c.arg("--model-dir").arg(d);
         }

@@ -527,7 +527,9 @@ fn run_chaos(sessions: usize, kills: usize) {
                         .lines()
                         .filter(|l| {
                             l.contains("DIVERGED")
+                                || l.contains("INCOMPLETE")
                                 || l.starts_with("  - ")
+                                || l.starts_with("  missing")
                                 || l.contains("verification")
                         })
                         .collect();

@@ -355,8 +355,10 @@ async fn recorder_splits_files_by_size_and_honours_excludes() {
         configs.extend(rec.node_configs());
     }
     assert_eq!(frames, 120, "every frame in exactly one file");
-    // The recorder records its own configuration, once.
-    assert_eq!(configs.len(), 1, "{configs:?}");
+    // The recorder records its own configuration, and every new file starts with it again: one
+    // file alone says what ran.
+    assert_eq!(configs.len(), summary.files.len(), "{configs:?}");
+    assert!(configs.iter().all(|c| *c == configs[0]), "{configs:?}");
     assert_eq!(configs[0].role, "recorder");
     let recorded: urs_recorder::RecorderConfig =
         serde_json::from_str(&configs[0].config_json).unwrap();
@@ -592,4 +594,279 @@ async fn a_cell_run_with_its_own_configuration_verifies_with_the_recorded_one() 
             .unwrap();
         assert_eq!(status.code(), Some(code), "{}", file.display());
     }
+}
+
+/// What an arm-bridge sends in a rewritten recording.
+enum ArmScript {
+    /// The arm starts the session away from home (where a previous session, in a previous file,
+    /// left it).
+    AwayFromHome,
+    /// Command `seq` fails mid-motion (halted above its pick) and is sent again, re-planned from
+    /// there.
+    InterruptedAt(u32),
+}
+
+/// Copies `src` with its arm commands and statuses replaced by what a bridge running `script`
+/// sends: real plans (the recorded configuration: here the defaults), each from where the arm is.
+fn with_arm_script(src: &Path, dst: &Path, script: &ArmScript) -> usize {
+    use urs_arm_bridge::{ArmConfig, Joints};
+    use urs_protocol::{ArmCommand, ArmState, ArmStatus, Key};
+
+    let rec = Recording::open(src).unwrap();
+    let is_arm = |m: &urs_recording::RecordedMessage| m.topic.contains("/arm/");
+    let templates: Vec<ArmCommand> = rec
+        .decoded()
+        .filter_map(|(_, d)| match d {
+            Ok((_, Inbound::ArmCommand(c))) => Some(c),
+            _ => None,
+        })
+        .collect();
+    let (cell, arm) = ("demo", templates[0].arm.clone());
+    let planner = ArmConfig {
+        cell: cell.into(),
+        arm: arm.clone(),
+        ..ArmConfig::default()
+    }
+    .planner()
+    .unwrap();
+    let command_key = Key::ArmCommand {
+        cell: cell.into(),
+        arm: arm.clone(),
+    }
+    .to_string();
+    let status_key = Key::ArmStatus {
+        cell: cell.into(),
+        arm: arm.clone(),
+    }
+    .to_string();
+    let status = |c: &ArmCommand, state, joints: Joints| ArmStatus {
+        session: c.session.clone(),
+        arm: c.arm.clone(),
+        seq: c.seq,
+        object: c.object,
+        state,
+        sim_time_ms: 0,
+        detail: String::new(),
+        joints,
+    };
+    let mut at = match script {
+        ArmScript::AwayFromHome => *templates.last().unwrap().joints.last().unwrap(),
+        ArmScript::InterruptedAt(_) => planner.home(),
+    };
+    let mut out: Vec<(String, Vec<u8>)> = Vec::new();
+    let mut sent = 0;
+    for t in &templates {
+        let mut send = |from: Joints, out: &mut Vec<(String, Vec<u8>)>| {
+            let m = planner.plan(&t.pick, &t.place, &from).unwrap();
+            let c = ArmCommand {
+                joints: m.joint_targets(),
+                motion_ms: m.duration_ms(),
+                ..t.clone()
+            };
+            out.push((command_key.clone(), encode(&c).unwrap()));
+            out.push((
+                status_key.clone(),
+                encode(&status(&c, ArmState::Started, from)).unwrap(),
+            ));
+            sent += 1;
+            c
+        };
+        let mut c = send(at, &mut out);
+        if matches!(script, ArmScript::InterruptedAt(s) if *s == t.seq) {
+            let halted = c.joints[0];
+            out.push((
+                status_key.clone(),
+                encode(&status(&c, ArmState::Failed, halted)).unwrap(),
+            ));
+            c = send(halted, &mut out);
+        }
+        at = *c.joints.last().unwrap();
+        out.push((
+            status_key.clone(),
+            encode(&status(&c, ArmState::Done, at)).unwrap(),
+        ));
+    }
+    let last = templates.last().unwrap();
+    out.push((
+        status_key.clone(),
+        encode(&status(last, ArmState::SessionComplete, at)).unwrap(),
+    ));
+    let metadata = rec.metadata.get("urs").cloned().unwrap_or_default();
+    let mut sink = McapSink::create(dst, metadata).unwrap();
+    let mut script_out = Some(out);
+    for m in &rec.messages {
+        if m.is_urs() && is_arm(m) {
+            // The whole script where the first arm message was.
+            for (i, (key, bytes)) in script_out.take().into_iter().flatten().enumerate() {
+                let t = m.log_time_ns + i as u64;
+                sink.write(&key, &bytes, t, t).unwrap();
+            }
+            continue;
+        }
+        sink.write_message(m).unwrap();
+    }
+    sink.finish().unwrap();
+    sent
+}
+
+/// Copies `src`, passing every message through `keep` (false: left out) and `edit`.
+fn filtered_copy(
+    src: &Path,
+    dst: &Path,
+    mut keep: impl FnMut(&urs_recording::RecordedMessage) -> bool,
+) {
+    let rec = Recording::open(src).unwrap();
+    let metadata = rec.metadata.get("urs").cloned().unwrap_or_default();
+    let mut sink = McapSink::create(dst, metadata).unwrap();
+    for m in rec.messages.iter().filter(|m| keep(m)) {
+        sink.write_message(m).unwrap();
+    }
+    sink.finish().unwrap();
+}
+
+fn verify_cli(files: &[&Path], extra: &[&str]) -> Option<i32> {
+    let opts = model_options().unwrap();
+    Command::new(urs_bin())
+        .arg("verify")
+        .args(files)
+        .args(extra)
+        .arg("--model-dir")
+        .arg(opts.model_dir.unwrap())
+        .arg("--ort-lib")
+        .arg(opts.ort_lib.unwrap())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .unwrap()
+        .code()
+}
+
+/// What a shift's recordings hold: a session that starts where the previous one left the arm, a
+/// command re-planned after an interruption, commands lost in transit, a session across two
+/// files; verify tells each apart from a real divergence.
+#[test]
+fn verify_knows_what_a_shift_records() {
+    let original = workspace_root().join("recordings/single-view.mcap");
+    let Some(mut emb) = embedder_for(&Recording::open(&original).unwrap()) else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let verify = |path: &Path, emb: &mut Embedder| {
+        urs_replay::verify(&Recording::open(path).unwrap(), emb, &Default::default()).unwrap()
+    };
+
+    // The first command starts away from home: planned from where the arm was.
+    let away = dir.path().join("away.mcap");
+    assert_eq!(
+        with_arm_script(&original, &away, &ArmScript::AwayFromHome),
+        28
+    );
+    let v = verify(&away, &mut emb);
+    assert!(v.identical(), "{:?}", v.sessions);
+    assert_eq!(v.sessions[0].commands_compared, 28);
+
+    // A command failed mid-motion and sent again, re-planned from where the arm halted.
+    let again = dir.path().join("again.mcap");
+    assert_eq!(
+        with_arm_script(&original, &again, &ArmScript::InterruptedAt(5)),
+        29
+    );
+    let v = verify(&again, &mut emb);
+    assert!(v.identical(), "{:?}", v.sessions);
+    assert_eq!(
+        (v.sessions[0].commands_compared, v.commands_replanned()),
+        (29, 1)
+    );
+
+    // Two commands lost in transit: incomplete, not diverged.
+    let lossy = dir.path().join("lossy.mcap");
+    let mut n = 0;
+    filtered_copy(&original, &lossy, |m| {
+        if m.schema.as_deref() == Some("urs.ArmCommand") {
+            n += 1;
+            return n != 4 && n != 9;
+        }
+        true
+    });
+    let v = verify(&lossy, &mut emb);
+    assert_eq!(
+        v.outcome(),
+        urs_replay::Outcome::Incomplete,
+        "{:?}",
+        v.sessions
+    );
+    assert_eq!(
+        v.sessions[0].incomplete,
+        vec!["26 of 28 commands recorded (missing seq 3, 8)".to_string()]
+    );
+    assert_eq!(v.sessions[0].commands_compared, 26);
+
+    // An edited command still diverges.
+    let edited = dir.path().join("edited.mcap");
+    let rec = Recording::open(&original).unwrap();
+    let mut sink = McapSink::create(&edited, Default::default()).unwrap();
+    for m in &rec.messages {
+        let mut m = m.clone();
+        if let Ok((_, Inbound::ArmCommand(mut c))) = m.decode() {
+            if c.seq == 7 {
+                c.motion_ms += 1;
+                m.data = encode(&c).unwrap();
+            }
+        }
+        sink.write_message(&m).unwrap();
+    }
+    sink.finish().unwrap();
+    let v = verify(&edited, &mut emb);
+    assert!(v.diverged());
+    assert!(
+        v.sessions[0]
+            .divergences
+            .iter()
+            .all(|d| d.starts_with("arm command 7: recorded joints/motion")),
+        "{:?}",
+        v.sessions[0].divergences
+    );
+
+    // A session across two files (a rotation at its decision): the second alone is incomplete,
+    // both together are identical.
+    let (first, second) = (dir.path().join("part0.mcap"), dir.path().join("part1.mcap"));
+    let cut = rec
+        .messages
+        .iter()
+        .position(|m| m.schema.as_deref() == Some("urs.Decision"))
+        .unwrap();
+    let mut i = 0;
+    filtered_copy(&original, &first, |_| {
+        i += 1;
+        i <= cut
+    });
+    let mut i = 0;
+    filtered_copy(&original, &second, |_| {
+        i += 1;
+        i > cut
+    });
+    let v = verify(&second, &mut emb);
+    assert_eq!(
+        v.outcome(),
+        urs_replay::Outcome::Incomplete,
+        "{:?}",
+        v.sessions
+    );
+    let parts = [
+        Recording::open(&first).unwrap(),
+        Recording::open(&second).unwrap(),
+    ];
+    assert_eq!(urs_replay::joinable(&parts[0], &parts[1]), None);
+    let v = urs_replay::verify_joined(&parts, &mut emb, &Default::default()).unwrap();
+    assert!(v.identical(), "{:?}", v.sessions);
+    assert_eq!(v.sessions[0].commands_compared, 28);
+
+    // The exit codes: 0 identical, 1 diverged, 3 incomplete (0 when allowed); the files of a
+    // shift given together are one stream.
+    assert_eq!(verify_cli(&[&again], &[]), Some(0));
+    assert_eq!(verify_cli(&[&edited], &[]), Some(1));
+    assert_eq!(verify_cli(&[&lossy], &[]), Some(3));
+    assert_eq!(verify_cli(&[&lossy], &["--allow-incomplete"]), Some(0));
+    assert_eq!(verify_cli(&[&second, &first], &[]), Some(0));
+    assert_eq!(verify_cli(&[&first, &second], &["--separately"]), Some(3));
 }

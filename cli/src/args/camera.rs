@@ -143,9 +143,26 @@ pub struct CameraArgs {
     pub worker_wait_ms: u64,
     /// After the last acknowledgement, wait this long for the session's decision (or error),
     /// serving the session's state to a consensus that restarts meanwhile, milliseconds
-    /// (0: return at once).
+    /// (0: return at once, the session's end unknown: exit 3).
     #[arg(long, default_value_t = 60_000)]
     pub decision_wait_ms: u64,
+    /// After the decision, wait this long for the arm-bridge's `session_complete` (or a
+    /// failure), milliseconds; past it the session fails as timed out (exit 3).
+    #[arg(long, default_value_t = 600_000)]
+    pub execution_wait_ms: u64,
+    /// While waiting, ask consensus for the decision and the arm-bridges for the session's end
+    /// this often, milliseconds (what went out while the router was down is lost).
+    #[arg(long, default_value_t = 2_000)]
+    pub query_interval_ms: u64,
+    /// Folder of the crash-safe record of open sessions: a restart after a crash settles the
+    /// sessions the dead process left open (executed meanwhile, or failed loudly). Default:
+    /// `$XDG_STATE_HOME/urs/camera-edge`, else `$HOME/.local/state/urs/camera-edge`
+    /// (deploy: `/var/lib/urs/camera-edge`).
+    #[arg(long, value_name = "DIR", conflicts_with = "no_state_dir")]
+    pub state_dir: Option<PathBuf>,
+    /// Keep no record of open sessions (a crash leaves them for the others to time out).
+    #[arg(long)]
+    pub no_state_dir: bool,
     /// Node roles that must be present before the manifest is published (comma-separated).
     #[arg(long, value_delimiter = ',', default_value = "consensus,arm-bridge")]
     pub require: Vec<String>,
@@ -158,6 +175,20 @@ pub struct CameraArgs {
     /// Print the connected cameras (GigE Vision, V4L2), one per line, and exit.
     #[arg(long)]
     pub list_cameras: bool,
+}
+
+/// The default state folder: `$XDG_STATE_HOME/urs/camera-edge`, else
+/// `$HOME/.local/state/urs/camera-edge`, else none.
+pub fn default_state_dir() -> Option<PathBuf> {
+    let base = std::env::var_os("XDG_STATE_HOME")
+        .filter(|v| !v.is_empty())
+        .map(PathBuf::from)
+        .or_else(|| {
+            std::env::var_os("HOME")
+                .filter(|v| !v.is_empty())
+                .map(|h| PathBuf::from(h).join(".local/state"))
+        })?;
+    Some(base.join("urs").join("camera-edge"))
 }
 
 impl CameraArgs {
@@ -201,6 +232,13 @@ impl CameraArgs {
             max_attempts: self.max_attempts,
             worker_wait_ms: self.worker_wait_ms,
             decision_wait_ms: self.decision_wait_ms,
+            execution_wait_ms: self.execution_wait_ms,
+            query_interval_ms: self.query_interval_ms,
+            state_dir: if self.no_state_dir {
+                None
+            } else {
+                self.state_dir.or_else(default_state_dir)
+            },
             require: self.require,
             max_buffer_mb: self.max_buffer_mb,
         })
@@ -215,6 +253,17 @@ mod tests {
     #[test]
     fn the_defaults_are_the_configs_defaults() {
         let args: CameraArgs = urs_bus::parse_args(&[]).unwrap();
+        let config = args.into_config().unwrap();
+        // The state folder is the one default the flags add (a node keeps its record).
+        assert_eq!(config.state_dir, default_state_dir());
+        assert_eq!(
+            CameraConfig {
+                state_dir: None,
+                ..config
+            },
+            CameraConfig::default()
+        );
+        let args: CameraArgs = urs_bus::parse_args(&["--no-state-dir"]).unwrap();
         assert_eq!(args.into_config().unwrap(), CameraConfig::default());
     }
 
@@ -239,6 +288,10 @@ mod tests {
             "false",
             "--require",
             "consensus",
+            "--execution-wait-ms",
+            "7",
+            "--state-dir",
+            "/tmp/x",
         ])
         .unwrap();
         let c = args.into_config().unwrap();
@@ -251,6 +304,8 @@ mod tests {
         assert_eq!(c.grid.grid_columns, 3);
         assert!(!c.object_crop);
         assert_eq!(c.require, ["consensus"]);
+        assert_eq!(c.execution_wait_ms, 7);
+        assert_eq!(c.state_dir.as_deref(), Some(std::path::Path::new("/tmp/x")));
         assert!(urs_bus::parse_args::<CameraArgs>(&["--plan", "sideways"]).is_err());
     }
 }

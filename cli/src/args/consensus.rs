@@ -28,6 +28,28 @@ pub struct ConsensusArgs {
     /// missed them, milliseconds (0: not served).
     #[arg(long, default_value_t = 600_000)]
     pub serve_decided_ms: u64,
+    /// Directory of the crash-safe record of finished session ids (a reused id is still refused
+    /// after a restart); none: forgotten on restart.
+    #[arg(long)]
+    pub state_dir: Option<std::path::PathBuf>,
+    /// Objects in one session; a manifest with more fails up front.
+    #[arg(long, default_value_t = 4096)]
+    pub max_objects: usize,
+    /// Views of one object.
+    #[arg(long, default_value_t = 64)]
+    pub max_views: u32,
+    /// Views of a whole session (MVEC keeps every pair's distance).
+    #[arg(long, default_value_t = 8192)]
+    pub max_frames: usize,
+    /// MVEC partitions N.
+    #[arg(long, default_value_t = 100_000)]
+    pub max_partitions: u32,
+    /// Work of one MVEC decision: object pairs clustered, N x objects x (objects - 1) / 2.
+    #[arg(long, default_value_t = 2_000_000_000)]
+    pub max_mvec_pairs: u64,
+    /// Memory of one decision, bytes.
+    #[arg(long, default_value_t = 1 << 30)]
+    pub max_decision_bytes: u64,
 }
 
 impl ConsensusArgs {
@@ -42,6 +64,13 @@ impl ConsensusArgs {
             requery_ms: self.requery_ms,
             query_timeout_ms: self.query_timeout_ms,
             serve_decided_ms: self.serve_decided_ms,
+            state_dir: self.state_dir,
+            max_objects: self.max_objects,
+            max_views: self.max_views,
+            max_frames: self.max_frames,
+            max_partitions: self.max_partitions,
+            max_mvec_pairs: self.max_mvec_pairs,
+            max_decision_bytes: self.max_decision_bytes,
         })
     }
 }

@@ -1,0 +1,157 @@
+//! Asking for what the bridge missed: the manifests, decisions and errors of sessions, from
+//! whoever serves them (consensus serves the sessions it decided for `serve_decided_ms`,
+//! camera-edge the sessions it runs). Every query runs on its own task, bounded in time, replies
+//! and bytes; its decoded replies come back to the bridge's loop as one `Recovered` batch once
+//! the query is over, so that a session's error is seen with its decision.
+
+use std::collections::BTreeSet;
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::sync::{mpsc, Semaphore};
+use tracing::{info, warn};
+use urs_bus::zenoh::Session;
+use urs_bus::Counters;
+use urs_protocol::{Decision, Inbound, Key, MessageKind, SessionManifest};
+
+use crate::counters;
+
+/// How long one recovery query waits for its replies.
+pub const QUERY_TIMEOUT: Duration = Duration::from_secs(5);
+/// Replies one query takes at most (the rest are dropped, counted).
+pub const MAX_REPLIES: usize = 4096;
+/// Bytes of replies one query takes at most (the rest are dropped, counted).
+pub const MAX_REPLY_BYTES: usize = 64 << 20;
+/// Sessions one batch carries at most (manifests and decisions each).
+pub const MAX_SESSIONS: usize = 1024;
+/// Recovery queries in flight at once; a query beyond it is not sent (asked again later).
+pub const MAX_IN_FLIGHT: usize = 16;
+
+/// What one query brought back, decoded and checked by [`urs_protocol::decode_keyed`].
+#[derive(Debug, Default)]
+pub(crate) struct Recovered {
+    /// The selector asked.
+    pub selector: String,
+    /// Manifests served.
+    pub manifests: Vec<SessionManifest>,
+    /// Decisions served.
+    pub decisions: Vec<Decision>,
+    /// Sessions with a [`urs_protocol::SessionError`] served: none of them is executed from
+    /// this batch.
+    pub errors: BTreeSet<String>,
+}
+
+/// Sends recovery queries and hands their batches to the bridge's loop.
+#[derive(Clone)]
+pub(crate) struct Asker {
+    session: Session,
+    counters: Counters,
+    tx: mpsc::Sender<Recovered>,
+    slots: Arc<Semaphore>,
+}
+
+impl Asker {
+    /// An asker on `session`, and the receiver of its batches.
+    pub(crate) fn new(session: Session, counters: Counters) -> (Self, mpsc::Receiver<Recovered>) {
+        let (tx, rx) = mpsc::channel(MAX_IN_FLIGHT);
+        (
+            Self {
+                session,
+                counters,
+                tx,
+                slots: Arc::new(Semaphore::new(MAX_IN_FLIGHT)),
+            },
+            rx,
+        )
+    }
+
+    /// Sends a query for `selector` on its own task; `false` when [`MAX_IN_FLIGHT`] are already
+    /// out (nothing sent).
+    pub(crate) fn ask(&self, selector: String) -> bool {
+        let Ok(slot) = self.slots.clone().try_acquire_owned() else {
+            return false;
+        };
+        self.counters.incr(counters::RECOVERY_QUERIES);
+        let (session, counters, tx) =
+            (self.session.clone(), self.counters.clone(), self.tx.clone());
+        tokio::spawn(async move {
+            let batch = query(&session, &counters, selector).await;
+            drop(slot);
+            // The bridge is gone when this fails: nothing left to recover for.
+            let _ = tx.send(batch).await;
+        });
+        true
+    }
+}
+
+/// One query: its replies decoded, the manifests, decisions and errors kept, within the bounds.
+async fn query(session: &Session, counters: &Counters, selector: String) -> Recovered {
+    use urs_bus::zenoh::query::{ConsolidationMode, QueryTarget};
+    let mut batch = Recovered {
+        selector: selector.clone(),
+        ..Recovered::default()
+    };
+    let replies = match session
+        .get(&selector)
+        .target(QueryTarget::All)
+        .consolidation(ConsolidationMode::None)
+        .timeout(QUERY_TIMEOUT)
+        .await
+    {
+        Ok(r) => r,
+        Err(e) => {
+            warn!("recovery query {selector}: {e}");
+            return batch;
+        }
+    };
+    let (mut replies_n, mut bytes) = (0usize, 0usize);
+    while let Ok(reply) = replies.recv_async().await {
+        let sample = match reply.result() {
+            Ok(s) => s,
+            Err(e) => {
+                warn!("recovery query {selector}: an error reply: {e:?}");
+                continue;
+            }
+        };
+        replies_n += 1;
+        let payload = sample.payload().to_bytes();
+        bytes += payload.len();
+        if replies_n > MAX_REPLIES || bytes > MAX_REPLY_BYTES {
+            counters.incr(counters::RECOVERY_DROPPED);
+            continue;
+        }
+        let key = sample.key_expr().as_str();
+        // Only what can end or start a session is decoded; the features and frames camera-edge
+        // also serves for an open session are not the bridge's.
+        let kind = Key::parse(key).ok().and_then(|k| k.message_kind());
+        if !matches!(
+            kind,
+            Some(MessageKind::Manifest | MessageKind::Decision | MessageKind::SessionError)
+        ) {
+            continue;
+        }
+        match crate::decode(counters, key, &payload) {
+            Some(Inbound::Manifest(m)) if batch.manifests.len() < MAX_SESSIONS => {
+                batch.manifests.push(m);
+            }
+            Some(Inbound::Decision(d)) if batch.decisions.len() < MAX_SESSIONS => {
+                batch.decisions.push(d);
+            }
+            Some(Inbound::SessionError(e)) if batch.errors.len() < MAX_SESSIONS => {
+                batch.errors.insert(e.session);
+            }
+            Some(_) => counters.incr(counters::RECOVERY_DROPPED),
+            None => {}
+        }
+    }
+    if !(batch.manifests.is_empty() && batch.decisions.is_empty() && batch.errors.is_empty()) {
+        info!(
+            selector,
+            manifests = batch.manifests.len(),
+            decisions = batch.decisions.len(),
+            errors = batch.errors.len(),
+            "recovered"
+        );
+    }
+    batch
+}

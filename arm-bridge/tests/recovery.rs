@@ -1,0 +1,397 @@
+//! The arm-bridge recovers what it missed, on a real Zenoh session (loopback): sessions decided
+//! while it was down, a manifest it never heard, a decision it never heard; exactly once across a
+//! restart; and the session's end on the status queryable. A stand-in queryable answers as
+//! consensus does (`urs/<cell>/session/*/**`, the items whose keys the query selects).
+#![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
+
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use urs_arm_bridge::{counters, sim_arm, ArmConfig, AWAIT_FIRST};
+use urs_bus::zenoh::key_expr::KeyExpr;
+use urs_bus::zenoh::query::Queryable;
+use urs_bus::zenoh::Session;
+use urs_bus::{publish, BusConfig, Counters, SharedClock, SystemClock};
+use urs_protocol::{
+    decode_keyed, ArmCommand, ArmState, ArmStatus, Assignment, ClusteringSpec, Decision, ErrorCode,
+    Inbound, Key, Message, Method, ObjectSpec, Pose, SessionError, SessionManifest,
+};
+
+const CELL: &str = "recovertest";
+
+fn manifest(session: &str, n: u32) -> SessionManifest {
+    SessionManifest {
+        session: session.into(),
+        cell: CELL.into(),
+        created_ns: 1,
+        source: "test".into(),
+        bins: 2,
+        seed: 3,
+        clustering: ClusteringSpec::default(),
+        objects: (0..n)
+            .map(|i| ObjectSpec {
+                id: i,
+                views: 1,
+                pose: Pose {
+                    x_m: 0.4 + 0.05 * f64::from(i),
+                    y_m: -0.1,
+                    z_m: 0.0,
+                    yaw_rad: 0.0,
+                },
+                label: None,
+            })
+            .collect(),
+    }
+}
+
+fn decision(session: &str, n: u32) -> Decision {
+    Decision {
+        session: session.into(),
+        cell: CELL.into(),
+        method: Method::SingleView,
+        clustering: ClusteringSpec::default(),
+        bins: 2,
+        seed: 3,
+        model_sha256: "00".into(),
+        features_used: n,
+        assignments: (0..n)
+            .map(|object| Assignment {
+                object,
+                bin: object % 2,
+                confidence: 1.0,
+            })
+            .collect(),
+    }
+}
+
+fn manifest_key(s: &str) -> Key {
+    Key::Manifest {
+        cell: CELL.into(),
+        session: s.into(),
+    }
+}
+
+fn decision_key(s: &str) -> Key {
+    Key::Decision {
+        cell: CELL.into(),
+        session: s.into(),
+    }
+}
+
+fn config() -> ArmConfig {
+    ArmConfig {
+        cell: CELL.into(),
+        ..ArmConfig::default()
+    }
+}
+
+fn wall() -> SharedClock {
+    SystemClock::shared()
+}
+
+/// What the bridge published.
+#[derive(Default, Debug)]
+struct Seen {
+    commands: Vec<ArmCommand>,
+    status: Vec<ArmStatus>,
+    errors: Vec<SessionError>,
+}
+
+impl Seen {
+    fn complete(&self, sid: &str) -> bool {
+        self.status
+            .iter()
+            .any(|s| s.session == sid && s.state == ArmState::SessionComplete)
+    }
+
+    fn commands_of(&self, sid: &str) -> usize {
+        self.commands.iter().filter(|c| c.session == sid).count()
+    }
+}
+
+async fn watch_arm(session: &Session) -> Arc<Mutex<Seen>> {
+    let seen = Arc::new(Mutex::new(Seen::default()));
+    let sub = session
+        .declare_subscriber(format!("urs/{CELL}/**"))
+        .await
+        .unwrap();
+    let s2 = seen.clone();
+    tokio::spawn(async move {
+        while let Ok(s) = sub.recv_async().await {
+            let mut g = s2.lock().unwrap();
+            match decode_keyed(s.key_expr().as_str(), &s.payload().to_bytes()) {
+                Ok((_, Inbound::ArmCommand(c))) => g.commands.push(c),
+                Ok((_, Inbound::ArmStatus(st))) => g.status.push(st),
+                Ok((_, Inbound::SessionError(e))) => g.errors.push(e),
+                _ => {}
+            }
+        }
+    });
+    seen
+}
+
+async fn wait_for(seen: &Arc<Mutex<Seen>>, what: &str, secs: u64, f: impl Fn(&Seen) -> bool) {
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(secs);
+    while !f(&seen.lock().unwrap()) {
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "timed out waiting for {what}: {:#?}",
+            seen.lock().unwrap()
+        );
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+}
+
+async fn wait_until(what: &str, secs: u64, f: impl Fn() -> bool) {
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(secs);
+    while !f() {
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "timed out waiting for {what}"
+        );
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+}
+
+async fn open_session() -> Session {
+    let port = urs_bus::free_loopback_port().unwrap();
+    urs_bus::open(&BusConfig::loopback_hub(port)).await.unwrap()
+}
+
+/// Encoded (key, bytes) of a message, as consensus keeps them.
+fn item<M: Message>(key: &Key, m: &M) -> (String, Vec<u8>) {
+    (key.to_string(), urs_protocol::encode(m).unwrap())
+}
+
+/// A stand-in for consensus's decided-sessions queryable: answers every query on
+/// `urs/<cell>/session/*/**` with the items whose keys it selects.
+async fn serve(session: &Session, items: Vec<(String, Vec<u8>)>) -> Queryable<()> {
+    session
+        .declare_queryable(format!("urs/{CELL}/session/*/**"))
+        .callback(move |query| {
+            let asked = query.key_expr().clone();
+            for (key, bytes) in &items {
+                let k = KeyExpr::try_from(key.as_str()).unwrap();
+                if asked.intersects(&k) {
+                    urs_bus::zenoh::Wait::wait(query.reply(k, bytes.clone())).unwrap();
+                }
+            }
+        })
+        .await
+        .unwrap()
+}
+
+/// The status queryable's replies for one session, decoded.
+async fn status_of(session: &Session, sid: &str) -> Vec<ArmStatus> {
+    let replies = session
+        .get(format!("urs/{CELL}/arm/arm0/status?session={sid}"))
+        .timeout(Duration::from_secs(2))
+        .await
+        .unwrap();
+    let mut out = Vec::new();
+    while let Ok(reply) = replies.recv_async().await {
+        let sample = reply.result().unwrap();
+        match decode_keyed(sample.key_expr().as_str(), &sample.payload().to_bytes()) {
+            Ok((_, Inbound::ArmStatus(s))) => out.push(s),
+            other => panic!("not a status: {other:?}"),
+        }
+    }
+    out
+}
+
+type Running = tokio::task::JoinHandle<Result<(), urs_arm_bridge::BridgeError>>;
+
+fn start(
+    session: &Session,
+    a: &ArmConfig,
+    clock: SharedClock,
+    c: &Counters,
+) -> (urs_bus::ShutdownTrigger, Running) {
+    let (trigger, shutdown) = urs_bus::shutdown_pair();
+    let task = tokio::spawn(urs_arm_bridge::run(
+        session.clone(),
+        a.clone(),
+        Box::new(sim_arm(a).unwrap()),
+        clock,
+        c.clone(),
+        shutdown,
+    ));
+    (trigger, task)
+}
+
+/// The bridge was down while the manifest and the decision were published: started afterwards,
+/// it asks, executes the session once, reports its end on the status queryable; a session served
+/// with an error is not executed; and a restart on the same journal executes nothing again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_bridge_down_between_manifest_and_decision_executes_the_session_exactly_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let session = open_session().await;
+    let seen = watch_arm(&session).await;
+    let error = SessionError {
+        session: "failed".into(),
+        cell: CELL.into(),
+        stage: "camera-edge".into(),
+        code: ErrorCode::ArmFailed,
+        reason: "given up".into(),
+        missing: Vec::new(),
+    };
+    // Published while no bridge ran (so nobody heard them), and served as consensus serves them.
+    let _served = serve(
+        &session,
+        vec![
+            item(&manifest_key("missed"), &manifest("missed", 3)),
+            item(&decision_key("missed"), &decision("missed", 3)),
+            item(&manifest_key("failed"), &manifest("failed", 2)),
+            item(&decision_key("failed"), &decision("failed", 2)),
+            item(
+                &Key::SessionError {
+                    cell: CELL.into(),
+                    session: "failed".into(),
+                },
+                &error,
+            ),
+        ],
+    )
+    .await;
+    publish(&session, &manifest_key("missed"), &manifest("missed", 3))
+        .await
+        .unwrap();
+    publish(&session, &decision_key("missed"), &decision("missed", 3))
+        .await
+        .unwrap();
+    let a = ArmConfig {
+        journal: Some(dir.path().join("arm.journal")),
+        ..config()
+    };
+    let c1 = Counters::default();
+    let (t1, first) = start(&session, &a, wall(), &c1);
+    wait_for(&seen, "the missed session", 30, |s| s.complete("missed")).await;
+    assert_eq!(seen.lock().unwrap().commands_of("missed"), 3);
+    assert_eq!(c1.get(counters::RECOVERED), 1);
+    assert_eq!(c1.get(counters::RECOVERED_FAILED), 1);
+    let st = status_of(&session, "missed").await;
+    assert_eq!(st.len(), 1, "{st:?}");
+    assert_eq!(st[0].state, ArmState::SessionComplete);
+    assert_eq!(
+        (st[0].session.as_str(), st[0].arm.as_str()),
+        ("missed", "arm0")
+    );
+    t1.trigger();
+    first.await.unwrap().unwrap();
+    // Restarted on the same journal, with the same sessions still served: nothing moves again.
+    let c2 = Counters::default();
+    let (t2, second) = start(&session, &a, wall(), &c2);
+    wait_until("the start-up query", 10, || {
+        c2.get(counters::RECOVERY_QUERIES) >= 1
+    })
+    .await;
+    // The reply of a local queryable is in at once; a live session after it marks the time.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    publish(&session, &manifest_key("marker"), &manifest("marker", 2))
+        .await
+        .unwrap();
+    publish(&session, &decision_key("marker"), &decision("marker", 2))
+        .await
+        .unwrap();
+    wait_for(&seen, "the marker session", 30, |s| s.complete("marker")).await;
+    // The end survives the restart: from the journal.
+    let st = status_of(&session, "missed").await;
+    assert_eq!(st.len(), 1, "{st:?}");
+    assert_eq!(st[0].state, ArmState::SessionComplete);
+    t2.trigger();
+    second.await.unwrap().unwrap();
+    let g = seen.lock().unwrap();
+    assert_eq!(g.commands_of("missed"), 3, "executed exactly once");
+    assert_eq!(
+        g.commands_of("failed"),
+        0,
+        "a session with an error is not executed"
+    );
+    assert_eq!(c2.get(counters::RECOVERED), 0);
+    assert_eq!(c2.get(counters::EXECUTED), 2, "only the marker");
+}
+
+/// A decision comes before its manifest, and the manifest is never published live: the bridge
+/// asks for it and executes the session; the status queryable says so, and says nothing of a
+/// session it does not know.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_decision_before_its_manifest_is_executed_with_the_manifest_asked_for() {
+    let session = open_session().await;
+    let seen = watch_arm(&session).await;
+    let c = Counters::default();
+    let a = config();
+    let (t, bridge) = start(&session, &a, wall(), &c);
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    assert!(
+        status_of(&session, "early").await.is_empty(),
+        "nothing of an unknown session"
+    );
+    let _served = serve(
+        &session,
+        vec![item(&manifest_key("early"), &manifest("early", 2))],
+    )
+    .await;
+    publish(&session, &decision_key("early"), &decision("early", 2))
+        .await
+        .unwrap();
+    wait_for(&seen, "the early session", 4, |s| s.complete("early")).await;
+    assert!(seen.lock().unwrap().errors.is_empty());
+    assert_eq!(c.get(counters::UNKNOWN_SESSION), 0);
+    let st = status_of(&session, "early").await;
+    assert_eq!(st.len(), 1, "{st:?}");
+    assert_eq!(st[0].state, ArmState::SessionComplete);
+    assert!(status_of(&session, "nope").await.is_empty());
+    // A decision that does not fit its manifest is refused as a whole: said on query too.
+    publish(&session, &manifest_key("bad"), &manifest("bad", 2))
+        .await
+        .unwrap();
+    publish(&session, &decision_key("bad"), &decision("bad", 3))
+        .await
+        .unwrap();
+    wait_for(&seen, "the refusal", 10, |s| {
+        s.errors.iter().any(|e| e.session == "bad")
+    })
+    .await;
+    let st = status_of(&session, "bad").await;
+    assert_eq!(st.len(), 1, "{st:?}");
+    assert_eq!((st[0].state, st[0].seq), (ArmState::Rejected, 0));
+    assert!(st[0].detail.starts_with("refused: "), "{}", st[0].detail);
+    t.trigger();
+    bridge.await.unwrap().unwrap();
+    assert_eq!(seen.lock().unwrap().commands_of("early"), 2);
+}
+
+/// A manifest heard live, its decision missed (published only while the bridge could not hear
+/// it): once the manifest has been known for a while on the bridge's clock, the bridge asks for
+/// the decision and executes the session.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_manifest_without_its_decision_asks_for_the_decision_on_the_injected_clock() {
+    let session = open_session().await;
+    let seen = watch_arm(&session).await;
+    let clock = Arc::new(urs_core::ManualClock::new(1_000));
+    let c = Counters::default();
+    let a = config();
+    let (t, bridge) = start(&session, &a, clock.clone(), &c);
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let _served = serve(
+        &session,
+        vec![item(&decision_key("quiet"), &decision("quiet", 2))],
+    )
+    .await;
+    publish(&session, &manifest_key("quiet"), &manifest("quiet", 2))
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    assert_eq!(
+        c.get(counters::RECOVERY_QUERIES),
+        0,
+        "not asked before its time"
+    );
+    assert_eq!(seen.lock().unwrap().commands_of("quiet"), 0);
+    clock.advance(AWAIT_FIRST + Duration::from_millis(1));
+    wait_for(&seen, "the quiet session", 10, |s| s.complete("quiet")).await;
+    assert_eq!(c.get(counters::RECOVERED), 1);
+    t.trigger();
+    bridge.await.unwrap().unwrap();
+    assert_eq!(seen.lock().unwrap().commands_of("quiet"), 2);
+}
