@@ -95,7 +95,7 @@ impl Bridge {
         if let Some(reason) = self.stop_reason() {
             self.counters.incr(counters::REFUSED_STOPPED);
             let reason = format!(
-                "arm {} is emergency-stopped ({reason}); decision not executed, reset on {} and send it again",
+                "arm {} is emergency-stopped ({reason}); decision not executed, the session failed: reset on {} and run it again under a new id",
                 self.config.arm,
                 self.estop_key()
             );

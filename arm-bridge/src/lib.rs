@@ -3,7 +3,7 @@
 //! moves after an emergency stop until it is reset, also across its own restarts.
 //!
 //! In: `urs/<cell>/session/*/manifest` (pick poses), `urs/<cell>/session/*/decision`,
-//! `urs/<cell>/arm/<arm>/estop` ([`urs_protocol::EStop`]) and viewpoint queries on
+//! `urs/<cell>/session/*/error` (failed sessions: see below), `urs/<cell>/arm/<arm>/estop` ([`urs_protocol::EStop`]) and viewpoint queries on
 //! `urs/<cell>/arm/<arm>/view` ([`urs_protocol::ViewRequest`]).
 //! Out: every command sent to the arm on `urs/<cell>/arm/<arm>/command` ([`urs_protocol::ArmCommand`]),
 //! progress on `urs/<cell>/arm/<arm>/status` ([`urs_protocol::ArmStatus`]), a
@@ -43,6 +43,19 @@
 //! each, [`recover::MAX_REPLIES`] replies, [`recover::MAX_REPLY_BYTES`] bytes and
 //! [`recover::MAX_SESSIONS`] sessions per query. Exactly once stays the journal's: a recovered
 //! decision for a session it holds as complete moves nothing.
+//!
+//! # Failed sessions are not executed
+//!
+//! Every [`urs_protocol::SessionError`] heard (camera-edge's restart or deadline, consensus's
+//! failures, this bridge's own refusals) fails its session here too, except a reuse refusal
+//! ([`urs_protocol::SessionError::refused_reuse`]: a later manifest under a decided session's id
+//! was refused; the session stands and is executed). The last 4096 failed ids are remembered,
+//! with those served with an error to a recovery query; a decision for one of them is refused
+//! (counted `decisions_refused_failed`, logged, nothing published) unless the journal holds the
+//! session as accepted: a session the bridge already works on when its error comes is finished,
+//! exactly once (resumed after a restart or a reset like any accepted session), rather than
+//! stopped half-way with objects in an unknown state. (Stopping at the next command boundary
+//! would need an "abandoned" record in the journal, so that a restart does not resume it.)
 //!
 //! # The session's end, on query
 //!
@@ -102,7 +115,7 @@ pub use urs_arm::{
 
 use durable::Durable;
 use pending::{Awaiting, Manifests, Pending};
-use recover::{Asker, Recovered};
+use recover::{Asker, FailedSessions, Recovered};
 use status::StatusBook;
 
 /// Errors of the arm-bridge node.
@@ -172,10 +185,17 @@ pub mod counters {
     pub const RECOVERED: &str = "decisions_recovered";
     /// Recovered decisions not executed because an error was served for their session.
     pub const RECOVERED_FAILED: &str = "decisions_recovered_with_error";
+    /// Decisions not executed because a [`urs_protocol::SessionError`] failed their session
+    /// (heard live, before the session was accepted for execution).
+    pub const REFUSED_FAILED: &str = "decisions_refused_failed";
+    /// Session errors heard live that fail their session (reuse refusals excluded).
+    pub const SESSION_ERRORS: &str = "session_errors_heard";
 }
 
 /// Manifests remembered for decisions that come later.
 const KNOWN_MANIFESTS: usize = 1024;
+/// Failed sessions remembered (their decisions are refused).
+const FAILED_SESSIONS: usize = 4096;
 /// Decisions that may wait for their manifest at once.
 const WAITING_DECISIONS: usize = 64;
 /// How long a manifest is known without a decision before the bridge asks for the decision.
@@ -318,6 +338,11 @@ pub async fn run(
         .declare_subscriber(&dk)
         .await
         .map_err(zerr("subscribe", dk.clone()))?;
+    let errk = select::session_errors(&cell);
+    let errors = session
+        .declare_subscriber(&errk)
+        .await
+        .map_err(zerr("subscribe", errk.clone()))?;
     let estop_sub = session
         .declare_subscriber(&ek)
         .await
@@ -420,6 +445,7 @@ pub async fn run(
     let manifest_wait = Duration::from_millis(bridge.config.manifest_wait_ms);
     let mut waiting = Pending::new(manifest_wait, WAITING_DECISIONS);
     let mut awaiting = Awaiting::new(AWAIT_FIRST, AWAIT_MAX, AWAIT_GIVE_UP, KNOWN_MANIFESTS);
+    let mut failed = FailedSessions::new(FAILED_SESSIONS);
     let mut tick = tokio::time::interval(Duration::from_millis(100));
     info!(cell, arm = arm_id, "arm-bridge ready");
     // Sessions a previous run accepted and did not finish: resumed now, from the journal, without
@@ -456,8 +482,17 @@ pub async fn run(
                     bridge.take_decision(d, &known, &mut waiting, &asker, clock.monotonic(), &mut ready);
                 }
             }
+            s = errors.recv_async() => {
+                let Ok(s) = s else { break };
+                if let Some(urs_protocol::Inbound::SessionError(e)) = bridge.inbound(&s) {
+                    bridge.on_session_error(&e, &mut failed, &mut awaiting);
+                }
+            }
             b = recovered.recv() => {
                 let Some(b) = b else { break };
+                for sid in &b.errors {
+                    failed.insert(sid);
+                }
                 bridge.take_recovered(b, &mut known, &mut waiting, &mut awaiting, &asker, clock.monotonic(), &mut ready);
             }
             _ = tick.tick() => {
@@ -485,6 +520,9 @@ pub async fn run(
             let Some(manifest) = known.get(&decision.session).cloned() else {
                 continue;
             };
+            if bridge.refuses_failed(&decision.session, &failed) {
+                continue;
+            }
             bridge.last_session = decision.session.clone();
             bridge.execute(&decision, &manifest).await?;
             // An emergency stop seen mid-motion was consumed there; record the event here too.
@@ -496,6 +534,53 @@ pub async fn run(
 }
 
 impl Bridge {
+    /// A session error heard live: unless it is a reuse refusal (the session it names stands),
+    /// the session is failed for this bridge, and a decision for it that comes later (or waits
+    /// for its manifest) is not executed. A session already accepted for execution is finished
+    /// (see [`Bridge::refuses_failed`]).
+    fn on_session_error(
+        &self,
+        e: &urs_protocol::SessionError,
+        failed: &mut FailedSessions,
+        awaiting: &mut Awaiting,
+    ) {
+        if e.refused_reuse().is_some() {
+            info!(
+                session = e.session,
+                "a later manifest under this session id was refused; the session stands"
+            );
+            return;
+        }
+        if failed.insert(&e.session) {
+            self.counters.incr(counters::SESSION_ERRORS);
+            awaiting.remove(&e.session);
+            info!(
+                session = e.session,
+                stage = e.stage,
+                "session failed ({:?}: {}); its decision will not be executed",
+                e.code,
+                e.reason
+            );
+        }
+    }
+
+    /// Whether a ready decision is refused because its session failed: only when the journal
+    /// holds the session neither as accepted nor as complete. A session accepted before its
+    /// error came is finished (the journal owns it: resumed after a restart or a reset, exactly
+    /// once); stopping it half-way would leave objects unsorted that no re-run can tell apart.
+    fn refuses_failed(&self, sid: &str, failed: &FailedSessions) -> bool {
+        let j = self.journal.get();
+        if !failed.contains(sid) || j.is_accepted(sid) || j.is_complete(sid) {
+            return false;
+        }
+        self.counters.incr(counters::REFUSED_FAILED);
+        warn!(
+            session = sid,
+            "decision for a session that failed (a session error was published); not executed"
+        );
+        true
+    }
+
     /// Remembers a manifest (live or recovered); its decision is awaited unless the journal
     /// already holds the session.
     fn learn_manifest(

@@ -36,8 +36,8 @@ pub(crate) struct Recovered {
     pub manifests: Vec<SessionManifest>,
     /// Decisions served.
     pub decisions: Vec<Decision>,
-    /// Sessions with a [`urs_protocol::SessionError`] served: none of them is executed from
-    /// this batch.
+    /// Sessions with a [`urs_protocol::SessionError`] served that fails them (reuse refusals
+    /// excluded: [`urs_protocol::SessionError::refused_reuse`]): none of them is executed.
     pub errors: BTreeSet<String>,
 }
 
@@ -137,6 +137,9 @@ async fn query(session: &Session, counters: &Counters, selector: String) -> Reco
             Some(Inbound::Decision(d)) if batch.decisions.len() < MAX_SESSIONS => {
                 batch.decisions.push(d);
             }
+            // A reuse refusal names a later manifest under a decided session's id: the session
+            // stands, and its decision is still executed.
+            Some(Inbound::SessionError(e)) if e.refused_reuse().is_some() => {}
             Some(Inbound::SessionError(e)) if batch.errors.len() < MAX_SESSIONS => {
                 batch.errors.insert(e.session);
             }
@@ -154,4 +157,68 @@ async fn query(session: &Session, counters: &Counters, selector: String) -> Reco
         );
     }
     batch
+}
+
+/// The ids of sessions a [`urs_protocol::SessionError`] failed (heard live or served), the
+/// oldest forgotten first beyond its bound: their decisions are not executed.
+#[derive(Debug)]
+pub struct FailedSessions {
+    ids: BTreeSet<String>,
+    order: std::collections::VecDeque<String>,
+    cap: usize,
+}
+
+impl FailedSessions {
+    /// An empty memory of at most `cap` ids.
+    pub fn new(cap: usize) -> Self {
+        Self {
+            ids: BTreeSet::new(),
+            order: std::collections::VecDeque::new(),
+            cap,
+        }
+    }
+
+    /// Remembers a failed session; returns whether it was new.
+    pub fn insert(&mut self, session: &str) -> bool {
+        if !self.ids.insert(session.to_string()) {
+            return false;
+        }
+        self.order.push_back(session.to_string());
+        while self.order.len() > self.cap {
+            if let Some(old) = self.order.pop_front() {
+                self.ids.remove(&old);
+            }
+        }
+        true
+    }
+
+    /// Whether a session is remembered as failed.
+    pub fn contains(&self, session: &str) -> bool {
+        self.ids.contains(session)
+    }
+
+    /// How many ids are remembered.
+    pub fn len(&self) -> usize {
+        self.ids.len()
+    }
+
+    /// Whether none is.
+    pub fn is_empty(&self) -> bool {
+        self.ids.is_empty()
+    }
+}
+
+#[cfg(test)]
+mod failed_tests {
+    use super::FailedSessions;
+
+    #[test]
+    fn failed_sessions_are_bounded() {
+        let mut f = FailedSessions::new(2);
+        assert!(f.insert("a") && !f.insert("a"));
+        f.insert("b");
+        f.insert("c");
+        assert!(!f.contains("a") && f.contains("b") && f.contains("c"));
+        assert_eq!(f.len(), 2);
+    }
 }

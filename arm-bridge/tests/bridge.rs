@@ -964,8 +964,17 @@ async fn a_restart_while_idle_and_stopped_stays_stopped_until_reset() {
         s.status.iter().any(|x| x.state == ArmState::Reset)
     })
     .await;
+    // The refusal failed idle1 for every node (its SessionError): sent again, it is refused;
+    // the batch runs again under a new id.
     send_decision(&session, "idle1", 1, 1).await;
-    wait_for(&seen, "completion", 30, |s| complete(s, "idle1")).await;
+    wait_until("the failed session's decision refused", 10, || {
+        c.get(counters::REFUSED_FAILED) >= 1
+    })
+    .await;
+    start_session(&session, "idle2", &[pose(0.4, 0.0, 0.0)], 1).await;
+    send_decision(&session, "idle2", 1, 1).await;
+    wait_for(&seen, "completion", 30, |s| complete(s, "idle2")).await;
+    assert!(!complete(&seen.lock().unwrap(), "idle1"));
     t2.trigger();
     second.await.unwrap().unwrap();
     assert_eq!(

@@ -395,3 +395,108 @@ async fn a_manifest_without_its_decision_asks_for_the_decision_on_the_injected_c
     bridge.await.unwrap().unwrap();
     assert_eq!(seen.lock().unwrap().commands_of("quiet"), 2);
 }
+
+fn error_key(s: &str) -> Key {
+    Key::SessionError {
+        cell: CELL.into(),
+        session: s.into(),
+    }
+}
+
+/// A session error heard live before the decision fails the session for the bridge: its
+/// decision is never executed (counted). A reuse refusal (consensus refused a later manifest
+/// under a decided session's id), served or heard, stops nothing: the original session is
+/// executed.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_failed_session_is_never_executed_and_a_reuse_refusal_stops_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let session = open_session().await;
+    let seen = watch_arm(&session).await;
+    let reuse = |sid: &str| SessionError {
+        session: sid.into(),
+        cell: CELL.into(),
+        stage: "consensus".into(),
+        code: ErrorCode::InvalidInput,
+        reason: format!(
+            "{}99 (source other): session {sid} was already decided",
+            urs_protocol::REUSED_ID_PREFIX
+        ),
+        missing: Vec::new(),
+    };
+    // Decided while the bridge was down; a later manifest under its id was refused.
+    let _served = serve(
+        &session,
+        vec![
+            item(&manifest_key("orig"), &manifest("orig", 3)),
+            item(&decision_key("orig"), &decision("orig", 3)),
+            item(&error_key("orig"), &reuse("orig")),
+        ],
+    )
+    .await;
+    let a = ArmConfig {
+        journal: Some(dir.path().join("arm.journal")),
+        ..config()
+    };
+    let c = Counters::default();
+    let (t, task) = start(&session, &a, wall(), &c);
+    wait_for(&seen, "the original session", 30, |s| s.complete("orig")).await;
+    assert_eq!(c.get(counters::RECOVERED_FAILED), 0);
+
+    // Live: a reuse refusal before the decision stops nothing.
+    publish(&session, &manifest_key("live"), &manifest("live", 2))
+        .await
+        .unwrap();
+    publish(&session, &error_key("live"), &reuse("live"))
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    publish(&session, &decision_key("live"), &decision("live", 2))
+        .await
+        .unwrap();
+    wait_for(&seen, "the live session", 30, |s| s.complete("live")).await;
+
+    // Live: camera-edge failed the session (restart or timeout) before the decision came.
+    publish(&session, &manifest_key("dead"), &manifest("dead", 2))
+        .await
+        .unwrap();
+    let error = SessionError {
+        session: "dead".into(),
+        cell: CELL.into(),
+        stage: "camera-edge".into(),
+        code: ErrorCode::Timeout,
+        reason: "camera-edge restarted; the session failed".into(),
+        missing: Vec::new(),
+    };
+    publish(&session, &error_key("dead"), &error).await.unwrap();
+    wait_until("the error heard", 10, || {
+        c.get(counters::SESSION_ERRORS) >= 1
+    })
+    .await;
+    publish(&session, &decision_key("dead"), &decision("dead", 2))
+        .await
+        .unwrap();
+    wait_until("the decision refused", 10, || {
+        c.get(counters::REFUSED_FAILED) >= 1
+    })
+    .await;
+    // A session after it still runs.
+    publish(&session, &manifest_key("after"), &manifest("after", 2))
+        .await
+        .unwrap();
+    publish(&session, &decision_key("after"), &decision("after", 2))
+        .await
+        .unwrap();
+    wait_for(&seen, "the session after", 30, |s| s.complete("after")).await;
+    t.trigger();
+    task.await.unwrap().unwrap();
+    let g = seen.lock().unwrap();
+    assert_eq!(g.commands_of("orig"), 3);
+    assert_eq!(g.commands_of("live"), 2);
+    assert_eq!(
+        g.commands_of("dead"),
+        0,
+        "a failed session is never executed"
+    );
+    assert!(!g.complete("dead"));
+    assert_eq!(c.get(counters::REFUSED_FAILED), 1);
+}

@@ -377,11 +377,20 @@ pub fn verify(
         }
 
         // Fresh decision, when the recording holds what consensus decided on.
+        // A consensus that restarts while the session is still served decides it again, by
+        // design (an arm-bridge may have missed the first); only the same bytes are harmless.
         if r.decisions.len() > 1 {
-            v.divergences.push(format!(
-                "the session was decided {} times",
-                r.decisions.len()
-            ));
+            if r.decisions.iter().all(|d| *d == r.decisions[0]) {
+                v.notes.push(format!(
+                    "decided {} times, every decision the same (a consensus restarted)",
+                    r.decisions.len()
+                ));
+            } else {
+                v.divergences.push(format!(
+                    "the session was decided {} times, and the decisions differ",
+                    r.decisions.len()
+                ));
+            }
         }
         let arm_failed = r.errors.iter().any(|e| e.stage == "arm-bridge");
         let recorded = r.decisions.first();

@@ -429,6 +429,8 @@ impl Cell {
                         &self.opts.session_timeout_ms.to_string(),
                         "--requery-ms",
                         &self.opts.requery_ms.to_string(),
+                        "--state-dir",
+                        &self.dir.join("consensus-state").display().to_string(),
                     ]
                     .map(String::from),
                 );
@@ -685,6 +687,8 @@ impl Cell {
                 &self.opts.decision_wait_ms.to_string(),
                 "--worker-wait-ms",
                 &self.opts.worker_wait_ms.to_string(),
+                "--state-dir",
+                &self.dir.join("camera-state").display().to_string(),
             ]
             .map(String::from),
         );

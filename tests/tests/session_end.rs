@@ -383,13 +383,123 @@ async fn a_session_error_or_an_arm_rejection_fails_it_with_the_reason() {
         &status("f2", ArmState::Rejected, "pose out of reach"),
     )
     .await;
+    // A per-command rejection is not the end: the arm goes on with the next object.
+    assert!(
+        still_running(&run, 800).await,
+        "a rejected command is not the session's end"
+    );
+    let n = prepared.manifest.objects.len();
+    publish_status(
+        &c.hub,
+        &c.cell,
+        &status("f2", ArmState::SessionComplete, &format!("{n} commands")),
+    )
+    .await;
+    let report = tokio::time::timeout(Duration::from_secs(10), run)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(report.outcome, Outcome::Failed, "{report:?}");
+    assert_eq!(report.failure, Some(Failure::ArmRejected), "{report:?}");
+    assert!(
+        report
+            .reason
+            .starts_with(&format!("1 of {n} objects not placed")),
+        "{report:?}"
+    );
+    assert!(report.reason.contains("pose out of reach"));
+    assert!(report.decided);
+
+    // A decision refused as a whole is final at once.
+    let (run, prepared) = start(&c, config(&c.cell, "f3")).await;
+    featured(&c, "f3", prepared.frames.len()).await;
+    publish_status(
+        &c.hub,
+        &c.cell,
+        &status("f3", ArmState::Rejected, "refused: the arm is stopped"),
+    )
+    .await;
     let report = tokio::time::timeout(Duration::from_secs(10), run)
         .await
         .unwrap()
         .unwrap();
     assert_eq!(report.failure, Some(Failure::ArmRejected), "{report:?}");
-    assert!(report.reason.contains("pose out of reach"));
-    assert!(report.decided);
+    assert!(report.reason.contains("the arm is stopped"), "{report:?}");
+}
+
+/// Consensus refused a later manifest under this session's id (another `created_ns`): the
+/// session stands and ends executed.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_reuse_refusal_of_another_manifest_does_not_fail_the_session() {
+    let c = cell("reuse").await;
+    let sid = "r1";
+    let (run, prepared) = start(&c, config(&c.cell, sid)).await;
+    featured(&c, sid, prepared.frames.len()).await;
+    let created = prepared.manifest.created_ns;
+    let error = SessionError {
+        session: sid.into(),
+        cell: c.cell.clone(),
+        stage: "consensus".into(),
+        code: ErrorCode::InvalidInput,
+        reason: format!(
+            "{}{} (source other): session {sid} was already decided",
+            urs_protocol::REUSED_ID_PREFIX,
+            created + 1
+        ),
+        missing: vec![],
+    };
+    let key = Key::SessionError {
+        cell: c.cell.clone(),
+        session: sid.into(),
+    };
+    urs_bus::publish(&c.hub, &key, &error).await.unwrap();
+    assert!(
+        still_running(&run, 800).await,
+        "a reuse refusal of another manifest does not end this session"
+    );
+    publish_decision(&c.hub, &c.cell, sid, prepared.manifest.objects.len() as u32).await;
+    publish_status(&c.hub, &c.cell, &status(sid, ArmState::SessionComplete, "")).await;
+    let report = tokio::time::timeout(Duration::from_secs(10), run)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(report.outcome, Outcome::Executed, "{report:?}");
+}
+
+/// An emergency stop mid-session (a failed command, then `emergency_stop`) is not the end: the
+/// arm resumes after a reset, and the session ends executed at `session_complete`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_estop_mid_session_then_a_reset_ends_executed() {
+    let c = cell("estop").await;
+    let sid = "x1";
+    let (run, prepared) = start(&c, config(&c.cell, sid)).await;
+    featured(&c, sid, prepared.frames.len()).await;
+    publish_decision(&c.hub, &c.cell, sid, prepared.manifest.objects.len() as u32).await;
+    publish_status(&c.hub, &c.cell, &status(sid, ArmState::Done, "bin 0")).await;
+    publish_status(
+        &c.hub,
+        &c.cell,
+        &status(sid, ArmState::Failed, "emergency stop: operator"),
+    )
+    .await;
+    publish_status(
+        &c.hub,
+        &c.cell,
+        &status(sid, ArmState::EmergencyStop, "operator"),
+    )
+    .await;
+    assert!(
+        still_running(&run, 800).await,
+        "an emergency stop is not the session's end"
+    );
+    publish_status(&c.hub, &c.cell, &status(sid, ArmState::Reset, "")).await;
+    publish_status(&c.hub, &c.cell, &status(sid, ArmState::Done, "bin 1")).await;
+    publish_status(&c.hub, &c.cell, &status(sid, ArmState::SessionComplete, "")).await;
+    let report = tokio::time::timeout(Duration::from_secs(10), run)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(report.outcome, Outcome::Executed, "{report:?}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
