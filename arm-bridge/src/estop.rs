@@ -7,7 +7,8 @@ use urs_bus::Counters;
 use urs_protocol::keys::select;
 use urs_protocol::{ArmState, ArmStatus, Inbound};
 
-use crate::{counters, Bridge, BridgeError};
+use crate::node::Bridge;
+use crate::{counters, BridgeError};
 
 /// Resolves once the emergency stop is engaged (at once if it already is), with its reason.
 pub(crate) async fn engaged(stop: &mut watch::Receiver<Option<String>>) -> String {
@@ -32,7 +33,7 @@ pub(crate) async fn listen(
 ) {
     while let Ok(s) = sub.recv_async().await {
         // `decode_keyed` refuses a stop whose body names another arm than its key.
-        if let Some(Inbound::EStop(e)) = crate::inbound(&counters, &s) {
+        if let Some(Inbound::EStop(e)) = crate::node::inbound(&counters, &s) {
             let state = e.engaged.then(|| {
                 if e.reason.is_empty() {
                     "no reason given".to_string()

@@ -9,7 +9,8 @@ use urs_protocol::{
 
 use crate::drivers::Arm;
 use crate::estop::engaged;
-use crate::{counters, Bridge, BridgeError};
+use crate::node::Bridge;
+use crate::{counters, BridgeError};
 
 /// How one command ended.
 enum Outcome {

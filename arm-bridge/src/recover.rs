@@ -130,7 +130,7 @@ async fn query(session: &Session, counters: &Counters, selector: String) -> Reco
         ) {
             continue;
         }
-        match crate::decode(counters, key, &payload) {
+        match crate::node::decode(counters, key, &payload) {
             Some(Inbound::Manifest(m)) if batch.manifests.len() < MAX_SESSIONS => {
                 batch.manifests.push(m);
             }

@@ -4,7 +4,8 @@ use tracing::warn;
 use urs_arm::Segment;
 use urs_protocol::{Inbound, ViewReply, ViewRequest};
 
-use crate::{counters, Bridge};
+use crate::counters;
+use crate::node::Bridge;
 
 impl Bridge {
     /// Answers one view query with the arm's [`ViewReply`].

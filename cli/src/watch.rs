@@ -222,6 +222,19 @@ pub async fn run(bus: &BusConfig, args: &WatchArgs) -> anyhow::Result<Ending> {
             continue;
         };
         let wanted = |s: &str| args.session.as_deref().is_none_or(|w| w == s);
+        // The manifest ties the session to its created_ns (a reuse refusal of another manifest
+        // fails nothing) and gives its object count (the n of "k of n objects not placed").
+        if let Inbound::Manifest(m) = &message {
+            if wanted(&m.session) && !ended.contains(&m.session) {
+                let l = lifecycles
+                    .remove(&m.session)
+                    .unwrap_or_else(|| urs_camera_edge::Lifecycle::announced(&m.session));
+                lifecycles.insert(
+                    m.session.clone(),
+                    l.of_manifest(m.created_ns, m.objects.len()),
+                );
+            }
+        }
         let end = match &message {
             Inbound::Decision(urs_protocol::Decision { session, .. })
             | Inbound::SessionError(urs_protocol::SessionError { session, .. })

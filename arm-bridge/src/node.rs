@@ -1,0 +1,543 @@
+//! The arm-bridge's event loop: what the node holds while it runs ([`Bridge`]), the loop over its
+//! subscriptions, queries and timers ([`run`]), and the typed decode of what it receives.
+
+use std::time::Duration;
+
+use tokio::sync::watch;
+use tracing::{info, warn};
+use urs_bus::zenoh::Session;
+use urs_bus::{BusError, Counters, SharedClock, Shutdown};
+use urs_protocol::keys::select;
+use urs_protocol::{
+    decode_keyed, ArmState, ArmStatus, Decision, InboundError, Key, SessionManifest,
+};
+
+use crate::*;
+
+/// What the node holds while it runs: the bus, the arm, the journal and the emergency stop.
+pub(crate) struct Bridge {
+    pub(crate) session: Session,
+    pub(crate) config: ArmConfig,
+    pub(crate) planner: Planner,
+    pub(crate) counters: Counters,
+    pub(crate) arm: Box<dyn Arm>,
+    pub(crate) journal: Durable,
+    /// The emergency stop as the operator last set it: `Some(reason)` while engaged.
+    pub(crate) stop: watch::Receiver<Option<String>>,
+    /// The emergency stop as journalled and acknowledged.
+    pub(crate) stopped: bool,
+    /// The session the arm worked on last (named in emergency-stop statuses).
+    pub(crate) last_session: String,
+    pub(crate) command_key: Key,
+    pub(crate) status_key: Key,
+    /// What the status queryable answers.
+    pub(crate) book: StatusBook,
+}
+
+impl Bridge {
+    /// Publishes under the common retry policy; a message given up is counted and logged by the
+    /// bus, and the node goes on (what it reports next still reaches the others).
+    pub(crate) async fn publish<M: urs_protocol::Message>(&self, key: &Key, message: &M) {
+        if let Err(e) =
+            urs_bus::publish_with_retry(&self.session, key, message, &self.counters).await
+        {
+            warn!(arm = self.config.arm, %key, "not published: {e}");
+        }
+    }
+
+    /// Records a status for the status queryable, then publishes it.
+    pub(crate) async fn report_status(&self, status: &ArmStatus) {
+        if status.session != IDLE {
+            self.book.record(status);
+        }
+        self.publish(&self.status_key, status).await;
+    }
+
+    /// Executes every session the journal holds unfinished, at its first unfinished command,
+    /// unless the emergency stop is engaged (then they wait for the reset). `why` is logged per
+    /// session. A reset seen on the way resumes the round again.
+    pub(crate) async fn resume_unfinished(
+        &mut self,
+        known: &mut Manifests,
+        why: &str,
+    ) -> Result<(), BridgeError> {
+        loop {
+            let mut reset = false;
+            for (manifest, decision) in self.journal.get().unfinished() {
+                let sid = decision.session.clone();
+                known.insert(manifest.clone());
+                if let Some(reason) = self.stop_reason() {
+                    warn!(
+                        session = sid,
+                        "session accepted and not finished: held until the emergency stop ({reason}) is reset"
+                    );
+                    continue;
+                }
+                info!(
+                    session = sid,
+                    done = self.journal.get().done_count(&sid),
+                    "{why}"
+                );
+                self.counters.incr(counters::RESUMED);
+                self.last_session = sid;
+                self.execute(&decision, &manifest).await?;
+                reset |= self.on_estop().await?;
+            }
+            if !reset {
+                return Ok(());
+            }
+        }
+    }
+
+    /// Records a change of the emergency stop and, after a reset, resumes what the journal holds
+    /// unfinished.
+    pub(crate) async fn settle_estop(&mut self, known: &mut Manifests) -> Result<(), BridgeError> {
+        if self.on_estop().await? {
+            self.resume_unfinished(known, "resuming a session after the emergency stop reset")
+                .await?;
+        }
+        Ok(())
+    }
+}
+
+/// Runs the arm-bridge until `shutdown`. `clock` times the waits (a decision waiting for its
+/// manifest); tests pass a [`urs_bus::ManualClock`].
+pub async fn run(
+    session: Session,
+    config: ArmConfig,
+    arm: Box<dyn Arm>,
+    clock: SharedClock,
+    counters: Counters,
+    mut shutdown: Shutdown,
+) -> Result<(), BridgeError> {
+    let zerr = |op: &'static str, key: String| {
+        move |e: urs_bus::zenoh::Error| {
+            BridgeError::Bus(BusError::Zenoh {
+                op,
+                key,
+                reason: e.to_string(),
+            })
+        }
+    };
+    // The bins file is read once, here, and travels in the configuration the node publishes.
+    let config = tokio::task::spawn_blocking(move || config.resolve())
+        .await
+        .map_err(BridgeError::Blocking)??;
+    let planner = config.planner()?;
+    let journal = Durable::open(config.journal.clone()).await?;
+    let cell = config.cell.clone();
+    let arm_id = config.arm.clone();
+    let (mk, dk) = (select::manifests(&cell), select::decisions(&cell));
+    let ek = select::estop(&cell, &arm_id);
+    let manifests = session
+        .declare_subscriber(&mk)
+        .await
+        .map_err(zerr("subscribe", mk.clone()))?;
+    let decisions = session
+        .declare_subscriber(&dk)
+        .await
+        .map_err(zerr("subscribe", dk.clone()))?;
+    let errk = select::session_errors(&cell);
+    let errors = session
+        .declare_subscriber(&errk)
+        .await
+        .map_err(zerr("subscribe", errk.clone()))?;
+    let estop_sub = session
+        .declare_subscriber(&ek)
+        .await
+        .map_err(zerr("subscribe", ek.clone()))?;
+    let vk = select::arm_view(&cell, &arm_id);
+    let views = session
+        .declare_queryable(&vk)
+        .await
+        .map_err(zerr("declare queryable", vk.clone()))?;
+    // A bridge that went down stopped comes up stopped: the journal's state is the first one.
+    let journalled_stop = journal.get().estop().map(str::to_string);
+    let book = StatusBook::new(&arm_id);
+    for id in journal.get().complete_ids() {
+        book.mark_complete(id);
+    }
+    for (_, d) in journal.get().unfinished() {
+        book.record(&ArmStatus {
+            session: d.session.clone(),
+            arm: arm_id.clone(),
+            seq: 0,
+            object: 0,
+            state: if journalled_stop.is_some() {
+                ArmState::EmergencyStop
+            } else {
+                ArmState::Started
+            },
+            sim_time_ms: arm.time_ms(),
+            detail: format!(
+                "accepted before a restart; {} commands done",
+                journal.get().done_count(&d.session)
+            ),
+            joints: arm.joints(),
+        });
+    }
+    let sk = Key::ArmStatus {
+        cell: cell.clone(),
+        arm: arm_id.clone(),
+    }
+    .to_string();
+    let _status_queryable = {
+        let (book, key) = (book.clone(), sk.clone());
+        session
+            .declare_queryable(&sk)
+            .callback(move |q| status::answer(&q, &key, &book))
+            .await
+            .map_err(zerr("declare queryable", sk.clone()))?
+    };
+    let (asker, mut recovered) = Asker::new(session.clone(), counters.clone());
+    if config.journal.is_some() {
+        // What was decided while this bridge was down (served by consensus for a while).
+        asker.ask(select::open_sessions(&cell));
+    }
+    let (stop_tx, stop) = watch::channel(journalled_stop.clone());
+    let _listener = AbortOnDrop(tokio::spawn(estop::listen(
+        estop_sub,
+        stop_tx,
+        counters.clone(),
+    )));
+    let _announced = match urs_bus::announce_config(
+        &session,
+        &cell,
+        urs_bus::roles::ARM_BRIDGE,
+        &arm_id,
+        &config,
+        &counters,
+    )
+    .await
+    {
+        Ok(a) => Some(a),
+        Err(e) => {
+            warn!(arm = arm_id, "configuration not announced: {e}");
+            None
+        }
+    };
+    let _presence = urs_bus::announce(&session, &cell, urs_bus::roles::ARM_BRIDGE, &arm_id).await?;
+    let mut bridge = Bridge {
+        command_key: Key::ArmCommand {
+            cell: cell.clone(),
+            arm: arm_id.clone(),
+        },
+        status_key: Key::ArmStatus {
+            cell: cell.clone(),
+            arm: arm_id.clone(),
+        },
+        session,
+        config,
+        planner,
+        counters,
+        arm,
+        journal,
+        stop,
+        stopped: journalled_stop.is_some(),
+        last_session: String::from(IDLE),
+        book: book.clone(),
+    };
+    if let Some(reason) = journalled_stop {
+        bridge.come_up_stopped(&reason).await;
+    }
+    let mut known = Manifests::new(KNOWN_MANIFESTS);
+    let manifest_wait = Duration::from_millis(bridge.config.manifest_wait_ms);
+    let mut waiting = Pending::new(manifest_wait, WAITING_DECISIONS);
+    let mut awaiting = Awaiting::new(AWAIT_FIRST, AWAIT_MAX, AWAIT_GIVE_UP, KNOWN_MANIFESTS);
+    let mut failed = FailedSessions::new(FAILED_SESSIONS);
+    let mut tick = tokio::time::interval(Duration::from_millis(100));
+    info!(cell, arm = arm_id, "arm-bridge ready");
+    // Sessions a previous run accepted and did not finish: resumed now, from the journal, without
+    // waiting for their decision again (consensus decides once); held while stopped.
+    bridge
+        .resume_unfinished(&mut known, "resuming a session accepted before a restart")
+        .await?;
+    loop {
+        let mut ready: Vec<Decision> = Vec::new();
+        tokio::select! {
+            _ = shutdown.wait() => break,
+            changed = bridge.stop.changed() => {
+                if changed.is_err() { break; }
+                bridge.stop.borrow_and_update();
+                bridge.settle_estop(&mut known).await?;
+            }
+            q = views.recv_async() => {
+                let Ok(q) = q else { break };
+                bridge.answer_view(&q, &vk).await;
+                // An emergency stop seen during the move was consumed there; record it here.
+                bridge.settle_estop(&mut known).await?;
+            }
+            s = manifests.recv_async() => {
+                let Ok(s) = s else { break };
+                if let Some(m) = bridge.inbound_manifest(&s) {
+                    bridge.learn_manifest(m, &mut known, &mut awaiting, clock.monotonic());
+                    ready.extend(waiting.ready(&known));
+                }
+            }
+            s = decisions.recv_async() => {
+                let Ok(s) = s else { break };
+                if let Some(d) = bridge.inbound_decision(&s) {
+                    awaiting.remove(&d.session);
+                    bridge.take_decision(d, &known, &mut waiting, &asker, clock.monotonic(), &mut ready);
+                }
+            }
+            s = errors.recv_async() => {
+                let Ok(s) = s else { break };
+                if let Some(urs_protocol::Inbound::SessionError(e)) = bridge.inbound(&s) {
+                    bridge.on_session_error(&e, &mut failed, &mut awaiting);
+                }
+            }
+            b = recovered.recv() => {
+                let Some(b) = b else { break };
+                for sid in &b.errors {
+                    failed.insert(sid);
+                }
+                bridge.take_recovered(b, &mut known, &mut waiting, &mut awaiting, &asker, clock.monotonic(), &mut ready);
+            }
+            _ = tick.tick() => {
+                for sid in awaiting.due(clock.monotonic(), ASK_PER_TICK) {
+                    if bridge.journal.get().is_complete(&sid) || bridge.journal.get().is_accepted(&sid) {
+                        awaiting.remove(&sid);
+                        continue;
+                    }
+                    for key in [
+                        Key::Decision { cell: cell.clone(), session: sid.clone() },
+                        Key::SessionError { cell: cell.clone(), session: sid.clone() },
+                    ] {
+                        asker.ask(key.to_string());
+                    }
+                }
+                for d in waiting.expire(clock.monotonic()) {
+                    bridge.counters.incr(counters::UNKNOWN_SESSION);
+                    let reason = format!("decision for session {} whose manifest is unknown; not executed", d.session);
+                    warn!("{reason}");
+                    bridge.report_error(&d.session, reason).await;
+                }
+            }
+        }
+        for decision in ready {
+            let Some(manifest) = known.get(&decision.session).cloned() else {
+                continue;
+            };
+            if bridge.refuses_failed(&decision.session, &failed) {
+                continue;
+            }
+            bridge.last_session = decision.session.clone();
+            bridge.execute(&decision, &manifest).await?;
+            // An emergency stop seen mid-motion was consumed there; record the event here too.
+            bridge.settle_estop(&mut known).await?;
+        }
+    }
+    info!(arm = arm_id, "arm-bridge stopped");
+    Ok(())
+}
+
+impl Bridge {
+    /// A session error heard live: unless it is a reuse refusal (the session it names stands),
+    /// the session is failed for this bridge, and a decision for it that comes later (or waits
+    /// for its manifest) is not executed. A session already accepted for execution is finished
+    /// (see [`Bridge::refuses_failed`]).
+    pub(crate) fn on_session_error(
+        &self,
+        e: &urs_protocol::SessionError,
+        failed: &mut FailedSessions,
+        awaiting: &mut Awaiting,
+    ) {
+        if e.refused_reuse().is_some() {
+            info!(
+                session = e.session,
+                "a later manifest under this session id was refused; the session stands"
+            );
+            return;
+        }
+        if failed.insert(&e.session) {
+            self.counters.incr(counters::SESSION_ERRORS);
+            awaiting.remove(&e.session);
+            info!(
+                session = e.session,
+                stage = e.stage,
+                "session failed ({:?}: {}); its decision will not be executed",
+                e.code,
+                e.reason
+            );
+        }
+    }
+
+    /// Whether a ready decision is refused because its session failed: only when the journal
+    /// holds the session neither as accepted nor as complete. A session accepted before its
+    /// error came is finished (the journal owns it: resumed after a restart or a reset, exactly
+    /// once); stopping it half-way would leave objects unsorted that no re-run can tell apart.
+    pub(crate) fn refuses_failed(&self, sid: &str, failed: &FailedSessions) -> bool {
+        let j = self.journal.get();
+        if !failed.contains(sid) || j.is_accepted(sid) || j.is_complete(sid) {
+            return false;
+        }
+        self.counters.incr(counters::REFUSED_FAILED);
+        warn!(
+            session = sid,
+            "decision for a session that failed (a session error was published); not executed"
+        );
+        true
+    }
+
+    /// Remembers a manifest (live or recovered); its decision is awaited unless the journal
+    /// already holds the session.
+    pub(crate) fn learn_manifest(
+        &self,
+        m: SessionManifest,
+        known: &mut Manifests,
+        awaiting: &mut Awaiting,
+        now: Duration,
+    ) {
+        let j = self.journal.get();
+        if !(j.is_complete(&m.session) || j.is_accepted(&m.session)) {
+            awaiting.insert(&m.session, now);
+        }
+        known.insert(m);
+    }
+
+    /// A decision (live or recovered): ready when its manifest is known, else waiting for it
+    /// while the manifest is asked for.
+    pub(crate) fn take_decision(
+        &self,
+        d: Decision,
+        known: &Manifests,
+        waiting: &mut Pending,
+        asker: &Asker,
+        now: Duration,
+        ready: &mut Vec<Decision>,
+    ) {
+        if known.contains(&d.session) {
+            ready.push(d);
+            return;
+        }
+        let key = Key::Manifest {
+            cell: self.config.cell.clone(),
+            session: d.session.clone(),
+        };
+        if waiting.push(d, now) {
+            if !asker.ask(key.to_string()) {
+                warn!(%key, "too many recovery queries in flight; waiting for the manifest to be published");
+            }
+        } else {
+            self.counters.incr(counters::UNKNOWN_SESSION);
+        }
+    }
+
+    /// What a recovery query brought: its manifests remembered, its decisions taken unless the
+    /// journal holds their session (complete, or accepted and resumed from the journal) or an
+    /// error was served for it.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn take_recovered(
+        &self,
+        b: Recovered,
+        known: &mut Manifests,
+        waiting: &mut Pending,
+        awaiting: &mut Awaiting,
+        asker: &Asker,
+        now: Duration,
+        ready: &mut Vec<Decision>,
+    ) {
+        for sid in &b.errors {
+            awaiting.remove(sid);
+        }
+        for m in b.manifests {
+            if self.journal.get().is_complete(&m.session) || known.contains(&m.session) {
+                continue;
+            }
+            self.learn_manifest(m, known, awaiting, now);
+        }
+        ready.extend(waiting.ready(known));
+        for d in b.decisions {
+            awaiting.remove(&d.session);
+            let j = self.journal.get();
+            if j.is_complete(&d.session) || j.is_accepted(&d.session) {
+                continue;
+            }
+            if b.errors.contains(&d.session) {
+                self.counters.incr(counters::RECOVERED_FAILED);
+                warn!(
+                    session = d.session,
+                    selector = b.selector,
+                    "recovered decision not executed: an error was served for its session"
+                );
+                continue;
+            }
+            if waiting.contains(&d.session) || ready.iter().any(|r| r.session == d.session) {
+                continue;
+            }
+            info!(
+                session = d.session,
+                selector = b.selector,
+                "decision recovered"
+            );
+            self.counters.incr(counters::RECOVERED);
+            self.take_decision(d, known, waiting, asker, now, ready);
+        }
+    }
+
+    /// A manifest from a sample, or `None` (counted) when it does not decode or fit its key.
+    pub(crate) fn inbound_manifest(
+        &self,
+        s: &urs_bus::zenoh::sample::Sample,
+    ) -> Option<SessionManifest> {
+        match self.inbound(s)? {
+            urs_protocol::Inbound::Manifest(m) => Some(m),
+            _ => None,
+        }
+    }
+
+    /// A decision from a sample, or `None` (counted) when it does not decode or fit its key.
+    pub(crate) fn inbound_decision(&self, s: &urs_bus::zenoh::sample::Sample) -> Option<Decision> {
+        match self.inbound(s)? {
+            urs_protocol::Inbound::Decision(d) => Some(d),
+            _ => None,
+        }
+    }
+
+    pub(crate) fn inbound(
+        &self,
+        s: &urs_bus::zenoh::sample::Sample,
+    ) -> Option<urs_protocol::Inbound> {
+        inbound(&self.counters, s)
+    }
+}
+
+/// Decodes a sample through [`decode_keyed`]: a body that names another cell, session or arm than
+/// its key counts as invalid, anything else that does not decode as malformed.
+pub(crate) fn inbound(
+    counters: &Counters,
+    s: &urs_bus::zenoh::sample::Sample,
+) -> Option<urs_protocol::Inbound> {
+    decode(counters, s.key_expr().as_str(), &s.payload().to_bytes())
+}
+
+/// [`inbound`] of a key and its payload (a sample's, or a query reply's).
+pub(crate) fn decode(
+    counters: &Counters,
+    key: &str,
+    payload: &[u8],
+) -> Option<urs_protocol::Inbound> {
+    match decode_keyed(key, payload) {
+        Ok((_, m)) => Some(m),
+        Err(e @ InboundError::Mismatch { .. }) => {
+            counters.incr(counters::INVALID);
+            warn!("refused: {e}");
+            None
+        }
+        Err(e) => {
+            counters.incr(counters::MALFORMED);
+            warn!("malformed: {e}");
+            None
+        }
+    }
+}
+
+/// Aborts a helper task when the bridge returns, however it returns.
+pub(crate) struct AbortOnDrop(tokio::task::JoinHandle<()>);
+
+impl Drop for AbortOnDrop {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
