@@ -106,12 +106,14 @@ pub async fn serve(
     config.session = Some(sid.clone());
     let _announced =
         urs_bus::announce_config(&session, &config.cell, ROLE, &sid, &config, &counters).await?;
-    let recovered = recover_open_sessions(&session, &config, &counters, &clock).await?;
+    let (recovered, settled_records) =
+        recover_open_sessions(&session, &config, &counters, &clock).await?;
     let prepared = prepare_live(&session, &config, &clock, &counters).await?;
     let report = run_session_with_clock(&session, &prepared, &config, &counters, clock)
         .await
         .map(|mut r| {
             r.recovered = recovered;
+            r.settled_records = settled_records;
             r
         });
     // Close cleanly so the last frames leave before the process exits.

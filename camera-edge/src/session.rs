@@ -83,6 +83,41 @@ pub struct DispatchReport {
     /// Frames a worker asked for again (it had received them damaged), answered from the
     /// session's buffer.
     pub frames_resent: u64,
+    /// The records of the `recovered` sessions, removed only once this report has reached its
+    /// reader ([`DispatchReport::close_settled`]): a camera-edge killed before it reports them
+    /// leaves them for the next one to settle and report again.
+    #[serde(skip)]
+    pub settled_records: SettledRecords,
+}
+
+/// Open-session records settled at start, waiting to be removed once reported.
+#[derive(Debug, Clone, Default)]
+pub struct SettledRecords(std::sync::Arc<std::sync::Mutex<Vec<OpenRecord>>>);
+
+impl SettledRecords {
+    fn push(&self, record: OpenRecord) {
+        self.0
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .push(record);
+    }
+}
+
+impl DispatchReport {
+    /// Removes the records of the sessions this report lists as `recovered`; call it once the
+    /// report is out (printed, returned to its caller).
+    pub fn close_settled(&self) {
+        let records: Vec<OpenRecord> = std::mem::take(
+            &mut *self
+                .settled_records
+                .0
+                .lock()
+                .unwrap_or_else(|p| p.into_inner()),
+        );
+        for r in records {
+            close_record(Some(r));
+        }
+    }
 }
 
 /// A session a dead camera-edge left open, and what its restart made of it.
@@ -722,9 +757,10 @@ pub async fn recover_open_sessions(
     config: &CameraConfig,
     counters: &Counters,
     clock: &SharedClock,
-) -> Result<Vec<Recovered>, EdgeError> {
+) -> Result<(Vec<Recovered>, SettledRecords), EdgeError> {
+    let records = SettledRecords::default();
     let Some(dir) = &config.state_dir else {
-        return Ok(Vec::new());
+        return Ok((Vec::new(), records));
     };
     let orphans = StateDir::new(dir)
         .orphans(&config.cell)
@@ -770,10 +806,11 @@ pub async fn recover_open_sessions(
             recovered.failure = Some(Failure::Restarted);
             recovered.reason = reason;
         }
-        close_record(Some(record));
+        // Removed once the report naming it is out, not now: see `DispatchReport::close_settled`.
+        records.push(record);
         settled.push(recovered);
     }
-    Ok(settled)
+    Ok((settled, records))
 }
 
 /// How many times a restarted camera-edge asks for an open session's end before it fails it.

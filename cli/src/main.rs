@@ -197,6 +197,8 @@ async fn main() -> anyhow::Result<()> {
                     // out (urs_camera_edge::exit_code); 1 when it could not run.
                     let report = urs_camera_edge::serve(&bus, &args.into_config()?).await?;
                     println!("{}", serde_json::to_string(&report)?);
+                    // The sessions it settled are reported now: their records can go.
+                    report.close_settled();
                     let code = urs_camera_edge::exit_code(&report);
                     if code != 0 {
                         eprintln!(
