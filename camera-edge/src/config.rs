@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
-use urs_protocol::{LinkageName, Method, Pose};
+use urs_protocol::{Linkage, Method, Pose};
 use urs_vision::{Layout, UnknownName};
 
 macro_rules! named_enum {
@@ -170,9 +170,9 @@ pub struct CameraConfig {
     /// Clustering method (default: auto).
     pub method: Method,
     /// Linkage of single-view clustering (default: ward).
-    pub linkage: LinkageName,
+    pub linkage: Linkage,
     /// Linkage of the MVEC consensus on 1 - co-association (default: ward).
-    pub consensus_linkage: LinkageName,
+    pub consensus_linkage: Linkage,
     /// MVEC partitions N (default 1000).
     pub partitions: u32,
     /// Where objects lie.
@@ -231,8 +231,8 @@ impl Default for CameraConfig {
             bins: None,
             seed: 0,
             method: Method::Auto,
-            linkage: LinkageName::Ward,
-            consensus_linkage: LinkageName::Ward,
+            linkage: Linkage::Ward,
+            consensus_linkage: Linkage::Ward,
             partitions: 1000,
             grid: GridLayout::default(),
             poses: PoseConfig::default(),

@@ -60,9 +60,6 @@ pub enum Linkage {
     Single,
 }
 
-/// The former wire name of [`Linkage`] (the same type).
-pub type LinkageName = Linkage;
-
 impl Linkage {
     /// All linkages, in declaration (wire) order.
     pub const ALL: [Linkage; 4] = [

@@ -6,7 +6,7 @@ use std::str::FromStr;
 
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 use urs_camera_edge::{BackgroundModel, CameraConfig, GridLayout, Plan, PoseConfig, PoseSource};
-use urs_protocol::{LinkageName, Method};
+use urs_protocol::{Linkage, Method};
 use urs_vision::{Layout, UnknownName};
 
 /// A value among `names`, listed in the help, parsed by its type's `FromStr`.
@@ -114,10 +114,10 @@ pub struct CameraArgs {
     pub method: Method,
     /// Linkage of single-view clustering (ward, average, complete, single).
     #[arg(long, default_value = "ward")]
-    pub linkage: LinkageName,
+    pub linkage: Linkage,
     /// Linkage of the MVEC consensus on 1 - co-association.
     #[arg(long, default_value = "ward")]
-    pub consensus_linkage: LinkageName,
+    pub consensus_linkage: Linkage,
     /// MVEC partitions N.
     #[arg(long, default_value_t = 1000)]
     pub partitions: u32,
@@ -300,7 +300,7 @@ mod tests {
         assert_eq!(c.method, Method::SingleView);
         assert_eq!(c.poses.pose_source, PoseSource::Located);
         assert_eq!(c.poses.locate_background, BackgroundModel::Border);
-        assert_eq!(c.linkage, LinkageName::Average);
+        assert_eq!(c.linkage, Linkage::Average);
         assert_eq!(c.grid.grid_columns, 3);
         assert!(!c.object_crop);
         assert_eq!(c.require, ["consensus"]);
