@@ -11,7 +11,8 @@ use anyhow::Context;
 use tokio::task::JoinHandle;
 use urs_bus::zenoh::Session;
 use urs_bus::{BusConfig, Clock, Counters, Mode, ShutdownTrigger, SystemClock};
-use urs_inference_worker::{Backend, WorkerConfig};
+use urs_embed::Backend;
+use urs_inference_worker::WorkerConfig;
 use urs_protocol::{
     decode, peek_header, ArmCommand, ArmState, ArmStatus, Decision, Features, MessageKind,
     SessionError,

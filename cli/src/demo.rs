@@ -223,7 +223,7 @@ pub async fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     let mut metadata = BTreeMap::new();
     metadata.insert("session".to_string(), sid.clone());
     metadata.insert("source".to_string(), sample.display().to_string());
-    if let Some((_, urs_inference_worker::Backend::Onnx(e))) = workers.first() {
+    if let Some((_, urs_embed::Backend::Onnx(e))) = workers.first() {
         let spec = &e.model().spec;
         say(format!(
             "inference: {} ({}x{}, {}-d features, sha256 {}…) in {} workers",

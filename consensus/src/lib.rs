@@ -49,14 +49,14 @@ use tokio::sync::mpsc;
 use tracing::{info, warn};
 use urs_bus::zenoh::Session;
 use urs_bus::{publish_with_retry, BusError, Counters, SharedClock, Shutdown, SystemClock};
-use urs_decide::{decide_cancellable, Action, Ready, SessionTable};
+use urs_decide::{decide_cancellable, Action, DecideError, Ready, SessionTable};
 use urs_protocol::keys::select;
 use urs_protocol::{decode_keyed, encode, Decision, Key, SessionError, SessionManifest};
 
 pub use config::ConsensusConfig;
 pub use served::Served;
 pub use state::{DecidedRecord, StateError, RECORD_FILE};
-pub use urs_decide::{counters, decide, DecideError};
+pub use urs_decide::counters;
 
 /// Role of the node in presence tokens and configuration keys.
 pub const ROLE: &str = urs_bus::roles::CONSENSUS;

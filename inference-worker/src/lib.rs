@@ -20,17 +20,12 @@ use std::time::{Duration, Instant};
 use tracing::{debug, info, warn};
 use urs_bus::zenoh::Session;
 use urs_bus::{BusError, Clock, Counters, Shutdown};
-use urs_embed::EmbedError;
+use urs_embed::{Backend, EmbedError, EmbedInput};
 use urs_protocol::keys::select;
 use urs_protocol::{decode_keyed, Features, Frame, Inbound, InboundError, Key};
 
 pub use config::{EffectiveConfig, WorkerConfig};
 use outbox::Outbox;
-
-// What callers of the node used to find here; the embedding lives in `urs-embed`.
-pub use urs_embed::{
-    onnxruntime_in_venv, ort_environment, Backend, EmbedInput, Embedder, Recipe, ResolvedModel,
-};
 
 /// The role this node announces its configuration under.
 pub const ROLE: &str = "inference-worker";

@@ -33,7 +33,7 @@ pub fn sample_dir() -> PathBuf {
 
 /// The ONNX Runtime library installed by tools/setup.sh, if any.
 pub fn ort_lib() -> Option<PathBuf> {
-    urs_inference_worker::onnxruntime_in_venv(&workspace_root().join(".venv"))
+    urs_embed::onnxruntime_in_venv(&workspace_root().join(".venv"))
 }
 
 /// Model options for lite0, or `None` (with a message) when tools/setup.sh has not been run.

@@ -1,7 +1,7 @@
 //! Real ONNX Runtime inference on real images.
 #![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
 
-use urs_inference_worker::{ort_environment, EmbedInput, Embedder, Recipe, ResolvedModel};
+use urs_embed::{ort_environment, EmbedInput, Embedder, Recipe, ResolvedModel};
 use urs_protocol::ImageEncoding;
 use urs_tests::{model_options, read_npy_f32, sample_dir, shared_dir};
 

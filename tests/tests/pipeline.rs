@@ -194,7 +194,7 @@ async fn multi_view_sample_is_sorted_recorded_and_redecidable() {
     assert_eq!(features.len(), 112);
     let recorded_decision = recorded_decision.expect("decision recorded");
     assert_eq!(recorded_decision, decision);
-    let again = urs_consensus::decide(&manifest.expect("manifest recorded"), &features).unwrap();
+    let again = urs_decide::decide(&manifest.expect("manifest recorded"), &features).unwrap();
     assert_eq!(
         urs_protocol::encode(&again).unwrap(),
         urs_protocol::encode(&decision).unwrap()

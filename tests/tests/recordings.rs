@@ -609,7 +609,7 @@ enum ArmScript {
 /// Copies `src` with its arm commands and statuses replaced by what a bridge running `script`
 /// sends: real plans (the recorded configuration: here the defaults), each from where the arm is.
 fn with_arm_script(src: &Path, dst: &Path, script: &ArmScript) -> usize {
-    use urs_arm_bridge::{ArmConfig, Joints};
+    use urs_arm::{ArmConfig, Joints};
     use urs_protocol::{ArmCommand, ArmState, ArmStatus, Key};
 
     let rec = Recording::open(src).unwrap();
