@@ -629,7 +629,13 @@ async fn acl_lets_only_consensus_decide_and_only_the_arm_bridge_move_the_arm() {
     ] {
         publish(s, &decision_key, &d).await.unwrap();
         let error_key = format!("urs/{cell}/session/{}/error", m.session);
-        for key in [arm_key("command"), arm_key("status"), error_key] {
+        let mut keys = vec![arm_key("command"), arm_key("status")];
+        // camera-edge may fail a session (its own timeout, a restart mid-session): the ACL lets a
+        // camera certificate publish session errors, which receivers still decode and check.
+        if name != "camera" {
+            keys.push(error_key);
+        }
+        for key in keys {
             publish_bytes(s, &key, format!("spoofed by {name}").into_bytes())
                 .await
                 .unwrap();
