@@ -232,18 +232,30 @@ async fn start(
     (run, prepared)
 }
 
-/// Waits until every feature of `sid` went out (the session is featured).
+/// Waits until every feature of `sid` went out (the session is featured): asks camera-edge's
+/// state queryable for the acknowledgements it holds, so a feature published before this call
+/// counts too (a subscription declared now could miss it).
 async fn featured(c: &Cell, sid: &str, frames: usize) {
-    let sub = c
-        .hub
-        .declare_subscriber(format!("urs/{}/session/{sid}/features/*/*", c.cell))
-        .await
-        .unwrap();
-    for _ in 0..frames {
-        tokio::time::timeout(Duration::from_secs(60), sub.recv_async())
-            .await
-            .expect("features in time")
-            .unwrap();
+    let selector = format!("urs/{}/session/{sid}/features/*/*", c.cell);
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(90);
+    loop {
+        let mut keys = std::collections::BTreeSet::new();
+        if let Ok(replies) = c.hub.get(&selector).timeout(Duration::from_secs(2)).await {
+            while let Ok(reply) = replies.recv_async().await {
+                if let Ok(sample) = reply.result() {
+                    keys.insert(sample.key_expr().to_string());
+                }
+            }
+        }
+        if keys.len() >= frames {
+            break;
+        }
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "features in time: {} of {frames}",
+            keys.len()
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
     }
     // Let camera-edge take the last acknowledgement.
     tokio::time::sleep(Duration::from_millis(300)).await;
