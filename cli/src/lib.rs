@@ -2,7 +2,10 @@
 
 pub mod args;
 pub mod cell;
+pub mod contact_sheet;
 pub mod demo;
+pub mod pki;
 pub mod scale;
 pub mod transport;
+pub mod view;
 pub mod watch;

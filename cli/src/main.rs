@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, Parser, Subcommand};
 use urs_bus::BusConfig;
 
 /// Unsupervised robotic sorting over Zenoh.
@@ -17,6 +17,11 @@ struct Cli {
 enum Command {
     /// The whole cell in one process on the bundled sample: camera-edge, two inference
     /// workers, consensus, the arm-bridge and the recorder, over in-process Zenoh sessions.
+    ///
+    /// Prints the sort (each object's bin, the NMI and purity against the true classes) and
+    /// writes the MCAP recording (`--recording`, default out/demo.mcap) and, next to it, a
+    /// contact sheet (out/demo.png: one row per bin, each object's first view with its true
+    /// class and confidence).
     Demo(urs::demo::DemoArgs),
     /// Runs one node of a cell.
     Node {
@@ -48,6 +53,19 @@ enum Command {
         #[command(flatten)]
         args: urs::watch::WatchArgs,
     },
+    /// Serves a cell live to Foxglove over its WebSocket protocol (camera frames, bins, arm
+    /// pose, session progress): open `ws://<host>:8765` in Foxglove.
+    View {
+        #[command(flatten)]
+        bus: BusConfig,
+        #[command(flatten)]
+        args: urs::view::ViewArgs,
+    },
+    /// A cell's certificates (CA, one per role and identity) and its router's ACL.
+    Pki {
+        #[command(subcommand)]
+        command: urs::pki::PkiCommand,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -69,6 +87,12 @@ enum Command {
         bus: BusConfig,
         #[command(flatten)]
         args: urs::args::replay::ReplayArgs,
+    },
+    /// Prints a shell completion script: `urs completions bash > ~/.local/share/bash-completion/completions/urs`,
+    /// `urs completions zsh > ~/.zfunc/_urs`, `urs completions fish > ~/.config/fish/completions/urs.fish`.
+    Completions {
+        /// The shell (bash, zsh, fish, elvish, powershell).
+        shell: clap_complete::Shell,
     },
     /// Re-runs each recording's manifests and frames through fresh inference, consensus and
     /// arm-bridge code and compares every output.
@@ -118,6 +142,11 @@ enum Command {
     },
 }
 
+/// Writes the completion script of `shell` for the whole `urs` command line.
+fn completions(shell: clap_complete::Shell, out: &mut dyn std::io::Write) {
+    clap_complete::generate(shell, &mut Cli::command(), "urs", out);
+}
+
 #[derive(Debug, Subcommand)]
 enum Bench {
     /// Session throughput and latency for 1, 2, 4, 8 workers (synthetic or real inference).
@@ -128,28 +157,43 @@ enum Bench {
 
 #[derive(Debug, Subcommand)]
 enum Node {
-    /// Publishes one session from a folder of images and dispatches its frames.
+    /// Runs one sorting session: takes its views, publishes the manifest, dispatches the
+    /// frames to the workers and waits until the arm-bridge executed the decision.
+    ///
+    /// The views come from a folder of images (`--plan folder`, default: the bundled sample),
+    /// one overhead capture segmented into its objects (`--plan overhead`), or a camera on the
+    /// arm taken to every viewpoint (`--plan arm-mounted`). Cameras: image files always;
+    /// GigE Vision and V4L2 when `urs` is built with `--features gige` / `--features v4l2`.
+    /// Frames not acknowledged go to another worker; a restart after a crash settles the
+    /// sessions the dead process left open (`--state-dir`). Exit status: 0 executed, 2 failed,
+    /// 3 timed out, 1 could not run.
     CameraEdge {
         #[command(flatten)]
         bus: BusConfig,
         #[command(flatten)]
         args: urs::args::camera::CameraArgs,
     },
-    /// Runs the CNN on the frames assigned to it.
+    /// Embeds the frames dispatched to it with the CNN (ONNX Runtime; or a synthetic backend
+    /// for benchmarks) and publishes one feature vector per view; a damaged frame is asked for
+    /// again, then rejected.
     InferenceWorker {
         #[command(flatten)]
         bus: BusConfig,
         #[command(flatten)]
         args: urs::args::worker::WorkerArgs,
     },
-    /// Decides the bins of each session.
+    /// Gathers each session's features and decides the bin of every object (single-view
+    /// clustering or MVEC), serving the decision again to an arm-bridge that missed it.
     Consensus {
         #[command(flatten)]
         bus: BusConfig,
         #[command(flatten)]
         args: urs::args::consensus::ConsensusArgs,
     },
-    /// Executes decisions on the (simulated) arm.
+    /// Executes decisions: plans every pick-and-place and runs it on the simulated arm or a
+    /// Universal Robots controller (`--driver ur`), exactly once across restarts with
+    /// `--journal`; holds an emergency stop until it is reset; takes an arm-mounted camera to
+    /// camera-edge's viewpoints.
     ArmBridge {
         #[command(flatten)]
         bus: BusConfig,
@@ -273,6 +317,10 @@ async fn main() -> anyhow::Result<()> {
                 }
             }
         }
+        Command::View { bus, args } => {
+            urs_bus::init_tracing_with("warn");
+            urs::view::run(&bus, &args).await?;
+        }
         Command::Bench {
             bench: Bench::Scale(args),
         } => {
@@ -290,9 +338,10 @@ async fn main() -> anyhow::Result<()> {
             println!("{}", serde_json::to_string(&report)?);
             anyhow::ensure!(report.lost == 0, "{} messages lost", report.lost);
         }
+        Command::Pki { command } => urs::pki::run(command)?,
         Command::Info { file, json } => {
-            let rec = urs_recording::Recording::open(&file)?;
-            let info = urs_replay::info(&rec);
+            // Streamed: memory holds one chunk, whatever the file's size.
+            let info = urs_replay::info_file(&file)?;
             if json {
                 println!("{}", serde_json::to_string(&info)?);
             } else {
@@ -301,9 +350,10 @@ async fn main() -> anyhow::Result<()> {
         }
         Command::Replay { file, bus, args } => {
             urs_bus::init_tracing();
-            let rec = urs_recording::Recording::open(&file)?;
+            // Opened first, so that an unreadable file fails before the bus is joined.
+            drop(urs_recording::Recording::stream(&file)?);
             let session = urs_bus::open(&bus).await?;
-            let report = urs_replay::replay(&session, &rec, &args.into_options()).await?;
+            let report = urs_replay::replay_file(&session, &file, &args.into_options()).await?;
             println!("{}", serde_json::to_string(&report)?);
             session
                 .close()
@@ -436,6 +486,7 @@ async fn main() -> anyhow::Result<()> {
                 }
             }
         }
+        Command::Completions { shell } => completions(shell, &mut std::io::stdout()),
         Command::Eval { args } => {
             urs_bus::init_tracing_with("warn");
             let (report, heat) = urs_eval::run(&args)?;
@@ -450,4 +501,31 @@ async fn main() -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn completions_cover_the_subcommands() {
+        for shell in [
+            clap_complete::Shell::Bash,
+            clap_complete::Shell::Zsh,
+            clap_complete::Shell::Fish,
+        ] {
+            let mut out = Vec::new();
+            completions(shell, &mut out);
+            let script = String::from_utf8(out).unwrap_or_default();
+            assert!(script.len() > 1000, "{shell}: {} bytes", script.len());
+            for word in ["camera-edge", "inference-worker", "verify", "completions"] {
+                assert!(script.contains(word), "{shell} completions lack {word}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_command_line_is_consistent() {
+        Cli::command().debug_assert();
+    }
 }

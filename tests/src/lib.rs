@@ -60,8 +60,10 @@ pub fn model_options() -> Option<ModelOptions> {
     })
 }
 
+pub mod attack_cell;
 pub mod netns;
 pub mod process_cell;
+pub mod tls;
 
 /// The options of an inference-worker node on `model`, as the multi-process tests run it: one frame
 /// per batch, two frames in flight.

@@ -1,11 +1,12 @@
-//! Transport security and access control, with real processes: a router (`urs node router`) that
-//! runs `deploy/zenoh/router-tls.json5` as shipped (TLS listener, mutual authentication, an ACL by
-//! certificate common name, default deny) and nodes that connect with `--zenoh-config` files
-//! made from `deploy/zenoh/client-tls.json5`. The certificates are made here (rcgen): a CA, one
-//! leaf per role with the role as common name, the router's leaf for 127.0.0.1, and a second CA
-//! that nobody trusts.
+//! Transport security and access control, with real processes: a router (`urs node router`) with
+//! the configuration `urs pki` generates for a site (TLS listener, mutual authentication, an ACL
+//! by certificate common name `<cell>.<role>.<id>`, default deny; what
+//! `deploy/zenoh/router-tls.json5` is for the example site) and nodes that connect with the
+//! client configurations it generates. The certificates are made by `urs_pki` too
+//! (`urs_tests::tls`): the site's CA, one leaf per identity, an `intruder` leaf of the real CA,
+//! and a leaf with a legitimate name signed by a CA nobody trusts.
 //!
-//! - TLS: a node with a certificate of the cell's CA joins the cell; a node without a
+//! - TLS: a node with a certificate of the site's CA joins the cell; a node without a
 //!   certificate, one whose certificate another CA signed (with a legitimate common name), and
 //!   one speaking plain TCP cannot open a session at all.
 //! - ACL: a decision (validly encoded, for a session whose manifest the arm-bridge has) sent by
@@ -13,6 +14,12 @@
 //!   not move; the same bytes sent by consensus are executed. Spoofed arm commands, arm status,
 //!   session errors and emergency stops from the wrong roles are dropped too; the operator's
 //!   emergency stop stops the arm.
+//! - Cells: two cells `sec` and `sec2` on one router. Certificates of `sec` (camera, worker,
+//!   recorder, operator) neither receive `sec2`'s frames, features and decision (subscriptions
+//!   and queries) nor get their forged frames, features, manifests and decisions into `sec2`;
+//!   a worker takes only the frames addressed to its id and declares only its own token; only
+//!   `sec2`'s camera reaches `sec2`'s arm with a viewpoint request; only the operator says a bin
+//!   was emptied.
 //! - The whole cell (camera-edge, a worker, consensus, arm-bridge, a recorder, an observer),
 //!   every node with its own certificate under the ACL, sorts the bundled sample; consensus
 //!   starts late, so it gets the session from camera-edge's queryable (query and replies pass
@@ -21,247 +28,101 @@
 
 use std::collections::BTreeSet;
 use std::io::{BufRead, BufReader, Read};
-use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use rcgen::{
-    BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, Issuer, KeyPair,
-    KeyUsagePurpose,
-};
 use urs_bus::zenoh::Session;
 use urs_bus::{publish, publish_bytes, BusConfig};
+use urs_pki::{Member, Role};
 use urs_protocol::{
     decode, ArmState, ArmStatus, Assignment, ClusteringSpec, Decision, EStop, Key, Method,
     ObjectSpec, Pose, SessionManifest,
 };
-use urs_tests::{model_options, sample_dir, urs_bin, workspace_root, Proc};
+use urs_tests::tls::{standard_site, TlsRouter};
+use urs_tests::{model_options, sample_dir, Proc};
 
 /// One router and its processes at a time: the machine has two cores, and the tests measure
 /// what gets through, not speed.
 static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
-/// Every role of the ACL (the common names of their certificates).
-const ROLES: [&str; 7] = [
-    "camera",
-    "worker",
-    "consensus",
-    "arm-bridge",
-    "recorder",
-    "observer",
-    "operator",
-];
-
 // ---------------------------------------------------------------------------------------------
-// Certificates
-
-fn new_ca(name: &str) -> (String, Issuer<'static, KeyPair>) {
-    let mut params = CertificateParams::new(Vec::<String>::new()).unwrap();
-    params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
-    params.distinguished_name.push(DnType::CommonName, name);
-    params.key_usages = vec![
-        KeyUsagePurpose::KeyCertSign,
-        KeyUsagePurpose::CrlSign,
-        KeyUsagePurpose::DigitalSignature,
-    ];
-    let key = KeyPair::generate().unwrap();
-    let cert = params.self_signed(&key).unwrap();
-    (cert.pem(), Issuer::new(params, key))
-}
-
-/// A leaf certificate and its private key (PEM), with `cn` as common name.
-fn new_leaf(issuer: &Issuer<'static, KeyPair>, cn: &str, sans: &[&str]) -> (String, String) {
-    let sans: Vec<String> = sans.iter().map(|s| s.to_string()).collect();
-    let mut params = CertificateParams::new(sans).unwrap();
-    params.distinguished_name.push(DnType::CommonName, cn);
-    params.use_authority_key_identifier_extension = true;
-    params.key_usages = vec![KeyUsagePurpose::DigitalSignature];
-    params.extended_key_usages = vec![
-        ExtendedKeyUsagePurpose::ServerAuth,
-        ExtendedKeyUsagePurpose::ClientAuth,
-    ];
-    let key = KeyPair::generate().unwrap();
-    let cert = params.signed_by(&key, issuer).unwrap();
-    (cert.pem(), key.serialize_pem())
-}
-
-/// Writes `ca.pem`, `<role>.pem` and `<role>-key.pem` for every role and the router,
-/// `intruder.pem` (the cell's CA, a common name the ACL does not know), and
-/// `rogue-arm-bridge.pem` (common name `arm-bridge`, signed by a CA nobody trusts).
-fn write_pki(dir: &Path) {
-    let (ca_pem, ca) = new_ca("urs test cell CA");
-    std::fs::write(dir.join("ca.pem"), ca_pem).unwrap();
-    let write = |stem: &str, (cert, key): (String, String)| {
-        std::fs::write(dir.join(format!("{stem}.pem")), cert).unwrap();
-        std::fs::write(dir.join(format!("{stem}-key.pem")), key).unwrap();
-    };
-    write(
-        "router",
-        new_leaf(&ca, "router", &["127.0.0.1", "localhost"]),
-    );
-    for role in ROLES {
-        write(role, new_leaf(&ca, role, &[]));
-    }
-    write("intruder", new_leaf(&ca, "intruder", &[]));
-    let (rogue_ca_pem, rogue) = new_ca("urs test cell CA");
-    std::fs::write(dir.join("rogue-ca.pem"), rogue_ca_pem).unwrap();
-    write("rogue-arm-bridge", new_leaf(&rogue, "arm-bridge", &[]));
-}
-
-// ---------------------------------------------------------------------------------------------
-// Configuration files: the shipped ones, with their paths pointing at the test's certificates
-
-fn shipped(name: &str) -> String {
-    let path = workspace_root().join("deploy/zenoh").join(name);
-    std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
-}
+// The test bed: a TLS router with the generated ACL (urs_tests::tls) and one cell under test
 
 /// How a client presents itself.
 #[derive(Clone, Copy)]
 enum Identity<'a> {
-    /// `<stem>.pem` and `<stem>-key.pem`, mutual TLS.
-    Cert(&'a str),
+    /// The certificate of an identity of the bed's cell (`<cell>.<role>.<id>`).
+    Cert(Role, &'a str),
+    /// A certificate of the site's CA with this common name.
+    Cn(&'a str),
+    /// A certificate with this common name signed by a CA nobody trusts.
+    Rogue(&'a str),
     /// TLS (the router's certificate checked against the CA) without a client certificate.
     NoCert,
 }
 
-/// The router's configuration: `deploy/zenoh/router-tls.json5` with the test's paths.
-fn router_config(dir: &Path) -> PathBuf {
-    let text = shipped("router-tls.json5").replace("/etc/urs/tls/", &format!("{}/", dir.display()));
-    let path = dir.join("router.json5");
-    std::fs::write(&path, text).unwrap();
-    path
-}
+/// The standard identities of the bed's cell.
+const CAMERA: Identity = Identity::Cert(Role::Camera, "cam0");
+const WORKER: Identity = Identity::Cert(Role::Worker, "worker-1");
+const CONSENSUS: Identity = Identity::Cert(Role::Consensus, "consensus");
+const ARM: Identity = Identity::Cert(Role::Arm, "arm0");
+const RECORDER: Identity = Identity::Cert(Role::Recorder, "rec0");
+const OBSERVER: Identity = Identity::Cert(Role::Observer, "obs0");
+const OPERATOR: Identity = Identity::Cert(Role::Operator, "op0");
 
-/// A node's configuration: `deploy/zenoh/client-tls.json5` with the test's paths.
-fn client_config(dir: &Path, id: Identity) -> PathBuf {
-    let mut text = shipped("client-tls.json5");
-    let name = match id {
-        Identity::Cert(stem) => {
-            text = text.replace("ROLE", stem);
-            stem.to_string()
-        }
-        Identity::NoCert => {
-            assert!(text.contains("enable_mtls: true"));
-            text = text
-                .replace("enable_mtls: true", "enable_mtls: false")
-                .replace("ROLE", "absent");
-            "nocert".to_string()
-        }
-    };
-    let text = text.replace("/etc/urs/tls/", &format!("{}/", dir.display()));
-    let path = dir.join(format!("client-{name}.json5"));
-    std::fs::write(&path, text).unwrap();
-    path
-}
-
-// ---------------------------------------------------------------------------------------------
-// Processes
-
-/// A router on a free loopback port with its certificates and configurations, and the logs of
-/// every process: removed after a passing test, kept (and named) after a failing one.
+/// A router with certificates for `cell` (and any other cells of its site), and the processes
+/// of a test: logs removed after a passing test, kept (and named) after a failing one.
 struct Bed {
-    dir: PathBuf,
+    tls: TlsRouter,
     cell: String,
-    port: u16,
-    procs: Vec<(String, Proc)>,
-}
-
-impl Drop for Bed {
-    fn drop(&mut self) {
-        self.procs.clear();
-        if std::thread::panicking() {
-            eprintln!(
-                "certificates, configurations and node logs kept in {}",
-                self.dir.display()
-            );
-            for name in [
-                "router",
-                "arm-bridge",
-                "consensus",
-                "camera",
-                "worker",
-                "recorder",
-            ] {
-                let text = self.log(name);
-                if !text.is_empty() {
-                    let lines: Vec<&str> = text.lines().collect();
-                    let tail = lines[lines.len().saturating_sub(30)..].join("\n");
-                    eprintln!("--- {name}.log\n{tail}");
-                }
-            }
-        } else {
-            let _ = std::fs::remove_dir_all(&self.dir);
-        }
-    }
 }
 
 impl Bed {
-    /// Makes the certificates and starts the router.
-    fn start(tag: &str) -> Self {
-        let dir = std::env::temp_dir().join(format!("urs-security-{tag}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        write_pki(&dir);
-        let port = urs_bus::free_loopback_port().unwrap();
-        let mut bed = Self {
-            dir,
-            cell: format!("sec{tag}"),
-            port,
-            procs: Vec::new(),
-        };
-        let config = router_config(&bed.dir);
-        let args = [
-            "node".to_string(),
-            "router".into(),
-            "--zenoh-config".into(),
-            config.display().to_string(),
-            "--listen".into(),
-            bed.endpoint(),
-        ];
-        bed.spawn("router", &args, false);
-        bed
+    /// Makes the site's certificates (cells `cells`, the first is the bed's; `extra_arms` more
+    /// arm ids in it) and starts the router.
+    fn start(tag: &str, cells: &[&str], extra_arms: &[&str]) -> Self {
+        let mut site = standard_site(cells);
+        site.cells[0]
+            .arms
+            .extend(extra_arms.iter().map(|a| Member::Id(a.to_string())));
+        Self {
+            tls: TlsRouter::start(&format!("security-{tag}"), site),
+            cell: cells[0].to_string(),
+        }
     }
 
     fn endpoint(&self) -> String {
-        format!("tls/127.0.0.1:{}", self.port)
+        self.tls.endpoint()
+    }
+
+    fn port(&self) -> u16 {
+        self.tls.port
     }
 
     fn config(&self, id: Identity) -> PathBuf {
-        client_config(&self.dir, id)
+        self.config_in(&self.cell, id)
+    }
+
+    fn config_in(&self, cell: &str, id: Identity) -> PathBuf {
+        match id {
+            Identity::Cert(role, name) => self.tls.config(cell, role, name),
+            Identity::Cn(cn) => self.tls.config_for_cn(cn),
+            Identity::Rogue(cn) => self.tls.rogue_config(cn),
+            Identity::NoCert => self.tls.nocert_config(),
+        }
     }
 
     fn log(&self, name: &str) -> String {
-        std::fs::read_to_string(self.dir.join(format!("{name}.log"))).unwrap_or_default()
+        self.tls.log(name)
     }
 
-    fn spawn(&mut self, name: &str, args: &[String], stdout: bool) -> &mut Proc {
-        let log = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(self.dir.join(format!("{name}.log")))
-            .unwrap();
-        // The router also says which node matched no ACL subject.
-        let filter = if name == "router" {
-            "info,zenoh=warn,zenoh::net::routing::interceptor::access_control=info"
+    fn spawn(&mut self, name: &str, args: &[String], stdout: bool) {
+        if stdout {
+            self.tls.spawn_piped(name, args);
         } else {
-            "info,zenoh=warn"
-        };
-        let child = Command::new(urs_bin())
-            .args(args)
-            .env("RUST_LOG", filter)
-            .stdin(Stdio::null())
-            .stdout(if stdout {
-                Stdio::piped()
-            } else {
-                Stdio::null()
-            })
-            .stderr(log)
-            .spawn()
-            .unwrap();
-        self.procs.push((name.to_string(), Proc::new(child)));
-        &mut self.procs.last_mut().unwrap().1
+            self.tls.spawn(name, args);
+        }
     }
 
     /// `urs node <kind>` for this cell, connected as `id` to `endpoint`.
@@ -281,15 +142,19 @@ impl Bed {
     }
 
     fn take(&mut self, name: &str) -> Proc {
-        let i = self.procs.iter().position(|(n, _)| n == name).unwrap();
-        self.procs.remove(i).1
+        self.tls.take(name)
     }
 
-    /// A Zenoh session of this process, connected to the router as `id`.
+    /// A Zenoh session of this process, connected to the router as `id` of the bed's cell.
     async fn client(&self, id: Identity<'_>) -> Session {
-        self.try_client(id, &self.endpoint(), -1)
+        self.client_in(&self.cell.clone(), id).await
+    }
+
+    /// A Zenoh session of this process, connected to the router as `id` of `cell`.
+    async fn client_in(&self, cell: &str, id: Identity<'_>) -> Session {
+        self.tls
+            .client_for(self.tls.bus_for(self.config_in(cell, id)))
             .await
-            .unwrap_or_else(|e| panic!("a client session opens: {e}"))
     }
 
     /// `timeout_ms` -1 retries until the router answers (it may still be starting).
@@ -457,9 +322,9 @@ fn decision(m: &SessionManifest) -> Decision {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn tls_admits_only_nodes_with_a_certificate_of_the_cell_ca() {
     let _serial = SERIAL.lock().await;
-    let mut bed = Bed::start("tls");
+    let mut bed = Bed::start("tls", &["sectls"], &["arm-ok"]);
     let endpoint = bed.endpoint();
-    let observer = bed.client(Identity::Cert("observer")).await;
+    let observer = bed.client(OBSERVER).await;
     let seen = Seen::watch(&observer, &bed.cell).await;
 
     // A node with its certificate joins the cell: its presence token crosses both TLS links
@@ -467,7 +332,7 @@ async fn tls_admits_only_nodes_with_a_certificate_of_the_cell_ca() {
     bed.node(
         "arm-bridge",
         "arm-bridge",
-        Identity::Cert("arm-bridge"),
+        Identity::Cert(Role::Arm, "arm-ok"),
         &endpoint,
         &["--arm", "arm-ok"],
     );
@@ -478,7 +343,7 @@ async fn tls_admits_only_nodes_with_a_certificate_of_the_cell_ca() {
     .await;
 
     // Nodes that must not get in, each one a real process told to give up after 3 s.
-    let plain = format!("tcp/127.0.0.1:{}", bed.port);
+    let plain = format!("tcp/127.0.0.1:{}", bed.port());
     // Each with what the router's TLS layer (rustls) says of it.
     let refused = [
         (
@@ -489,13 +354,13 @@ async fn tls_admits_only_nodes_with_a_certificate_of_the_cell_ca() {
         ),
         (
             "arm-rogue",
-            Identity::Cert("rogue-arm-bridge"),
+            Identity::Rogue("sectls.arm.arm-ok"),
             endpoint.as_str(),
             "invalid peer certificate: BadSignature",
         ),
         (
             "arm-plain",
-            Identity::Cert("arm-bridge"),
+            Identity::Cert(Role::Arm, "arm-ok"),
             plain.as_str(),
             "received corrupt message of type InvalidContentType",
         ),
@@ -534,9 +399,7 @@ async fn tls_admits_only_nodes_with_a_certificate_of_the_cell_ca() {
         assert!(r.is_err(), "{name}: a session opened");
         eprintln!("{name} (in process): {}", r.err().unwrap());
     }
-    let control = bed
-        .try_client(Identity::Cert("arm-bridge"), &endpoint, 5000)
-        .await;
+    let control = bed.try_client(ARM, &endpoint, 5000).await;
     assert!(control.is_ok(), "control: {:?}", control.err());
 
     // None of the refused nodes ever showed up in the cell; the certified one still is.
@@ -567,18 +430,18 @@ async fn tls_admits_only_nodes_with_a_certificate_of_the_cell_ca() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn acl_lets_only_consensus_decide_and_only_the_arm_bridge_move_the_arm() {
     let _serial = SERIAL.lock().await;
-    let mut bed = Bed::start("acl");
+    let mut bed = Bed::start("acl", &["secacl"], &[]);
     let cell = bed.cell.clone();
     let endpoint = bed.endpoint();
-    let journal = bed.dir.join("arm.journal");
+    let journal = bed.tls.dir.join("arm.journal");
     bed.node(
         "arm-bridge",
         "arm-bridge",
-        Identity::Cert("arm-bridge"),
+        ARM,
         &endpoint,
         &["--journal", &journal.display().to_string()],
     );
-    let observer = bed.client(Identity::Cert("observer")).await;
+    let observer = bed.client(OBSERVER).await;
     let seen = Seen::watch(&observer, &cell).await;
     urs_bus::wait_for_roles(
         &observer,
@@ -589,11 +452,11 @@ async fn acl_lets_only_consensus_decide_and_only_the_arm_bridge_move_the_arm() {
     .await
     .unwrap();
 
-    let camera = bed.client(Identity::Cert("camera")).await;
-    let worker = bed.client(Identity::Cert("worker")).await;
-    let recorder = bed.client(Identity::Cert("recorder")).await;
-    let intruder = bed.client(Identity::Cert("intruder")).await;
-    let consensus = bed.client(Identity::Cert("consensus")).await;
+    let camera = bed.client(CAMERA).await;
+    let worker = bed.client(WORKER).await;
+    let recorder = bed.client(RECORDER).await;
+    let intruder = bed.client(Identity::Cn("intruder")).await;
+    let consensus = bed.client(CONSENSUS).await;
 
     // The camera may publish the manifest: the arm-bridge now knows session `forged`'s objects
     // and would execute a decision for it.
@@ -746,7 +609,7 @@ async fn acl_lets_only_consensus_decide_and_only_the_arm_bridge_move_the_arm() {
     assert!(journal_text.contains("forged"), "journal: {journal_text}");
 
     // The emergency stop the others could not send, from the operator: the arm stops.
-    let operator = bed.client(Identity::Cert("operator")).await;
+    let operator = bed.client(OPERATOR).await;
     let estop_key = Key::EStop {
         cell: cell.clone(),
         arm: "arm0".into(),
@@ -773,16 +636,16 @@ async fn acl_lets_only_consensus_decide_and_only_the_arm_bridge_move_the_arm() {
 async fn a_whole_cell_under_tls_and_acl_sorts_the_sample() {
     let Some(model) = model_options() else { return };
     let _serial = SERIAL.lock().await;
-    let mut bed = Bed::start("cell");
+    let mut bed = Bed::start("cell", &["seccell"], &[]);
     let cell = bed.cell.clone();
     let endpoint = bed.endpoint();
     let sid = "s1";
-    let journal = bed.dir.join("arm.journal").display().to_string();
-    let recording = bed.dir.join("cell.mcap");
+    let journal = bed.tls.dir.join("arm.journal").display().to_string();
+    let recording = bed.tls.dir.join("cell.mcap");
     bed.node(
         "arm-bridge",
         "arm-bridge",
-        Identity::Cert("arm-bridge"),
+        ARM,
         &endpoint,
         &["--journal", &journal],
     );
@@ -791,7 +654,7 @@ async fn a_whole_cell_under_tls_and_acl_sorts_the_sample() {
     bed.node(
         "worker",
         "inference-worker",
-        Identity::Cert("worker"),
+        WORKER,
         &endpoint,
         &[
             "--id",
@@ -809,7 +672,7 @@ async fn a_whole_cell_under_tls_and_acl_sorts_the_sample() {
     let record_args = [
         "record".to_string(),
         "--zenoh-config".into(),
-        bed.config(Identity::Cert("recorder")).display().to_string(),
+        bed.config(RECORDER).display().to_string(),
         "--connect".into(),
         endpoint.clone(),
         "--cell".into(),
@@ -821,7 +684,7 @@ async fn a_whole_cell_under_tls_and_acl_sorts_the_sample() {
     ];
     bed.spawn("recorder", &record_args, true);
 
-    let observer = bed.client(Identity::Cert("observer")).await;
+    let observer = bed.client(OBSERVER).await;
     let seen = Seen::watch(&observer, &cell).await;
     let follow = urs::cell::Observer::start(observer.clone(), &cell, sid, false, 0)
         .await
@@ -833,7 +696,7 @@ async fn a_whole_cell_under_tls_and_acl_sorts_the_sample() {
     bed.node(
         "camera",
         "camera-edge",
-        Identity::Cert("camera"),
+        CAMERA,
         &endpoint,
         &[
             "--session",
@@ -849,13 +712,7 @@ async fn a_whole_cell_under_tls_and_acl_sorts_the_sample() {
     let features = |s: &Seen| s.count(|k| matches!(k, Key::Features { .. }));
     seen.wait("30 feature vectors", 300, |s| features(s) >= 30)
         .await;
-    bed.node(
-        "consensus",
-        "consensus",
-        Identity::Cert("consensus"),
-        &endpoint,
-        &[],
-    );
+    bed.node("consensus", "consensus", CONSENSUS, &endpoint, &[]);
     // Its startup query and camera-edge's replies pass the ACL (it logs what came back).
     let deadline = Instant::now() + Duration::from_secs(60);
     let recovered = loop {
@@ -913,40 +770,408 @@ async fn a_whole_cell_under_tls_and_acl_sorts_the_sample() {
         .last()
         .unwrap_or_default();
     let summary: serde_json::Value = serde_json::from_str(&line).unwrap();
-    let per_channel = summary["per_channel"]
-        .as_object()
-        .cloned()
-        .unwrap_or_default();
-    let count = |pred: &dyn Fn(&str) -> bool| -> u64 {
-        per_channel
-            .iter()
-            .filter(|(k, _)| pred(k))
-            .map(|(_, v)| v.as_u64().unwrap_or(0))
-            .sum()
-    };
+    // What the recorder wrote, key by key (the file's channels group keys by kind).
+    let rec_file = urs_recording::Recording::open(&recording).unwrap();
     let prefix = format!("urs/{cell}/session/{sid}/");
-    assert_eq!(
-        count(&|k| *k == format!("{prefix}decision")),
-        1,
-        "the recorder got the decision"
-    );
-    // One channel per key: a view re-dispatched under load would add messages, not channels.
-    let channels = |part: &str| {
-        per_channel
-            .keys()
-            .filter(|k| k.starts_with(&format!("{prefix}{part}/")))
-            .count()
+    let topics = |part: &str| -> BTreeSet<String> {
+        rec_file
+            .messages
+            .iter()
+            .filter(|m| m.topic.starts_with(&format!("{prefix}{part}")))
+            .map(|m| m.topic.clone())
+            .collect()
     };
+    assert_eq!(topics("decision").len(), 1, "the recorder got the decision");
+    // One key per view: a view re-dispatched under load would add messages, not keys.
     assert_eq!(
-        channels("features"),
+        topics("features/").len(),
         112,
         "the recorder got every view's features"
     );
-    // Frames go to workers/<worker>/<object>/<view>: with one worker, one channel per view.
-    assert_eq!(channels("frame"), 112, "the recorder got every frame");
+    // Frames go to workers/<worker>/<object>/<view>: with one worker, one key per view.
+    assert_eq!(topics("frame/").len(), 112, "the recorder got every frame");
     eprintln!(
         "whole cell under TLS and ACL: 28 objects, 112 views, decided and placed in {:.1} s; camera report {report}; recorder wrote {} messages",
         elapsed.as_secs_f64(),
         summary["messages"]
+    );
+}
+
+/// A put's key and payload.
+type Put = (String, Vec<u8>);
+
+/// Every key published under `urs/<cell>/**` (parsed or not: `bins/` keys are not urs keys yet)
+/// and every liveliness token, as one session receives them.
+#[derive(Clone, Default)]
+struct Raw {
+    keys: Arc<Mutex<Vec<String>>>,
+    /// Each put's key and payload.
+    puts: Arc<Mutex<Vec<Put>>>,
+}
+
+impl Raw {
+    /// Subscribes `session` to `selector` (puts) and, with `tokens`, to its liveliness tokens.
+    async fn watch(session: &Session, selector: &str, tokens: bool) -> Self {
+        let raw = Self::default();
+        let sub = session
+            .declare_subscriber(selector.to_string())
+            .await
+            .unwrap();
+        let (keys, puts) = (raw.keys.clone(), raw.puts.clone());
+        tokio::spawn(async move {
+            while let Ok(s) = sub.recv_async().await {
+                keys.lock().unwrap().push(s.key_expr().to_string());
+                let payload = s.payload().to_bytes().to_vec();
+                puts.lock()
+                    .unwrap()
+                    .push((s.key_expr().to_string(), payload));
+            }
+        });
+        if tokens {
+            let sub = session
+                .liveliness()
+                .declare_subscriber(selector.to_string())
+                .history(true)
+                .await
+                .unwrap();
+            let keys = raw.keys.clone();
+            tokio::spawn(async move {
+                while let Ok(s) = sub.recv_async().await {
+                    if s.kind() == urs_bus::zenoh::sample::SampleKind::Put {
+                        keys.lock().unwrap().push(format!("token:{}", s.key_expr()));
+                    }
+                }
+            });
+        }
+        raw
+    }
+
+    fn keys(&self) -> Vec<String> {
+        self.keys.lock().unwrap().clone()
+    }
+
+    fn has(&self, key: &str) -> bool {
+        self.keys().iter().any(|k| k == key)
+    }
+
+    async fn wait(&self, what: &str, key: &str) {
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while !self.has(key) {
+            assert!(
+                Instant::now() < deadline,
+                "timed out waiting for {what} ({key}); seen: {:?}",
+                self.keys()
+            );
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+}
+
+/// The replies each `get` (a session, a selector) receives within `ms` (each reply's key): the
+/// queries all go out first and wait together.
+async fn ask_all(queries: &[(&Session, &str)], ms: u64) -> Vec<Vec<String>> {
+    let mut pending = Vec::new();
+    for (session, selector) in queries {
+        let replies = session
+            .get(*selector)
+            .timeout(Duration::from_millis(ms))
+            .await
+            .unwrap();
+        pending.push(replies);
+    }
+    let mut all = Vec::new();
+    for replies in pending {
+        let mut keys = Vec::new();
+        while let Ok(r) = replies.recv_async().await {
+            if let Ok(s) = r.result() {
+                keys.push(s.key_expr().to_string());
+            }
+        }
+        all.push(keys);
+    }
+    all
+}
+
+/// The replies one `get` receives within `ms`.
+async fn ask(session: &Session, selector: &str, ms: u64) -> Vec<String> {
+    ask_all(&[(session, selector)], ms).await.remove(0)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn certificates_of_one_cell_neither_read_nor_write_another_cell() {
+    let _serial = SERIAL.lock().await;
+    let started = Instant::now();
+    // Cell `sec` holds the attackers, `sec2` the victims; same ids in both (a worker id alone
+    // does not open another cell's frames).
+    let bed = Bed::start("cells", &["sec", "sec2"], &[]);
+    let (a, v) = ("sec", "sec2");
+    let victim_observer = bed.client_in(v, OBSERVER).await;
+    let victim_seen = Raw::watch(&victim_observer, &format!("urs/{v}/**"), true).await;
+    let own_observer = bed.client_in(a, OBSERVER).await;
+    let own_seen = Raw::watch(&own_observer, &format!("urs/{a}/**"), true).await;
+
+    // sec2's camera serves its session's state (as camera-edge does) and its arm serves
+    // viewpoint requests; each counts who got through.
+    let v_camera = bed.client_in(v, CAMERA).await;
+    let v_session = "s2";
+    let manifest_key = format!("urs/{v}/session/{v_session}/manifest");
+    let state_queries = Arc::new(Mutex::new(0usize));
+    let _state = {
+        let (n, key) = (state_queries.clone(), manifest_key.clone());
+        v_camera
+            .declare_queryable(format!("urs/{v}/session/{v_session}/**"))
+            .callback(move |q| {
+                *n.lock().unwrap() += 1;
+                let _ = urs_bus::zenoh::Wait::wait(q.reply(&key, b"state".to_vec()));
+            })
+            .await
+            .unwrap()
+    };
+    let v_arm = bed.client_in(v, ARM).await;
+    let view_key = format!("urs/{v}/arm/arm0/view");
+    let view_queries = Arc::new(Mutex::new(0usize));
+    let _view = {
+        let (n, key) = (view_queries.clone(), view_key.clone());
+        v_arm
+            .declare_queryable(&view_key)
+            .callback(move |q| {
+                *n.lock().unwrap() += 1;
+                let _ = urs_bus::zenoh::Wait::wait(q.reply(&key, b"at the viewpoint".to_vec()));
+            })
+            .await
+            .unwrap()
+    };
+
+    // The attackers: sec's camera, worker-1, recorder and operator. Each subscribes to sec2's
+    // frames (for a worker of the same id), features and decision, and to the whole of sec2.
+    let attackers = [
+        ("camera", bed.client_in(a, CAMERA).await),
+        ("worker", bed.client_in(a, WORKER).await),
+        ("recorder", bed.client_in(a, RECORDER).await),
+        ("operator", bed.client_in(a, OPERATOR).await),
+    ];
+    let frame_key = format!("urs/{v}/session/{v_session}/frame/worker-1/0/0");
+    let features_key = format!("urs/{v}/session/{v_session}/features/0/0");
+    let decision_key = format!("urs/{v}/session/{v_session}/decision");
+    let mut stolen = Vec::new();
+    for (name, s) in &attackers {
+        for sel in [
+            format!("urs/{v}/session/*/frame/worker-1/*/*"),
+            format!("urs/{v}/session/*/features/*/*"),
+            format!("urs/{v}/session/*/decision"),
+            format!("urs/{v}/**"),
+            "urs/*/session/**".to_string(),
+        ] {
+            stolen.push((
+                name.to_string(),
+                sel.clone(),
+                Raw::watch(s, &sel, false).await,
+            ));
+        }
+    }
+    // Control: what sec's worker-1 may take, its own cell's frames addressed to it.
+    let (_, a_worker) = &attackers[1];
+    let own_frames = Raw::watch(
+        a_worker,
+        &format!("urs/{a}/session/*/frame/worker-1/*/*"),
+        false,
+    )
+    .await;
+    // And a worker never gets the frames of another worker of its own cell.
+    let others_frames = Raw::watch(
+        a_worker,
+        &format!("urs/{a}/session/*/frame/worker-2/*/*"),
+        false,
+    )
+    .await;
+    // Subscriptions travel to the router in order; its own cell's observer declares after them.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+
+    // Writes into sec2, from every attacker, then markers each may send in its own cell.
+    for (name, s) in &attackers {
+        for key in [&manifest_key, &frame_key, &features_key, &decision_key] {
+            publish_bytes(s, key, format!("forged by sec {name}").into_bytes())
+                .await
+                .unwrap();
+        }
+    }
+    let a_camera = &attackers[0].1;
+    let own_frame = format!("urs/{a}/session/marker/frame/worker-1/0/0");
+    let other_frame = format!("urs/{a}/session/marker/frame/worker-2/0/0");
+    publish_bytes(a_camera, &other_frame, b"for worker-2".to_vec())
+        .await
+        .unwrap();
+    publish_bytes(a_camera, &own_frame, b"marker".to_vec())
+        .await
+        .unwrap();
+    let own_features = format!("urs/{a}/session/marker/features/0/0");
+    publish_bytes(a_worker, &own_features, b"marker".to_vec())
+        .await
+        .unwrap();
+    own_seen
+        .wait("the camera's own-cell marker", &own_frame)
+        .await;
+    own_seen
+        .wait("the worker's own-cell marker", &own_features)
+        .await;
+    own_frames.wait("worker-1's own frame", &own_frame).await;
+
+    // sec2's own certificates publish the same keys: its observer gets them, the attackers not.
+    let v_worker = bed.client_in(v, WORKER).await;
+    let v_consensus = bed.client_in(v, CONSENSUS).await;
+    publish_bytes(&v_camera, &manifest_key, b"real manifest".to_vec())
+        .await
+        .unwrap();
+    publish_bytes(&v_camera, &frame_key, b"real frame".to_vec())
+        .await
+        .unwrap();
+    publish_bytes(&v_worker, &features_key, b"real features".to_vec())
+        .await
+        .unwrap();
+    publish_bytes(&v_consensus, &decision_key, b"real decision".to_vec())
+        .await
+        .unwrap();
+    for key in [&manifest_key, &frame_key, &features_key, &decision_key] {
+        victim_seen.wait("sec2's own message", key).await;
+    }
+
+    // Queries: sec's certificates ask sec2's session state and its arm's viewpoint; sec2's own
+    // consensus asks the state, and of sec2's roles only its camera may ask a viewpoint.
+    let state_sel = format!("urs/{v}/session/{v_session}/**");
+    let mut queries = Vec::new();
+    for (_, s) in &attackers {
+        queries.push((s, state_sel.as_str()));
+        queries.push((s, view_key.as_str()));
+    }
+    let answers = ask_all(&queries, 1500).await;
+    for (i, got) in answers.iter().enumerate() {
+        let (name, _) = &attackers[i / 2];
+        assert!(
+            got.is_empty(),
+            "sec {name} asked {} and got {got:?}",
+            queries[i].1
+        );
+    }
+    let got = ask(&v_consensus, &state_sel, 5000).await;
+    assert_eq!(
+        got,
+        std::slice::from_ref(&manifest_key),
+        "sec2's consensus reads its state"
+    );
+    assert_eq!(
+        *state_queries.lock().unwrap(),
+        1,
+        "only sec2's consensus asked the state"
+    );
+    let v_operator = bed.client_in(v, OPERATOR).await;
+    let v_recorder = bed.client_in(v, RECORDER).await;
+    let others = [
+        ("worker", &v_worker),
+        ("consensus", &v_consensus),
+        ("operator", &v_operator),
+        ("recorder", &v_recorder),
+    ];
+    let queries: Vec<(&Session, &str)> = others
+        .iter()
+        .map(|(_, s)| (*s, view_key.as_str()))
+        .collect();
+    for ((name, _), got) in others.iter().zip(ask_all(&queries, 1500).await) {
+        assert!(got.is_empty(), "sec2's {name} moved the arm: {got:?}");
+    }
+    assert_eq!(
+        *view_queries.lock().unwrap(),
+        0,
+        "a viewpoint request got through"
+    );
+    let got = ask(&v_camera, &view_key, 5000).await;
+    assert_eq!(
+        got,
+        std::slice::from_ref(&view_key),
+        "sec2's camera asks a viewpoint"
+    );
+    assert_eq!(*view_queries.lock().unwrap(), 1);
+
+    // Presence and bins in the attackers' own cell: worker-1 declares its own token but not a
+    // ghost worker's; the operator says a bin was emptied, nothing else under bins/, and no one
+    // else says it.
+    let _own_token = a_worker
+        .liveliness()
+        .declare_token(format!("urs/{a}/worker/worker-1/2"))
+        .await
+        .unwrap();
+    let _ghost = a_worker
+        .liveliness()
+        .declare_token(format!("urs/{a}/worker/ghost/4000000000"))
+        .await
+        .unwrap();
+    let emptied = format!("urs/{a}/bins/empty/1");
+    let full = format!("urs/{a}/bins/full/1");
+    let a_operator = &attackers[3].1;
+    for (_, s) in &attackers[..3] {
+        publish_bytes(s, &emptied, b"forged".to_vec())
+            .await
+            .unwrap();
+    }
+    publish_bytes(a_operator, &full, b"forged".to_vec())
+        .await
+        .unwrap();
+    let marker_token = format!("token:urs/{a}/worker/worker-1/2");
+    own_seen.wait("worker-1's own token", &marker_token).await;
+    publish_bytes(a_operator, &emptied, b"bin 1 emptied".to_vec())
+        .await
+        .unwrap();
+    own_seen.wait("the operator's bin emptied", &emptied).await;
+
+    // Anything let through would have arrived by now (same links, in order; a second's margin).
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    let victim_keys = victim_seen.keys();
+    for key in [&manifest_key, &frame_key, &features_key, &decision_key] {
+        let n = victim_keys.iter().filter(|k| k == &key).count();
+        assert_eq!(
+            n, 1,
+            "{key}: a forgery from sec got into sec2: {victim_keys:?}"
+        );
+    }
+    // A session's own puts reach its own matching subscribers without the router: the only
+    // thing an attacker may see of sec2 is what it sent itself.
+    for (name, sel, raw) in &stolen {
+        let own = format!("forged by sec {name}").into_bytes();
+        let read: Vec<(String, String)> = raw
+            .puts
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|(k, p)| k.starts_with(&format!("urs/{v}/")) && *p != own)
+            .map(|(k, p)| (k.clone(), String::from_utf8_lossy(p).into_owned()))
+            .collect();
+        assert!(
+            read.is_empty(),
+            "sec {name} subscribed to {sel} and read {read:?}"
+        );
+    }
+    assert!(
+        others_frames.keys().is_empty(),
+        "worker-1 took worker-2's frame: {:?}",
+        others_frames.keys()
+    );
+    let own_keys = own_seen.keys();
+    assert!(
+        !own_keys.iter().any(|k| k.contains("ghost")),
+        "a worker declared a ghost worker: {own_keys:?}"
+    );
+    assert_eq!(
+        own_keys
+            .iter()
+            .filter(|k| k.contains("/bins/"))
+            .collect::<Vec<_>>(),
+        [&emptied],
+        "only the operator's bin emptied: {own_keys:?}"
+    );
+    eprintln!(
+        "two cells on one router: sec's camera, worker, recorder and operator read nothing of \
+         sec2 ({} subscriptions, {} queries) and wrote nothing into it; {} s",
+        stolen.len(),
+        attackers.len() * 2,
+        started.elapsed().as_secs()
     );
 }
