@@ -30,6 +30,12 @@ async fn run_step(arm: &mut dyn Arm, step: &Step) -> Result<(), ArmError> {
 impl Bridge {
     /// Reports a session this bridge cannot execute (or finish) on its error key.
     pub(crate) async fn report_error(&self, sid: &str, reason: String) {
+        self.report_error_code(sid, ErrorCode::ArmFailed, reason)
+            .await;
+    }
+
+    /// [`Bridge::report_error`] with another code.
+    pub(crate) async fn report_error_code(&self, sid: &str, code: ErrorCode, reason: String) {
         // Refused as a whole (when no command of it has a status): what the status queryable
         // answers for the session.
         self.book.record_refusal(
@@ -49,7 +55,7 @@ impl Bridge {
             session: sid.to_string(),
             cell: self.config.cell.clone(),
             stage: "arm-bridge".into(),
-            code: ErrorCode::ArmFailed,
+            code,
             reason: urs_protocol::limits::clip_text(reason),
             missing: Vec::new(),
         };
@@ -104,10 +110,14 @@ impl Bridge {
             self.report_error(sid, reason).await;
             return Ok(());
         }
-        let planned = self
-            .config
-            .bin_poses(decision.bins)
-            .map_err(urs_arm::PlanError::from)
+        // The decision's numbers are checked against its manifest before anything is
+        // allocated from them (bins above all).
+        let planned = urs_arm::check_fits(decision, manifest)
+            .and_then(|()| {
+                self.config
+                    .bin_poses(decision.bins)
+                    .map_err(urs_arm::PlanError::from)
+            })
             .and_then(|bins| plan(decision, manifest, &self.config.arm, &bins));
         let commands = match planned {
             Ok(c) => c,

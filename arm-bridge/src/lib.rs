@@ -33,16 +33,27 @@
 //!   recovered at start: the bridge cannot know what a previous run executed;
 //! - when a decision comes whose manifest it does not know: `get urs/<cell>/session/<s>/manifest`,
 //!   while the decision waits its `manifest_wait_ms`;
-//! - when a manifest has been known for [`AWAIT_FIRST`] without a decision:
+//! - when a manifest has been known for [`ArmConfig::await_first_ms`] without a decision:
 //!   `get urs/<cell>/session/<s>/decision` and `.../error`, again after twice as long each time
-//!   (at most [`AWAIT_MAX`] apart), given up [`AWAIT_GIVE_UP`] after the manifest came, on the
-//!   injected clock.
+//!   (at most [`ArmConfig::await_max_ms`] apart), given up [`ArmConfig::await_give_up_ms`] after
+//!   the manifest came, on the injected clock.
 //!
 //! Every reply is decoded and checked by [`decode_keyed`]; only manifests, decisions and errors
 //! are read. Queries are bounded: [`recover::MAX_IN_FLIGHT`] at once, [`recover::QUERY_TIMEOUT`]
 //! each, [`recover::MAX_REPLIES`] replies, [`recover::MAX_REPLY_BYTES`] bytes and
 //! [`recover::MAX_SESSIONS`] sessions per query. Exactly once stays the journal's: a recovered
 //! decision for a session it holds as complete moves nothing.
+//!
+//! # One manifest per session, and decisions that fit it
+//!
+//! The first manifest of a session is the one kept ([`pending::Manifests`]), never a later one.
+//! A different manifest under the id of a session the journal does not hold fails the session:
+//! the bridge publishes a [`urs_protocol::SessionError`] with code `conflicting_manifest` once
+//! and never executes it. Under the id of a session the journal holds (accepted or complete) it
+//! is a reused id: ignored (counted `manifests_conflicting`), the journal's manifest is executed.
+//! A decision is checked against its manifest ([`urs_arm::check_fits`]: session, cell, bins,
+//! objects) before any per-bin state is computed. The manifest memory is bounded in count and
+//! bytes (`manifests_shed`), the decisions waiting for a manifest too.
 //!
 //! # Failed sessions are not executed
 //!
@@ -96,16 +107,14 @@ pub mod recover;
 pub mod status;
 mod view;
 
-use std::time::Duration;
-
 use urs_bus::{BusError, Counters, Shutdown};
 
 pub use drivers::{Arm, ArmFuture, SimArm};
 pub use node::run;
 pub use urs_arm::{
-    expected_commands, kinematics, plan, ArmConfig, ArmError, ConfigError, Driver, Joints, Journal,
-    JournalError, Limits, Motion, PlanError, Planner, Segment, Step, UrKinematics, Workspace,
-    HOME_POSE, HOME_SEED,
+    check_fits, expected_commands, kinematics, plan, ArmConfig, ArmError, ConfigError, Driver,
+    Joints, Journal, JournalError, Limits, Motion, PlanError, Planner, Segment, Step, UrKinematics,
+    Workspace, HOME_POSE, HOME_SEED,
 };
 
 use durable::Durable;
@@ -185,6 +194,11 @@ pub mod counters {
     pub const REFUSED_FAILED: &str = "decisions_refused_failed";
     /// Session errors heard live that fail their session (reuse refusals excluded).
     pub const SESSION_ERRORS: &str = "session_errors_heard";
+    /// Different manifests under the id of a known session (the first is kept; the session is
+    /// failed unless the journal already holds it).
+    pub const MANIFEST_CONFLICTS: &str = "manifests_conflicting";
+    /// Manifests forgotten to stay within the manifest memory's count and byte caps.
+    pub const MANIFESTS_SHED: &str = "manifests_shed";
 }
 
 /// Manifests remembered for decisions that come later.
@@ -193,12 +207,6 @@ const KNOWN_MANIFESTS: usize = 1024;
 const FAILED_SESSIONS: usize = 4096;
 /// Decisions that may wait for their manifest at once.
 const WAITING_DECISIONS: usize = 64;
-/// How long a manifest is known without a decision before the bridge asks for the decision.
-pub const AWAIT_FIRST: Duration = Duration::from_secs(10);
-/// The longest time between two asks for a missing decision.
-pub const AWAIT_MAX: Duration = Duration::from_secs(60);
-/// How long after its manifest the bridge stops asking for a session's decision.
-pub const AWAIT_GIVE_UP: Duration = Duration::from_secs(30 * 60);
 /// Sessions asked for at most per tick.
 const ASK_PER_TICK: usize = 4;
 

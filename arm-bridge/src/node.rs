@@ -9,10 +9,18 @@ use urs_bus::zenoh::Session;
 use urs_bus::{BusError, Counters, SharedClock, Shutdown};
 use urs_protocol::keys::select;
 use urs_protocol::{
-    decode_keyed, ArmState, ArmStatus, Decision, InboundError, Key, SessionManifest,
+    decode_keyed, ArmState, ArmStatus, Decision, ErrorCode, InboundError, Key, SessionManifest,
 };
 
+use crate::pending::Learned;
 use crate::*;
+
+/// A second, different manifest under the id of a session the bridge does not hold yet: the
+/// session failed, and the alarm to publish.
+pub(crate) struct Conflict {
+    pub(crate) session: String,
+    pub(crate) reason: String,
+}
 
 /// What the node holds while it runs: the bus, the arm, the journal and the emergency stop.
 pub(crate) struct Bridge {
@@ -65,7 +73,8 @@ impl Bridge {
             let mut reset = false;
             for (manifest, decision) in self.journal.get().unfinished() {
                 let sid = decision.session.clone();
-                known.insert(manifest.clone());
+                // The journal's manifest is the one accepted: the first this bridge learned.
+                let _ = known.insert(manifest.clone());
                 if let Some(reason) = self.stop_reason() {
                     warn!(
                         session = sid,
@@ -243,7 +252,13 @@ pub async fn run(
     let mut known = Manifests::new(KNOWN_MANIFESTS);
     let manifest_wait = Duration::from_millis(bridge.config.manifest_wait_ms);
     let mut waiting = Pending::new(manifest_wait, WAITING_DECISIONS);
-    let mut awaiting = Awaiting::new(AWAIT_FIRST, AWAIT_MAX, AWAIT_GIVE_UP, KNOWN_MANIFESTS);
+    let ms = Duration::from_millis;
+    let mut awaiting = Awaiting::new(
+        ms(bridge.config.await_first_ms),
+        ms(bridge.config.await_max_ms),
+        ms(bridge.config.await_give_up_ms),
+        KNOWN_MANIFESTS,
+    );
     let mut failed = FailedSessions::new(FAILED_SESSIONS);
     let mut tick = tokio::time::interval(Duration::from_millis(100));
     info!(cell, arm = arm_id, "arm-bridge ready");
@@ -270,7 +285,9 @@ pub async fn run(
             s = manifests.recv_async() => {
                 let Ok(s) = s else { break };
                 if let Some(m) = bridge.inbound_manifest(&s) {
-                    bridge.learn_manifest(m, &mut known, &mut awaiting, clock.monotonic());
+                    if let Some(c) = bridge.learn_manifest(m, &mut known, &mut awaiting, &mut failed, clock.monotonic()) {
+                        bridge.report_conflict(c).await;
+                    }
                     ready.extend(waiting.ready(&known));
                 }
             }
@@ -292,7 +309,9 @@ pub async fn run(
                 for sid in &b.errors {
                     failed.insert(sid);
                 }
-                bridge.take_recovered(b, &mut known, &mut waiting, &mut awaiting, &asker, clock.monotonic(), &mut ready);
+                for c in bridge.take_recovered(b, &mut known, &mut waiting, &mut awaiting, &mut failed, &asker, clock.monotonic(), &mut ready) {
+                    bridge.report_conflict(c).await;
+                }
             }
             _ = tick.tick() => {
                 for sid in awaiting.due(clock.monotonic(), ASK_PER_TICK) {
@@ -381,19 +400,83 @@ impl Bridge {
     }
 
     /// Remembers a manifest (live or recovered); its decision is awaited unless the journal
-    /// already holds the session.
+    /// already holds the session. The first manifest of a session is the one kept: a different
+    /// one under the id of a session the journal does not hold (not accepted, not complete) fails
+    /// the session ([`Conflict`]: the caller publishes it; the session is in `failed` at once, so
+    /// its decision is never executed). Under the id of a session the journal holds, it is a
+    /// reused id (consensus refuses it): the session stands, the journal's manifest is executed.
     pub(crate) fn learn_manifest(
         &self,
         m: SessionManifest,
         known: &mut Manifests,
         awaiting: &mut Awaiting,
+        failed: &mut FailedSessions,
         now: Duration,
-    ) {
-        let j = self.journal.get();
-        if !(j.is_complete(&m.session) || j.is_accepted(&m.session)) {
-            awaiting.insert(&m.session, now);
+    ) -> Option<Conflict> {
+        let sid = m.session.clone();
+        let held = {
+            let j = self.journal.get();
+            j.is_complete(&sid) || j.is_accepted(&sid)
+        };
+        let (learned, shed) = known.insert(m);
+        if !shed.is_empty() {
+            self.counters
+                .add(counters::MANIFESTS_SHED, shed.len() as u64);
+            warn!(
+                shed = shed.len(),
+                bytes = known.bytes(),
+                "manifest memory full; the oldest manifests were forgotten"
+            );
         }
-        known.insert(m);
+        match learned {
+            Learned::New => {
+                if !held {
+                    awaiting.insert(&sid, now);
+                }
+                None
+            }
+            Learned::Duplicate => None,
+            Learned::Conflict { .. } if held => {
+                self.counters.incr(counters::MANIFEST_CONFLICTS);
+                warn!(
+                    session = sid,
+                    "a different manifest under the id of a session this bridge holds; ignored, the first one stands"
+                );
+                None
+            }
+            Learned::Conflict {
+                kept_ns,
+                refused_ns,
+                first,
+            } => {
+                self.counters.incr(counters::MANIFEST_CONFLICTS);
+                awaiting.remove(&sid);
+                failed.insert(&sid);
+                if !first {
+                    // Reported at the first conflict already.
+                    return None;
+                }
+                let reason = format!(
+                    "two different manifests under session id {sid} (created_ns {kept_ns} kept, {refused_ns} refused): the session is failed and will not be executed; run it again under a new id"
+                );
+                warn!(session = sid, "{reason}");
+                Some(Conflict {
+                    session: sid,
+                    reason,
+                })
+            }
+        }
+    }
+
+    /// Publishes the alarm of a [`Conflict`]: a [`urs_protocol::SessionError`] with code
+    /// `conflicting_manifest` on the session's error key.
+    pub(crate) async fn report_conflict(&self, conflict: Conflict) {
+        self.report_error_code(
+            &conflict.session,
+            ErrorCode::ConflictingManifest,
+            conflict.reason,
+        )
+        .await;
     }
 
     /// A decision (live or recovered): ready when its manifest is known, else waiting for it
@@ -421,6 +504,11 @@ impl Bridge {
             }
         } else {
             self.counters.incr(counters::UNKNOWN_SESSION);
+            warn!(
+                waiting = waiting.len(),
+                bytes = waiting.bytes(),
+                "too many decisions wait for their manifest; this one is dropped"
+            );
         }
     }
 
@@ -434,18 +522,20 @@ impl Bridge {
         known: &mut Manifests,
         waiting: &mut Pending,
         awaiting: &mut Awaiting,
+        failed: &mut FailedSessions,
         asker: &Asker,
         now: Duration,
         ready: &mut Vec<Decision>,
-    ) {
+    ) -> Vec<Conflict> {
+        let mut conflicts = Vec::new();
         for sid in &b.errors {
             awaiting.remove(sid);
         }
         for m in b.manifests {
-            if self.journal.get().is_complete(&m.session) || known.contains(&m.session) {
+            if self.journal.get().is_complete(&m.session) {
                 continue;
             }
-            self.learn_manifest(m, known, awaiting, now);
+            conflicts.extend(self.learn_manifest(m, known, awaiting, failed, now));
         }
         ready.extend(waiting.ready(known));
         for d in b.decisions {
@@ -474,6 +564,7 @@ impl Bridge {
             self.counters.incr(counters::RECOVERED);
             self.take_decision(d, known, waiting, asker, now, ready);
         }
+        conflicts
     }
 
     /// A manifest from a sample, or `None` (counted) when it does not decode or fit its key.

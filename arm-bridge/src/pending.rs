@@ -8,46 +8,139 @@ use std::time::Duration;
 
 use urs_protocol::{Decision, SessionManifest};
 
-/// The manifests seen, by session id, forgetting the oldest beyond a cap.
+/// The manifests seen, by session id: the FIRST manifest of a session is kept, never replaced;
+/// the oldest forgotten beyond a count cap and a byte cap.
 #[derive(Debug, Default)]
 pub struct Manifests {
-    known: BTreeMap<String, SessionManifest>,
+    /// Session -> (its first manifest, its bytes, whether a conflict was already reported).
+    known: BTreeMap<String, (SessionManifest, usize, bool)>,
     order: VecDeque<String>,
     cap: usize,
+    max_bytes: usize,
+    bytes: usize,
+}
+
+/// What [`Manifests::insert`] made of a manifest.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Learned {
+    /// A session not known before: remembered.
+    New,
+    /// The same manifest again (a re-announcement, a recovery answer): nothing changes.
+    Duplicate,
+    /// A different manifest under a known session id: refused, the first one is kept. The
+    /// first manifest's `created_ns` and the refused one's.
+    Conflict {
+        /// `created_ns` of the manifest kept.
+        kept_ns: u64,
+        /// `created_ns` of the manifest refused.
+        refused_ns: u64,
+        /// The first conflict of this session (the one to report).
+        first: bool,
+    },
+}
+
+/// Bytes a manifest holds in memory, roughly (its objects and strings).
+pub fn manifest_bytes(m: &SessionManifest) -> usize {
+    let objects: usize = m
+        .objects
+        .iter()
+        .map(|o| std::mem::size_of_val(o) + o.label.as_ref().map_or(0, String::len))
+        .sum();
+    std::mem::size_of::<SessionManifest>()
+        + m.session.len()
+        + m.cell.len()
+        + m.source.len()
+        + objects
 }
 
 impl Manifests {
-    /// Remembers at most `cap` manifests.
+    /// Remembers at most `cap` manifests (and 64 MiB of them).
     pub fn new(cap: usize) -> Self {
+        Self::with_bytes(cap, 64 << 20)
+    }
+
+    /// Remembers at most `cap` manifests and `max_bytes` of them ([`manifest_bytes`]).
+    pub fn with_bytes(cap: usize, max_bytes: usize) -> Self {
         Self {
             cap: cap.max(1),
+            max_bytes,
             ..Self::default()
         }
     }
 
-    /// Remembers a manifest (a newer copy replaces the older one).
-    pub fn insert(&mut self, m: SessionManifest) {
+    /// Remembers a manifest unless its session is known: the first manifest of a session is
+    /// the one kept (a later, different one is a [`Learned::Conflict`], never a replacement).
+    /// Returns the oldest sessions forgotten to stay within the caps with it.
+    pub fn insert(&mut self, m: SessionManifest) -> (Learned, Vec<String>) {
+        if let Some((kept, _, reported)) = self.known.get_mut(&m.session) {
+            let learned = if *kept == m {
+                Learned::Duplicate
+            } else {
+                let first = !*reported;
+                *reported = true;
+                Learned::Conflict {
+                    kept_ns: kept.created_ns,
+                    refused_ns: m.created_ns,
+                    first,
+                }
+            };
+            return (learned, Vec::new());
+        }
         let id = m.session.clone();
-        if self.known.insert(id.clone(), m).is_none() {
-            self.order.push_back(id);
-        }
-        while self.order.len() > self.cap {
-            if let Some(old) = self.order.pop_front() {
-                self.known.remove(&old);
+        let size = manifest_bytes(&m);
+        self.bytes += size;
+        self.known.insert(id.clone(), (m, size, false));
+        self.order.push_back(id.clone());
+        let mut shed = Vec::new();
+        while self.order.len() > self.cap || (self.bytes > self.max_bytes && self.order.len() > 1) {
+            let Some(old) = self.order.pop_front() else {
+                break;
+            };
+            if let Some((_, size, _)) = self.known.remove(&old) {
+                self.bytes -= size;
             }
+            shed.push(old);
         }
+        (Learned::New, shed)
     }
 
     /// The manifest of a session.
     pub fn get(&self, session: &str) -> Option<&SessionManifest> {
-        self.known.get(session)
+        self.known.get(session).map(|(m, _, _)| m)
     }
 
     /// Whether the manifest of a session is known.
     pub fn contains(&self, session: &str) -> bool {
         self.known.contains_key(session)
     }
+
+    /// Manifests remembered.
+    pub fn len(&self) -> usize {
+        self.known.len()
+    }
+
+    /// Whether none is.
+    pub fn is_empty(&self) -> bool {
+        self.known.is_empty()
+    }
+
+    /// Bytes remembered ([`manifest_bytes`] of each).
+    pub fn bytes(&self) -> usize {
+        self.bytes
+    }
 }
+
+/// Bytes a decision holds in memory, roughly (its assignments and strings).
+pub fn decision_bytes(d: &Decision) -> usize {
+    std::mem::size_of::<Decision>()
+        + d.session.len()
+        + d.cell.len()
+        + d.model_sha256.len()
+        + d.assignments.len() * std::mem::size_of::<urs_protocol::Assignment>()
+}
+
+/// Bytes of decisions that may wait for their manifest at once (16 MiB).
+pub const PENDING_BYTES: usize = 16 << 20;
 
 /// Decisions waiting for their manifest, each since a [`urs_bus::Clock::monotonic`] instant.
 #[derive(Debug)]
@@ -55,21 +148,32 @@ pub struct Pending {
     waiting: Vec<(Decision, Duration)>,
     wait: Duration,
     cap: usize,
+    max_bytes: usize,
 }
 
 impl Pending {
-    /// Decisions wait at most `wait` for their manifest, at most `cap` of them at once.
+    /// Decisions wait at most `wait` for their manifest, at most `cap` of them (and
+    /// [`PENDING_BYTES`] of them) at once.
     pub fn new(wait: Duration, cap: usize) -> Self {
         Self {
             waiting: Vec::new(),
             wait,
             cap,
+            max_bytes: PENDING_BYTES,
         }
     }
 
-    /// Parks a decision that came at `now`; `false` (not parked) when `cap` already wait.
+    /// Bytes of the decisions waiting ([`decision_bytes`]).
+    pub fn bytes(&self) -> usize {
+        self.waiting.iter().map(|(d, _)| decision_bytes(d)).sum()
+    }
+
+    /// Parks a decision that came at `now`; `false` (not parked) when `cap` already wait or
+    /// it would take the waiting decisions over their byte bound.
     pub fn push(&mut self, decision: Decision, now: Duration) -> bool {
-        if self.waiting.len() >= self.cap {
+        if self.waiting.len() >= self.cap
+            || self.bytes() + decision_bytes(&decision) > self.max_bytes
+        {
             return false;
         }
         self.waiting.push((decision, now));
@@ -275,6 +379,42 @@ mod tests {
             known.insert(manifest(s));
         }
         assert!(!known.contains("a") && known.contains("b") && known.contains("c"));
+    }
+
+    #[test]
+    fn the_first_manifest_is_kept_and_a_different_one_is_a_conflict_reported_once() {
+        let mut known = Manifests::new(8);
+        assert_eq!(known.insert(manifest("s")).0, Learned::New);
+        assert_eq!(known.insert(manifest("s")).0, Learned::Duplicate);
+        let mut forged = manifest("s");
+        forged.created_ns = 2;
+        forged.source = "forged".into();
+        assert_eq!(
+            known.insert(forged.clone()).0,
+            Learned::Conflict {
+                kept_ns: 1,
+                refused_ns: 2,
+                first: true
+            }
+        );
+        assert!(matches!(
+            known.insert(forged).0,
+            Learned::Conflict { first: false, .. }
+        ));
+        assert_eq!(known.get("s").map(|m| m.source.as_str()), Some("test"));
+    }
+
+    #[test]
+    fn the_manifest_memory_is_bounded_in_bytes() {
+        let size = manifest_bytes(&manifest("a"));
+        let mut known = Manifests::with_bytes(100, 3 * size);
+        let mut shed = Vec::new();
+        for s in ["a", "b", "c", "d", "e"] {
+            shed.extend(known.insert(manifest(s)).1);
+        }
+        assert_eq!(shed, ["a", "b"]);
+        assert_eq!(known.len(), 3);
+        assert!(known.bytes() <= 3 * size);
     }
 
     #[test]

@@ -9,10 +9,10 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use tokio::sync::{mpsc, Semaphore};
-use tracing::{info, warn};
+use tracing::info;
 use urs_bus::zenoh::Session;
 use urs_bus::Counters;
-use urs_protocol::{Decision, Inbound, Key, MessageKind, SessionManifest};
+use urs_protocol::{Decision, Inbound, MessageKind, SessionManifest};
 
 use crate::counters;
 
@@ -84,67 +84,50 @@ impl Asker {
     }
 }
 
-/// One query: its replies decoded, the manifests, decisions and errors kept, within the bounds.
+/// One query ([`urs_bus::query_remote`]): its replies decoded, the manifests, decisions and
+/// errors kept, within the bounds.
 async fn query(session: &Session, counters: &Counters, selector: String) -> Recovered {
-    use urs_bus::zenoh::query::{ConsolidationMode, QueryTarget};
     let mut batch = Recovered {
         selector: selector.clone(),
         ..Recovered::default()
     };
-    let replies = match session
-        .get(&selector)
-        .target(QueryTarget::All)
-        .consolidation(ConsolidationMode::None)
-        .timeout(QUERY_TIMEOUT)
-        .await
-    {
-        Ok(r) => r,
-        Err(e) => {
-            warn!("recovery query {selector}: {e}");
-            return batch;
-        }
+    let bounds = urs_bus::QueryBounds {
+        timeout: QUERY_TIMEOUT,
+        max_replies: MAX_REPLIES,
+        max_bytes: MAX_REPLY_BYTES,
+        remote_only: false,
     };
-    let (mut replies_n, mut bytes) = (0usize, 0usize);
-    while let Ok(reply) = replies.recv_async().await {
-        let sample = match reply.result() {
-            Ok(s) => s,
-            Err(e) => {
-                warn!("recovery query {selector}: an error reply: {e:?}");
-                continue;
-            }
-        };
-        replies_n += 1;
-        let payload = sample.payload().to_bytes();
-        bytes += payload.len();
-        if replies_n > MAX_REPLIES || bytes > MAX_REPLY_BYTES {
-            counters.incr(counters::RECOVERY_DROPPED);
-            continue;
-        }
-        let key = sample.key_expr().as_str();
-        // Only what can end or start a session is decoded; the features and frames camera-edge
-        // also serves for an open session are not the bridge's.
-        let kind = Key::parse(key).ok().and_then(|k| k.message_kind());
-        if !matches!(
-            kind,
-            Some(MessageKind::Manifest | MessageKind::Decision | MessageKind::SessionError)
-        ) {
-            continue;
-        }
-        match crate::node::decode(counters, key, &payload) {
-            Some(Inbound::Manifest(m)) if batch.manifests.len() < MAX_SESSIONS => {
+    // Only what can end or start a session is decoded; the features and frames camera-edge
+    // also serves for an open session are not the bridge's.
+    let got = urs_bus::query_remote(
+        session,
+        &selector,
+        &[
+            MessageKind::Manifest,
+            MessageKind::Decision,
+            MessageKind::SessionError,
+        ],
+        bounds,
+        counters,
+    )
+    .await;
+    counters.add(counters::RECOVERY_DROPPED, got.dropped as u64);
+    counters.add(counters::MALFORMED, got.bad as u64);
+    for (_, message) in got.replies {
+        match message {
+            Inbound::Manifest(m) if batch.manifests.len() < MAX_SESSIONS => {
                 batch.manifests.push(m);
             }
-            Some(Inbound::Decision(d)) if batch.decisions.len() < MAX_SESSIONS => {
+            Inbound::Decision(d) if batch.decisions.len() < MAX_SESSIONS => {
                 batch.decisions.push(d);
             }
             // A reuse refusal names a later manifest under a decided session's id: the session
             // stands, and its decision is still executed.
-            Some(Inbound::SessionError(e)) if e.refused_reuse().is_some() => {}
-            Some(Inbound::SessionError(e)) if batch.errors.len() < MAX_SESSIONS => {
+            Inbound::SessionError(e) if e.refused_reuse().is_some() => {}
+            Inbound::SessionError(e) if batch.errors.len() < MAX_SESSIONS => {
                 batch.errors.insert(e.session);
             }
-            Some(_) => counters.incr(counters::RECOVERY_DROPPED),
-            None => {}
+            _ => counters.incr(counters::RECOVERY_DROPPED),
         }
     }
     if !(batch.manifests.is_empty() && batch.decisions.is_empty() && batch.errors.is_empty()) {

@@ -7,7 +7,7 @@
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use urs_arm_bridge::{counters, sim_arm, ArmConfig, AWAIT_FIRST};
+use urs_arm_bridge::{counters, sim_arm, ArmConfig};
 use urs_bus::zenoh::key_expr::KeyExpr;
 use urs_bus::zenoh::query::Queryable;
 use urs_bus::zenoh::Session;
@@ -388,7 +388,9 @@ async fn a_manifest_without_its_decision_asks_for_the_decision_on_the_injected_c
         "not asked before its time"
     );
     assert_eq!(seen.lock().unwrap().commands_of("quiet"), 0);
-    clock.advance(AWAIT_FIRST + Duration::from_millis(1));
+    clock.advance(Duration::from_millis(
+        ArmConfig::default().await_first_ms + 1,
+    ));
     wait_for(&seen, "the quiet session", 10, |s| s.complete("quiet")).await;
     assert_eq!(c.get(counters::RECOVERED), 1);
     t.trigger();

@@ -126,6 +126,15 @@ pub struct ArmConfig {
     pub time_scale: f64,
     /// How long a decision waits for its session's manifest, milliseconds (default 5000).
     pub manifest_wait_ms: u64,
+    /// How long a manifest is known without a decision before the bridge asks the cell for the
+    /// decision, milliseconds (default 10 000).
+    pub await_first_ms: u64,
+    /// The longest time between two asks for a missing decision (the interval doubles from
+    /// `await_first_ms`), milliseconds (default 60 000).
+    pub await_max_ms: u64,
+    /// How long after its manifest the bridge stops asking for a session's decision,
+    /// milliseconds (default 1 800 000, 30 min).
+    pub await_give_up_ms: u64,
 }
 
 impl Default for ArmConfig {
@@ -151,6 +160,9 @@ impl Default for ArmConfig {
             ur_rtde_port: UR_RTDE_PORT,
             time_scale: 0.0,
             manifest_wait_ms: 5_000,
+            await_first_ms: 10_000,
+            await_max_ms: 60_000,
+            await_give_up_ms: 30 * 60 * 1000,
         }
     }
 }

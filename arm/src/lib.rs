@@ -22,6 +22,6 @@ pub use config::{ArmConfig, ConfigError, Driver};
 pub use journal::{Journal, JournalError};
 pub use kinematics::{Joints, UrKinematics};
 pub use motion::{Motion, Planner, Step, HOME_POSE, HOME_SEED};
-pub use plan::{expected_commands, expected_commands_for, plan, PlanError};
+pub use plan::{check_fits, expected_commands, expected_commands_for, plan, PlanError};
 pub use trajectory::{Limits, Segment};
 pub use workspace::{ArmError, Workspace};

@@ -35,26 +35,63 @@ pub enum PlanError {
         /// Bins the cell has.
         bins: usize,
     },
+    /// The decision sorts into another number of bins than its manifest asks for.
+    #[error("decision sorts into {decided} bins, the manifest asks for {asked}")]
+    Bins {
+        /// Bins of the decision.
+        decided: u32,
+        /// Bins of the manifest.
+        asked: u32,
+    },
+    /// The decision is for another session or cell than the manifest.
+    #[error("decision for session {decision}, manifest of session {manifest}")]
+    Session {
+        /// Session (and cell) of the decision.
+        decision: String,
+        /// Session (and cell) of the manifest.
+        manifest: String,
+    },
     /// The configuration cannot plan (limits, bins).
     #[error(transparent)]
     Config(#[from] ConfigError),
 }
 
-/// Plans the commands of a decision, ordered by object id (without joint targets: those depend on
-/// where the arm is). Refuses a decision that names an object the manifest does not list or leaves
-/// one out.
-pub fn plan(
-    decision: &Decision,
-    manifest: &SessionManifest,
-    arm: &str,
-    bins: &[Pose],
-) -> Result<Vec<ArmCommand>, PlanError> {
+/// Checks that a decision fits its manifest before anything is computed from its numbers: the
+/// same session and cell, the manifest's number of bins, one assignment per listed object. The
+/// bridge calls it before it allocates per-bin state ([`ArmConfig::bin_poses`]); [`plan`] calls
+/// it too.
+pub fn check_fits(decision: &Decision, manifest: &SessionManifest) -> Result<(), PlanError> {
+    if decision.session != manifest.session || decision.cell != manifest.cell {
+        return Err(PlanError::Session {
+            decision: format!("{}/{}", decision.cell, decision.session),
+            manifest: format!("{}/{}", manifest.cell, manifest.session),
+        });
+    }
+    if decision.bins != manifest.bins {
+        return Err(PlanError::Bins {
+            decided: decision.bins,
+            asked: manifest.bins,
+        });
+    }
     if decision.assignments.len() != manifest.objects.len() {
         return Err(PlanError::Count {
             assigned: decision.assignments.len(),
             listed: manifest.objects.len(),
         });
     }
+    Ok(())
+}
+
+/// Plans the commands of a decision, ordered by object id (without joint targets: those depend on
+/// where the arm is). Refuses a decision that names an object the manifest does not list or leaves
+/// one out, or that does not [fit](check_fits) it.
+pub fn plan(
+    decision: &Decision,
+    manifest: &SessionManifest,
+    arm: &str,
+    bins: &[Pose],
+) -> Result<Vec<ArmCommand>, PlanError> {
+    check_fits(decision, manifest)?;
     let mut assignments = decision.assignments.clone();
     assignments.sort_by_key(|a| a.object);
     assignments
@@ -120,8 +157,78 @@ pub fn expected_commands_for(
     manifest: &SessionManifest,
     start: Option<Joints>,
 ) -> Result<(Vec<ArmCommand>, Joints), PlanError> {
+    check_fits(decision, manifest)?;
     let planner = config.planner()?;
     let bins = config.bin_poses(decision.bins)?;
     let start = start.unwrap_or_else(|| planner.home());
     expected_commands(&planner, decision, manifest, &config.arm, &bins, start)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use urs_protocol::{Assignment, ClusteringSpec, Method, ObjectSpec};
+
+    fn manifest(bins: u32) -> SessionManifest {
+        SessionManifest {
+            session: "s".into(),
+            cell: "c".into(),
+            created_ns: 1,
+            source: "test".into(),
+            bins,
+            seed: 1,
+            clustering: ClusteringSpec::default(),
+            objects: (0..3)
+                .map(|id| ObjectSpec {
+                    id,
+                    views: 1,
+                    pose: Pose::default(),
+                    label: None,
+                })
+                .collect(),
+        }
+    }
+
+    fn decision(bins: u32) -> Decision {
+        Decision {
+            session: "s".into(),
+            cell: "c".into(),
+            method: Method::SingleView,
+            clustering: ClusteringSpec::default(),
+            bins,
+            seed: 1,
+            model_sha256: "m".into(),
+            features_used: 3,
+            assignments: (0..3)
+                .map(|object| Assignment {
+                    object,
+                    bin: object % bins,
+                    confidence: 1.0,
+                })
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn a_decision_must_sort_into_the_manifests_bins() {
+        assert!(check_fits(&decision(2), &manifest(2)).is_ok());
+        assert!(matches!(
+            check_fits(&decision(3), &manifest(2)),
+            Err(PlanError::Bins {
+                decided: 3,
+                asked: 2
+            })
+        ));
+        let mut other = decision(2);
+        other.session = "t".into();
+        assert!(matches!(
+            check_fits(&other, &manifest(2)),
+            Err(PlanError::Session { .. })
+        ));
+        let bins = vec![Pose::default(); 8];
+        assert!(matches!(
+            plan(&decision(3), &manifest(2), "a", &bins),
+            Err(PlanError::Bins { .. })
+        ));
+    }
 }

@@ -9,6 +9,7 @@ pub mod error;
 pub mod log;
 pub mod presence;
 pub mod publish;
+pub mod query;
 pub mod signal;
 
 pub use announce_config::{announce_config, node_config, ConfigAnnouncement};
@@ -19,6 +20,7 @@ pub use presence::{announce, roles, wait_for_roles};
 pub use publish::{
     publish, publish_bytes, publish_bytes_with_retry, publish_with_retry, RetryPolicy,
 };
+pub use query::{query_remote, QueryBounds, QueryReplies};
 pub use signal::{ctrl_c_or_term, shutdown_pair, stop_on_signal, Shutdown, ShutdownTrigger};
 pub use urs_core::{Clock, Counters, ManualClock, SharedClock, SystemClock};
 pub use zenoh;

@@ -50,6 +50,13 @@ pub struct ConsensusConfig {
     /// Memory of one decision, bytes: N x objects x 8 of draws, the views' pairwise distances
     /// and an object-distance matrix (default 1 GiB).
     pub max_decision_bytes: u64,
+    /// Bytes of features held for sessions whose manifest has not come, all together; beyond
+    /// it the oldest such sessions are dropped, counted (`orphan_sessions_shed`) and logged
+    /// (default 64 MiB).
+    pub max_orphan_bytes: usize,
+    /// Bytes of features held for all open sessions together; a vector beyond it is dropped,
+    /// counted (`features_shed`) and logged (default 1 GiB).
+    pub max_feature_bytes: usize,
 }
 
 impl Default for ConsensusConfig {
@@ -70,6 +77,8 @@ impl Default for ConsensusConfig {
             max_partitions: limits.max_partitions,
             max_mvec_pairs: limits.max_mvec_pairs,
             max_decision_bytes: limits.max_decision_bytes,
+            max_orphan_bytes: urs_decide::DEFAULT_MAX_ORPHAN_BYTES,
+            max_feature_bytes: urs_decide::DEFAULT_MAX_FEATURE_BYTES,
         }
     }
 }
@@ -83,6 +92,8 @@ impl ConsensusConfig {
             requery: Some(Duration::from_millis(self.requery_ms)).filter(|d| !d.is_zero()),
             max_sessions: self.max_sessions.max(1),
             limits: self.limits(),
+            max_orphan_bytes: self.max_orphan_bytes,
+            max_feature_bytes: self.max_feature_bytes,
         }
     }
 

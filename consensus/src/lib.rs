@@ -28,7 +28,8 @@
 //! [`urs_decide::REUSED_ID_PREFIX`] and the refused manifest's `created_ns`, then when and how the
 //! first session ended): the first session stands, and [`urs_decide::refused_reuse`] tells every
 //! node which manifest the error is about. A different manifest under the id of a session still
-//! open fails that session (the frames and features of the two cannot be told apart). With a
+//! open fails that session with code `conflicting_manifest` (the frames and features of the two
+//! cannot be told apart; docs/protocol.md, "Authority"). With a
 //! `state_dir`, the finished ids are kept in a crash-safe record ([`DecidedRecord`]) and a
 //! restarted consensus refuses reused ids as before; a session decided before the restart and
 //! still open at camera-edge is decided again (the same decision) so that it is served again.
@@ -51,7 +52,9 @@ use urs_bus::zenoh::Session;
 use urs_bus::{publish_with_retry, BusError, Counters, SharedClock, Shutdown, SystemClock};
 use urs_decide::{decide_cancellable, Action, DecideError, Ready, SessionTable};
 use urs_protocol::keys::select;
-use urs_protocol::{decode_keyed, encode, Decision, Key, SessionError, SessionManifest};
+use urs_protocol::{
+    decode_keyed, encode, Decision, Inbound, Key, MessageKind, SessionError, SessionManifest,
+};
 
 pub use config::ConsensusConfig;
 pub use served::Served;
@@ -137,7 +140,7 @@ pub async fn run_with_clock(
     let _config = urs_bus::announce_config(&session, &cell, ROLE, &id, &config, &counters).await?;
     let _presence = urs_bus::announce(&session, &cell, ROLE, &id).await?;
 
-    let (recover_tx, mut recover_rx) = mpsc::channel::<(String, Vec<u8>)>(1024);
+    let (recover_tx, mut recover_rx) = mpsc::channel::<(Key, Inbound)>(1024);
     let (done_tx, mut done_rx) = mpsc::unbounded_channel::<Outcome>();
     let shell = Shell {
         session: session.clone(),
@@ -179,20 +182,16 @@ pub async fn run_with_clock(
                 Ok(s) => shell.inbound(&mut table, s.key_expr().as_str(), &s.payload().to_bytes()),
                 Err(_) => break,
             },
-            Some((key, bytes)) = recover_rx.recv() => {
+            Some((key, message)) = recover_rx.recv() => {
                 counters.incr(counters::RECOVERED);
                 // Camera-edge serves the manifests, features and rejections of open sessions,
                 // another consensus the manifests and decisions of decided ones (which close them
-                // here too); anything else is not ours.
-                match Key::parse(&key) {
-                    Ok(
-                        Key::Manifest { .. }
-                        | Key::Features { .. }
-                        | Key::FrameRejected { .. }
-                        | Key::Decision { .. },
-                    ) => {
-                        shell.inbound(&mut table, &key, &bytes)
-                    }
+                // here too); the query takes nothing else.
+                match key {
+                    Key::Manifest { .. }
+                    | Key::Features { .. }
+                    | Key::FrameRejected { .. }
+                    | Key::Decision { .. } => table.on_inbound(message).into_iter().collect(),
                     _ => Vec::new(),
                 }
             }
@@ -233,7 +232,7 @@ struct Shell {
     counters: Counters,
     clock: SharedClock,
     query_timeout: Duration,
-    recover_tx: mpsc::Sender<(String, Vec<u8>)>,
+    recover_tx: mpsc::Sender<(Key, Inbound)>,
     done_tx: mpsc::UnboundedSender<Outcome>,
     cancel: Arc<AtomicBool>,
     served: Served,
@@ -378,44 +377,36 @@ impl Shell {
     /// Asks camera-edge for the state of the sessions `selector` names; the answers come back on
     /// `recover_tx` as (key, encoded message), to go through the same checks as live messages.
     fn query_state(&self, selector: String) {
-        use urs_bus::zenoh::query::{ConsolidationMode, QueryTarget};
-        use urs_bus::zenoh::sample::Locality;
         self.counters.incr(counters::STATE_QUERIES);
-        let (session, timeout, tx) = (
+        let (session, counters, tx) = (
             self.session.clone(),
-            self.query_timeout,
+            self.counters.clone(),
             self.recover_tx.clone(),
         );
+        let bounds = urs_bus::QueryBounds {
+            timeout: self.query_timeout,
+            // Not our own decided sessions: they are finished here already.
+            remote_only: true,
+            ..urs_bus::QueryBounds::default()
+        };
         tokio::spawn(async move {
-            let replies = match session
-                .get(&selector)
-                .target(QueryTarget::All)
-                .consolidation(ConsolidationMode::None)
-                // Not our own decided sessions: they are finished here already.
-                .allowed_destination(Locality::Remote)
-                .timeout(timeout)
-                .await
-            {
-                Ok(r) => r,
-                Err(e) => {
-                    warn!("state query {selector}: {e}");
+            let got = urs_bus::query_remote(
+                &session,
+                &selector,
+                &[
+                    MessageKind::Manifest,
+                    MessageKind::Features,
+                    MessageKind::FrameRejected,
+                    MessageKind::Decision,
+                ],
+                bounds,
+                &counters,
+            )
+            .await;
+            let n = got.replies.len();
+            for item in got.replies {
+                if tx.send(item).await.is_err() {
                     return;
-                }
-            };
-            let mut n = 0usize;
-            while let Ok(reply) = replies.recv_async().await {
-                match reply.result() {
-                    Ok(sample) => {
-                        n += 1;
-                        let item = (
-                            sample.key_expr().to_string(),
-                            sample.payload().to_bytes().to_vec(),
-                        );
-                        if tx.send(item).await.is_err() {
-                            return;
-                        }
-                    }
-                    Err(e) => warn!("state query {selector}: an error reply: {e:?}"),
                 }
             }
             if n > 0 {

@@ -15,11 +15,13 @@
 
 mod decision;
 mod limits;
+pub mod memory;
 mod table;
 
 pub use decision::{decide, decide_cancellable, DecideError, InvalidInput};
 pub use limits::{DecisionCost, OverLimit, SessionLimits};
 pub use table::{
-    counters, manifest_digest, refused_reuse, Action, Finished, Outcome, Ready, SessionTable,
-    TableConfig, FINISHED_MEMORY, ORPHAN_FEATURES_LIMIT, REUSED_ID_PREFIX,
+    counters, feature_bytes, manifest_digest, refused_reuse, Action, Finished, Outcome, Ready,
+    SessionTable, TableConfig, DEFAULT_MAX_FEATURE_BYTES, DEFAULT_MAX_ORPHAN_BYTES,
+    FINISHED_MEMORY, MAX_SPACES, ORPHAN_FEATURES_LIMIT, REUSED_ID_PREFIX,
 };

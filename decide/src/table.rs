@@ -27,10 +27,18 @@ pub mod counters {
     pub const UNKNOWN_SESSION: &str = "features_unknown_session";
     /// Features for an object or view the manifest does not list.
     pub const UNKNOWN_VIEW: &str = "features_unknown_view";
-    /// Features whose dimension differs from the session's first.
+    /// Features of another dimension than the feature space the session was decided in
+    /// (counted when it is decided), or of a space beyond [`super::MAX_SPACES`].
     pub const WRONG_DIM: &str = "features_wrong_dim";
-    /// Features from another model than the session's first.
+    /// Features from another model or recipe than the feature space the session was decided
+    /// in (counted when it is decided).
     pub const MODEL_MISMATCH: &str = "features_model_mismatch";
+    /// Features dropped to keep the features of sessions without a manifest under
+    /// [`super::TableConfig::max_orphan_bytes`], or all features under
+    /// [`super::TableConfig::max_feature_bytes`].
+    pub const SHED: &str = "features_shed";
+    /// Sessions without a manifest dropped whole to make room (bytes or session count).
+    pub const ORPHANS_SHED: &str = "orphan_sessions_shed";
     /// Features received twice (a retried frame); the first is kept.
     pub const DUPLICATE: &str = "features_duplicate";
     /// Messages for a session already decided or failed.
@@ -55,6 +63,26 @@ pub mod counters {
 pub const FINISHED_MEMORY: usize = 4096;
 /// Features kept for a session whose manifest has not come yet.
 pub const ORPHAN_FEATURES_LIMIT: usize = 4096;
+/// Feature spaces (model id, model hash, dimension) one session keeps features of at once:
+/// the session is decided in the first that covers every view, never in the one of the first
+/// vector seen.
+pub const MAX_SPACES: usize = 4;
+/// Default of [`TableConfig::max_orphan_bytes`]: 64 MiB.
+pub const DEFAULT_MAX_ORPHAN_BYTES: usize = 64 << 20;
+/// Default of [`TableConfig::max_feature_bytes`]: 1 GiB.
+pub const DEFAULT_MAX_FEATURE_BYTES: usize = 1 << 30;
+
+/// Bytes one feature vector holds in the table, roughly: its values, its strings and the
+/// bookkeeping around them.
+pub fn feature_bytes(f: &Features) -> usize {
+    f.values.len() * std::mem::size_of::<f32>()
+        + f.session.len()
+        + f.model_id.len()
+        + f.model_sha256.len()
+        + f.worker.len()
+        + std::mem::size_of::<Features>()
+        + 64
+}
 
 /// The limits and timeouts of a [`SessionTable`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -69,6 +97,13 @@ pub struct TableConfig {
     pub max_sessions: usize,
     /// What one session may ask for; a manifest over them fails at once.
     pub limits: SessionLimits,
+    /// Bytes of features held for sessions whose manifest has not come, all of them together
+    /// ([`feature_bytes`]); beyond it the oldest such sessions are dropped whole, counted
+    /// ([`counters::ORPHANS_SHED`], [`counters::SHED`]) and logged.
+    pub max_orphan_bytes: usize,
+    /// Bytes of features held for all open sessions together; a vector beyond it is dropped,
+    /// counted ([`counters::SHED`]) and logged.
+    pub max_feature_bytes: usize,
 }
 
 /// A session whose every view is in (features or a rejection): what the decision needs.
@@ -98,10 +133,30 @@ pub enum Action {
     },
 }
 
+/// The features of one session in one feature space.
+#[derive(Debug)]
+struct Space {
+    model_id: String,
+    model_sha256: String,
+    dim: usize,
+    features: BTreeMap<ViewRef, Features>,
+}
+
+impl Space {
+    fn holds(&self, f: &Features) -> bool {
+        self.dim == f.values.len()
+            && self.model_id == f.model_id
+            && self.model_sha256 == f.model_sha256
+    }
+}
+
 #[derive(Debug)]
 struct SessionState {
     manifest: Option<SessionManifest>,
-    features: BTreeMap<ViewRef, Features>,
+    /// The features received, per feature space, in the order the spaces were first seen.
+    spaces: Vec<Space>,
+    /// [`feature_bytes`] of every vector held.
+    bytes: usize,
     rejected: BTreeSet<ViewRef>,
     first_seen: Duration,
     manifest_at: Option<Duration>,
@@ -116,7 +171,8 @@ impl SessionState {
     fn new(now: Duration) -> Self {
         Self {
             manifest: None,
-            features: BTreeMap::new(),
+            spaces: Vec::new(),
+            bytes: 0,
             rejected: BTreeSet::new(),
             first_seen: now,
             manifest_at: None,
@@ -125,23 +181,102 @@ impl SessionState {
         }
     }
 
-    fn missing(&self) -> Vec<ViewRef> {
+    /// Vectors held, all spaces together.
+    fn feature_count(&self) -> usize {
+        self.spaces.iter().map(|s| s.features.len()).sum()
+    }
+
+    fn has_view(&self, view: &ViewRef) -> bool {
+        self.spaces.iter().any(|s| s.features.contains_key(view))
+    }
+
+    /// The views of the manifest neither rejected nor in `space` (all of them for `None`).
+    fn missing_in(&self, space: Option<&Space>) -> Vec<ViewRef> {
         let Some(m) = &self.manifest else {
             return Vec::new();
         };
         m.objects
             .iter()
             .flat_map(|o| (0..o.views).map(move |view| ViewRef { object: o.id, view }))
-            .filter(|v| !self.features.contains_key(v) && !self.rejected.contains(v))
+            .filter(|v| {
+                !self.rejected.contains(v) && !space.is_some_and(|s| s.features.contains_key(v))
+            })
             .collect()
     }
 
-    fn accept(&mut self, f: Features, counters: &Counters) {
+    /// The space with the most views (the first seen of equals): what the session's missing
+    /// views are counted against.
+    fn best_space(&self) -> Option<&Space> {
+        self.spaces.iter().rev().max_by_key(|s| s.features.len())
+    }
+
+    fn missing(&self) -> Vec<ViewRef> {
+        self.missing_in(self.best_space())
+    }
+
+    /// The first space (in the order seen) that covers every view not rejected.
+    fn complete_space(&self) -> Option<usize> {
+        let frames = self.manifest.as_ref()?.frame_count();
+        self.spaces
+            .iter()
+            .position(|s| {
+                s.features.len() + self.rejected.len() >= frames
+                    && self.missing_in(Some(s)).is_empty()
+            })
+            .or_else(|| self.missing_in(None).is_empty().then_some(0))
+    }
+
+    /// Takes the features of space `index` (empty when there is none), counting the vectors of
+    /// the other spaces as refused.
+    fn take_space(&mut self, index: usize, counters: &Counters) -> BTreeMap<ViewRef, Features> {
+        if index >= self.spaces.len() {
+            return BTreeMap::new();
+        }
+        let chosen = self.spaces.swap_remove(index);
+        for other in self.spaces.drain(..) {
+            let n = other.features.len() as u64;
+            if n == 0 {
+                continue;
+            }
+            let counter = if other.dim != chosen.dim {
+                counters::WRONG_DIM
+            } else {
+                counters::MODEL_MISMATCH
+            };
+            counters.add(counter, n);
+            warn!(
+                session = chosen
+                    .features
+                    .values()
+                    .next()
+                    .map_or("", |f| f.session.as_str()),
+                refused = n,
+                dim = other.dim,
+                model = other.model_id,
+                decided_dim = chosen.dim,
+                decided_model = chosen.model_id,
+                "features of another feature space than the one that covers the session; not used"
+            );
+        }
+        self.bytes = 0;
+        chosen.features
+    }
+
+    /// Drops every vector held (the session is shed), returning how many.
+    fn drop_features(&mut self) -> usize {
+        let n = self.feature_count();
+        self.spaces.clear();
+        self.bytes = 0;
+        n
+    }
+
+    /// Takes a vector unless it breaks a rule; `room` is how many bytes the table lets it add.
+    fn accept(&mut self, f: Features, room: usize, counters: &Counters) {
         let view = ViewRef {
             object: f.object,
             view: f.view,
         };
-        if self.manifest.is_none() && self.features.len() >= ORPHAN_FEATURES_LIMIT {
+        if self.manifest.is_none() && self.feature_count() >= ORPHAN_FEATURES_LIMIT {
             counters.incr(counters::UNKNOWN_SESSION);
             return;
         }
@@ -160,35 +295,52 @@ impl SessionState {
                 }
             }
         }
-        if let Some(first) = self.features.values().next() {
-            if first.values.len() != f.values.len() {
+        if self.rejected.contains(&view) {
+            counters.incr(counters::DUPLICATE);
+            return;
+        }
+        let size = feature_bytes(&f);
+        if size > room {
+            counters.incr(counters::SHED);
+            warn!(
+                session = f.session,
+                bytes = size,
+                "features over the table's byte bound; dropped"
+            );
+            return;
+        }
+        // The feature space is never fixed by the first vector seen: each space a vector
+        // names collects its own views, and the session is decided in the first space that
+        // covers it (see `complete_space`).
+        let index = match self.spaces.iter().position(|s| s.holds(&f)) {
+            Some(i) => i,
+            None if self.spaces.len() < MAX_SPACES => {
+                self.spaces.push(Space {
+                    model_id: f.model_id.clone(),
+                    model_sha256: f.model_sha256.clone(),
+                    dim: f.values.len(),
+                    features: BTreeMap::new(),
+                });
+                self.spaces.len() - 1
+            }
+            None => {
                 warn!(
                     session = f.session,
-                    object = f.object,
-                    view = f.view,
                     dim = f.values.len(),
-                    expected = first.values.len(),
-                    "features of the wrong dimension"
+                    model = f.model_id,
+                    "features of a feature space beyond the {MAX_SPACES} this session holds; dropped"
                 );
                 counters.incr(counters::WRONG_DIM);
                 return;
             }
-            if first.model_sha256 != f.model_sha256 || first.model_id != f.model_id {
-                warn!(
-                    session = f.session,
-                    "features from another model or recipe ({}, the session's are {})",
-                    f.model_id,
-                    first.model_id
-                );
-                counters.incr(counters::MODEL_MISMATCH);
-                return;
-            }
-        }
-        if self.features.contains_key(&view) || self.rejected.contains(&view) {
+        };
+        let space = &mut self.spaces[index];
+        if space.features.contains_key(&view) {
             counters.incr(counters::DUPLICATE);
             return;
         }
-        self.features.insert(view, f);
+        space.features.insert(view, f);
+        self.bytes += size;
     }
 }
 
@@ -468,7 +620,7 @@ impl SessionTable {
             let first = first.clone();
             return Some(self.fail_now(
                 &first,
-                ErrorCode::InvalidInput,
+                ErrorCode::ConflictingManifest,
                 reason,
                 counters::REUSED_ID,
             ));
@@ -479,13 +631,20 @@ impl SessionTable {
         }
         let now = self.clock.monotonic();
         let counters = self.counters.clone();
-        let s = self.session_mut(&id)?;
+        // The session's own early features are taken again below: they count as room.
+        let room = self.feature_room(&id) + self.sessions.get(&id).map_or(0, |s| s.bytes);
+        let s = self.session_mut_for_manifest(&id)?;
         // Features that came before the manifest are checked now.
-        let early = std::mem::take(&mut s.features);
+        let early: Vec<Features> = std::mem::take(&mut s.spaces)
+            .into_iter()
+            .flat_map(|space| space.features.into_values())
+            .collect();
+        s.bytes = 0;
         s.manifest = Some(m);
         s.manifest_at = Some(now);
-        for f in early.into_values() {
-            s.accept(f, &counters);
+        for f in early {
+            let room = room.saturating_sub(s.bytes);
+            s.accept(f, room, &counters);
         }
         info!(session = id, "manifest received");
         self.take_if_complete(&id)
@@ -495,8 +654,106 @@ impl SessionTable {
     pub fn on_features(&mut self, f: Features) -> Option<Action> {
         let id = f.session.clone();
         let counters = self.counters.clone();
-        self.session_mut(&id)?.accept(f, &counters);
+        let orphan = self.sessions.get(&id).is_none_or(|s| s.manifest.is_none());
+        if orphan {
+            self.make_orphan_room(&id, feature_bytes(&f));
+        }
+        let room = self.feature_room(&id);
+        let room = if orphan {
+            room.min(self.orphan_room())
+        } else {
+            room
+        };
+        self.session_mut(&id)?.accept(f, room, &counters);
         self.take_if_complete(&id)
+    }
+
+    /// Bytes of features held, all open sessions together.
+    pub fn feature_bytes(&self) -> usize {
+        self.sessions.values().map(|s| s.bytes).sum()
+    }
+
+    /// Bytes of features held for sessions without a manifest.
+    pub fn orphan_bytes(&self) -> usize {
+        self.sessions
+            .values()
+            .filter(|s| s.manifest.is_none())
+            .map(|s| s.bytes)
+            .sum()
+    }
+
+    /// Bytes session `id` may still add under [`TableConfig::max_feature_bytes`].
+    fn feature_room(&self, id: &str) -> usize {
+        let others: usize = self
+            .sessions
+            .iter()
+            .filter(|(k, _)| k.as_str() != id)
+            .map(|(_, s)| s.bytes)
+            .sum();
+        let own = self.sessions.get(id).map_or(0, |s| s.bytes);
+        self.config
+            .max_feature_bytes
+            .saturating_sub(others)
+            .saturating_sub(own)
+    }
+
+    /// Bytes sessions without a manifest may still add under [`TableConfig::max_orphan_bytes`].
+    fn orphan_room(&self) -> usize {
+        self.config
+            .max_orphan_bytes
+            .saturating_sub(self.orphan_bytes())
+    }
+
+    /// Drops the oldest sessions without a manifest (other than `id`) until `incoming` more
+    /// bytes fit under [`TableConfig::max_orphan_bytes`]: a flood of features for sessions that
+    /// never come costs at most the bound, and the newest orphans (a manifest late by a moment)
+    /// are kept.
+    fn make_orphan_room(&mut self, id: &str, incoming: usize) {
+        let max = self.config.max_orphan_bytes;
+        while self.orphan_bytes().saturating_add(incoming) > max {
+            let oldest = self
+                .sessions
+                .iter()
+                .filter(|(k, s)| s.manifest.is_none() && k.as_str() != id && s.bytes > 0)
+                .min_by_key(|(_, s)| s.first_seen)
+                .map(|(k, _)| k.clone());
+            let Some(old) = oldest else {
+                return;
+            };
+            self.shed_orphan(&old, "orphan features over the byte bound");
+        }
+    }
+
+    /// Drops a session without a manifest whole (counted and logged).
+    fn shed_orphan(&mut self, id: &str, why: &str) {
+        if let Some(mut s) = self.sessions.remove(id) {
+            let n = s.drop_features();
+            self.counters.incr(counters::ORPHANS_SHED);
+            self.counters.add(counters::SHED, n as u64);
+            warn!(
+                session = id,
+                features = n,
+                "{why}; the session without a manifest was dropped"
+            );
+        }
+    }
+
+    /// [`SessionTable::session_mut`] for a manifest: when the table is full, the oldest
+    /// session without a manifest makes room (a flood of orphan sessions cannot keep a real
+    /// session out).
+    fn session_mut_for_manifest(&mut self, id: &str) -> Option<&mut SessionState> {
+        if !self.sessions.contains_key(id) && self.sessions.len() >= self.config.max_sessions {
+            let oldest = self
+                .sessions
+                .iter()
+                .filter(|(_, s)| s.manifest.is_none())
+                .min_by_key(|(_, s)| s.first_seen)
+                .map(|(k, _)| k.clone());
+            if let Some(old) = oldest {
+                self.shed_orphan(&old, "too many open sessions for a manifest");
+            }
+        }
+        self.session_mut(id)
     }
 
     /// A frame a worker rejected: the view counts as in, without features.
@@ -507,7 +764,7 @@ impl SessionTable {
             object: r.object,
             view: r.view,
         };
-        if !s.features.contains_key(&view) {
+        if !s.has_view(&view) {
             s.rejected.insert(view);
         }
         self.take_if_complete(&id)
@@ -606,19 +863,14 @@ impl SessionTable {
     }
 
     fn take_if_complete(&mut self, id: &str) -> Option<Action> {
-        let complete = self
+        let index = self
             .sessions
             .get(id)
-            .is_some_and(|s| s.manifest.is_some() && s.missing().is_empty());
-        if !complete {
-            return None;
-        }
-        let s = self.finish(id, Outcome::Decided)?;
+            .and_then(SessionState::complete_space)?;
+        let mut s = self.finish(id, Outcome::Decided)?;
+        let features = s.take_space(index, &self.counters);
         let manifest = s.manifest?;
-        Some(Action::Decide(Ready {
-            manifest,
-            features: s.features,
-        }))
+        Some(Action::Decide(Ready { manifest, features }))
     }
 
     fn finish(&mut self, id: &str, outcome: Outcome) -> Option<SessionState> {
@@ -723,11 +975,11 @@ impl SessionTable {
                     out.push(error);
                 }
                 None => {
-                    self.counters
-                        .add(counters::UNKNOWN_SESSION, s.features.len() as u64);
+                    let n = s.feature_count();
+                    self.counters.add(counters::UNKNOWN_SESSION, n as u64);
                     warn!(
                         session = id,
-                        features = s.features.len(),
+                        features = n,
                         "features of a session whose manifest never came; dropped"
                     );
                 }

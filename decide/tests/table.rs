@@ -67,6 +67,11 @@ struct Fixture {
     table: SessionTable,
 }
 
+/// The fixture's orphan byte bound: 8 small vectors' worth.
+const ORPHAN_BYTES: usize = 8 * 300;
+/// The fixture's byte bound of all features.
+const FEATURE_BYTES: usize = 1 << 20;
+
 fn fixture(requery: Option<Duration>) -> Fixture {
     let clock = Arc::new(ManualClock::new(1_000));
     let counters = Counters::default();
@@ -78,6 +83,8 @@ fn fixture(requery: Option<Duration>) -> Fixture {
             requery,
             max_sessions: 4,
             limits: SessionLimits::default(),
+            max_orphan_bytes: ORPHAN_BYTES,
+            max_feature_bytes: FEATURE_BYTES,
         },
         clock.clone(),
         counters.clone(),
@@ -159,7 +166,7 @@ fn a_different_manifest_under_an_open_session_fails_it() {
     };
     assert_eq!(
         (error.stage.as_str(), error.code),
-        ("consensus", ErrorCode::InvalidInput)
+        ("consensus", ErrorCode::ConflictingManifest)
     );
     assert!(
         error.reason.contains("created_ns 1 and 2"),
@@ -442,13 +449,112 @@ fn bad_features_are_refused_and_counted() {
     f.table.on_features(features("s", 1, 3, vec![1.0, 2.0]));
     f.table.on_features(features("s", 7, 0, vec![1.0, 2.0]));
     assert_eq!(f.counters.get(counters::UNKNOWN_VIEW), 2);
+    // Another dimension and another model each collect their own views: neither is refused
+    // before the session is decided in the space that covers it.
     f.table.on_features(features("s", 1, 0, vec![1.0]));
-    assert_eq!(f.counters.get(counters::WRONG_DIM), 1);
     let mut other = features("s", 1, 0, vec![1.0, 2.0]);
     other.model_sha256 = "cd".into();
     f.table.on_features(other);
-    assert_eq!(f.counters.get(counters::MODEL_MISMATCH), 1);
     assert_eq!(f.table.missing("s").len(), 2);
+    f.table.on_features(features("s", 1, 0, vec![3.0, 4.0]));
+    let Some(Action::Decide(ready)) = f.table.on_features(features("s", 2, 0, vec![5.0, 6.0]))
+    else {
+        panic!("decided in the 2-dim space of model ab");
+    };
+    assert_eq!(ready.features.len(), 3);
+    assert!(ready
+        .features
+        .values()
+        .all(|f| f.values.len() == 2 && f.model_sha256 == "ab"));
+    assert_eq!(f.counters.get(counters::WRONG_DIM), 1);
+    assert_eq!(f.counters.get(counters::MODEL_MISMATCH), 1);
+}
+
+#[test]
+fn a_vector_of_another_dimension_sent_first_does_not_fix_the_sessions_dimension() {
+    let mut f = fixture(None);
+    // The forged 8-dim vector comes first, before the manifest and before any real one.
+    f.table.on_features(features("s", 0, 0, vec![0.5; 8]));
+    f.table.on_manifest(manifest("s", &[1, 1]));
+    assert_eq!(
+        f.table.on_features(features("s", 0, 0, vec![1.0; 32])),
+        None
+    );
+    let Some(Action::Decide(ready)) = f.table.on_features(features("s", 1, 0, vec![2.0; 32]))
+    else {
+        panic!("the real features decide the session");
+    };
+    assert!(ready.features.values().all(|f| f.values.len() == 32));
+    assert_eq!(
+        f.counters.get(counters::WRONG_DIM),
+        1,
+        "the 8-dim one, counted"
+    );
+    // More spaces than a session holds are refused at once.
+    let mut g = fixture(None);
+    g.table.on_manifest(manifest("t", &[1, 1]));
+    for dim in 1..=urs_decide::MAX_SPACES + 2 {
+        g.table.on_features(features("t", 0, 0, vec![1.0; dim]));
+    }
+    assert_eq!(g.counters.get(counters::WRONG_DIM), 2);
+}
+
+#[test]
+fn orphan_features_are_bounded_in_bytes_and_shed_oldest_first() {
+    let mut f = fixture(None);
+    let size = urs_decide::feature_bytes(&features("o0", 0, 0, vec![1.0; 64]));
+    assert!(3 * size < ORPHAN_BYTES && 8 * size > ORPHAN_BYTES);
+    // A flood of features for sessions whose manifest never comes: 100 sessions of 2 each.
+    for i in 0..100 {
+        f.table
+            .on_features(features(&format!("o{i}"), 0, 0, vec![1.0; 64]));
+        f.table
+            .on_features(features(&format!("o{i}"), 1, 0, vec![1.0; 64]));
+        f.clock.advance(Duration::from_millis(1));
+        assert!(
+            f.table.orphan_bytes() <= ORPHAN_BYTES,
+            "{}",
+            f.table.orphan_bytes()
+        );
+    }
+    assert!(f.table.orphan_bytes() > 0);
+    assert!(f.counters.get(counters::ORPHANS_SHED) > 0);
+    assert!(f.counters.get(counters::SHED) > 0);
+    // The table also holds at most `max_sessions` (4) of them, and a real manifest still gets in
+    // (the oldest orphan makes room), and its session is decided.
+    assert!(f.table.open_sessions() <= 4);
+    assert_eq!(f.table.on_manifest(manifest("real", &[1])), None);
+    assert!(matches!(
+        f.table.on_features(features("real", 0, 0, vec![1.0])),
+        Some(Action::Decide(_))
+    ));
+}
+
+#[test]
+fn all_features_are_bounded_in_bytes() {
+    let clock = Arc::new(ManualClock::new(1_000));
+    let counters = Counters::default();
+    let size = urs_decide::feature_bytes(&features("s", 0, 0, vec![1.0; 16]));
+    let mut table = SessionTable::new(
+        CELL,
+        TableConfig {
+            session_timeout: Duration::from_secs(120),
+            orphan_timeout: Duration::from_secs(30),
+            requery: None,
+            max_sessions: 4,
+            limits: SessionLimits::default(),
+            max_orphan_bytes: ORPHAN_BYTES,
+            max_feature_bytes: 3 * size,
+        },
+        clock,
+        counters.clone(),
+    );
+    table.on_manifest(manifest("s", &[4, 1]));
+    for view in 0..4 {
+        table.on_features(features("s", 0, view, vec![1.0; 16]));
+    }
+    assert_eq!(table.feature_bytes(), 3 * size);
+    assert_eq!(counters.get(counters::SHED), 1);
 }
 
 #[test]

@@ -14,7 +14,7 @@ use crate::keys::validate_id;
 use crate::limits::*;
 
 /// A position on the table in the arm's base frame, metres, and the gripper's yaw about z.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema, Default)]
 pub struct Pose {
     /// Metres along the base x axis.
     pub x_m: f64,
@@ -45,7 +45,9 @@ impl Pose {
 /// (manifests, decisions) and in the clustering crate (`urs_cluster::Linkage` is this type).
 ///
 /// The variants' order is the wire layout (bincode writes the variant index): never reorder.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, schemars::JsonSchema, Default,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum Linkage {
     /// Minimum increase of within-cluster variance (scikit-learn's default; the default of every
@@ -110,7 +112,9 @@ impl std::str::FromStr for Linkage {
 /// How a session's objects are grouped.
 ///
 /// The variants' order is the wire layout (bincode writes the variant index): never reorder.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema, Default,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum Method {
     /// MVEC when any object has more than one view, single view otherwise.
@@ -158,7 +162,7 @@ impl std::str::FromStr for Method {
 }
 
 /// The clustering a manifest asks for.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct ClusteringSpec {
     /// Single view, MVEC, or chosen from the views.
     pub method: Method,
@@ -183,7 +187,7 @@ impl Default for ClusteringSpec {
 }
 
 /// One object of a session: how many views it has and where the arm picks it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct ObjectSpec {
     /// Object number, unique in the session.
     pub id: u32,
@@ -196,7 +200,7 @@ pub struct ObjectSpec {
 }
 
 /// The start of a sorting session: published by camera-edge before its frames.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SessionManifest {
     /// Session id, unique in the cell.
     pub session: String,
@@ -298,7 +302,7 @@ impl Message for SessionManifest {
 }
 
 /// How the bytes of a frame are encoded.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum ImageEncoding {
     /// JPEG (baseline or progressive).
@@ -318,7 +322,7 @@ impl ImageEncoding {
 }
 
 /// One view of one object.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Frame {
     /// Session id.
     pub session: String,
@@ -336,6 +340,7 @@ pub struct Frame {
     pub height: u32,
     /// The encoded image.
     #[serde(with = "serde_bytes")]
+    #[schemars(with = "Vec<u8>")]
     pub data: Vec<u8>,
     /// The object's region in the image, as camera-edge's localisation found it: workers embed
     /// only this region. `None`: the whole image.
@@ -343,7 +348,7 @@ pub struct Frame {
 }
 
 /// A rectangle of an image, pixels: left, top, width, height.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Roi {
     /// Left column.
     pub x: u32,
@@ -398,7 +403,7 @@ impl Message for Frame {
 }
 
 /// The feature vector of one view, computed by an inference worker.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Features {
     /// Session id.
     pub session: String,
@@ -453,7 +458,7 @@ impl Message for Features {
 }
 
 /// The bin chosen for one object.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Assignment {
     /// Object id.
     pub object: u32,
@@ -464,7 +469,7 @@ pub struct Assignment {
 }
 
 /// The decision of a session: the bin of every object.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Decision {
     /// Session id.
     pub session: String,
@@ -492,6 +497,9 @@ impl Message for Decision {
         check_id("session", &self.session)?;
         check_id("cell", &self.cell)?;
         check_text("model sha256", &self.model_sha256)?;
+        if self.bins == 0 || self.bins > MAX_BINS {
+            return Err(format!("{} bins (1 to {MAX_BINS} allowed)", self.bins));
+        }
         if self.assignments.is_empty() || self.assignments.len() > MAX_OBJECTS {
             return Err(format!("{} assignments", self.assignments.len()));
         }
@@ -518,7 +526,7 @@ impl Message for Decision {
 }
 
 /// Why a session failed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum ErrorCode {
     /// Not every frame's features arrived in time.
@@ -529,10 +537,26 @@ pub enum ErrorCode {
     ClusteringFailed,
     /// The arm refused or failed a motion.
     ArmFailed,
+    /// Two different manifests were published under the session's id while it was open (a
+    /// forged or a broken camera-edge): the session fails in every node, and no node executes it.
+    /// Last in the list: older recordings (variant indices 0 to 3) still decode.
+    ConflictingManifest,
 }
 
 /// A (object, view) pair.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    PartialOrd,
+    Ord,
+    Hash,
+    Serialize,
+    Deserialize,
+    schemars::JsonSchema,
+)]
 pub struct ViewRef {
     /// Object id.
     pub object: u32,
@@ -541,7 +565,7 @@ pub struct ViewRef {
 }
 
 /// A session that could not be completed, published so that it is recorded and visible.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SessionError {
     /// Session id.
     pub session: String,
@@ -606,7 +630,7 @@ impl Message for SessionError {
 }
 
 /// One pick-and-place motion the arm-bridge orders.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct ArmCommand {
     /// Session id.
     pub session: String,
@@ -653,7 +677,7 @@ impl Message for ArmCommand {
 }
 
 /// Progress of an arm command.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum ArmState {
     /// Accepted and started.
@@ -675,7 +699,7 @@ pub enum ArmState {
 }
 
 /// A status report of the arm, one per step of a command.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct ArmStatus {
     /// Session id.
     pub session: String,
@@ -709,7 +733,7 @@ impl Message for ArmStatus {
 
 /// The emergency stop of an arm: `engaged` halts motion at once and refuses commands until a
 /// message with `engaged: false` resets it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct EStop {
     /// Arm id.
     pub arm: String,
@@ -732,7 +756,7 @@ impl Message for EStop {
 /// Asks the arm to take a camera it carries to a viewpoint (arm-mounted capture plan): a query
 /// from camera-edge on `urs/<cell>/arm/<arm>/view`, answered by a [`ViewReply`] once the arm is
 /// there, at rest.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct ViewRequest {
     /// Session the view is for.
     pub session: String,
@@ -757,7 +781,7 @@ impl Message for ViewRequest {
 }
 
 /// The arm's answer to a [`ViewRequest`].
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct ViewReply {
     /// Session of the request.
     pub session: String,
@@ -792,7 +816,7 @@ impl Message for ViewReply {
 
 /// A frame a worker could not turn into features (a corrupt image, an unsupported encoding).
 /// It acknowledges the frame, so it is not re-dispatched, and lets consensus decide without it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct FrameRejected {
     /// Session id.
     pub session: String,
@@ -817,7 +841,7 @@ impl Message for FrameRejected {
 
 /// The effective configuration of a node, published once when it starts (and recorded), so that
 /// `urs verify` re-runs a recording with what the cell really ran, not with today's defaults.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct NodeConfig {
     /// Cell id.
     pub cell: String,

@@ -64,6 +64,16 @@ pub struct ArmArgs {
     /// Wait this long for the manifest of a decision's session, milliseconds.
     #[arg(long, default_value_t = 5_000)]
     pub manifest_wait_ms: u64,
+    /// Ask the cell for a session's decision when its manifest has been known this long without
+    /// one, milliseconds.
+    #[arg(long, default_value_t = 10_000)]
+    pub await_first_ms: u64,
+    /// The longest time between two asks for a missing decision, milliseconds.
+    #[arg(long, default_value_t = 60_000)]
+    pub await_max_ms: u64,
+    /// Stop asking for a session's decision this long after its manifest, milliseconds.
+    #[arg(long, default_value_t = 1_800_000)]
+    pub await_give_up_ms: u64,
 }
 
 /// Which arm the bridge drives ([`Driver`] on the command line).
@@ -111,6 +121,9 @@ impl ArmArgs {
             ur_rtde_port: self.ur_rtde_port,
             time_scale: self.time_scale,
             manifest_wait_ms: self.manifest_wait_ms,
+            await_first_ms: self.await_first_ms,
+            await_max_ms: self.await_max_ms,
+            await_give_up_ms: self.await_give_up_ms,
         }
         .resolve()
         .context("arm-bridge options")?;
@@ -136,6 +149,8 @@ mod tests {
             "ur",
             "--manifest-wait-ms",
             "10",
+            "--await-first-ms",
+            "20",
         ])
         .unwrap();
         let config = args.into_config().unwrap();
@@ -143,6 +158,7 @@ mod tests {
         assert_eq!(config.tool_m, 0.2);
         assert_eq!(config.driver, Driver::Ur);
         assert_eq!(config.manifest_wait_ms, 10);
+        assert_eq!(config.await_first_ms, 20);
         let args: ArmArgs = urs_bus::parse_args(&["--joint-speed", "0"]).unwrap();
         assert!(args.into_config().is_err());
     }

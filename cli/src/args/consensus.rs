@@ -50,6 +50,13 @@ pub struct ConsensusArgs {
     /// Memory of one decision, bytes.
     #[arg(long, default_value_t = 1 << 30)]
     pub max_decision_bytes: u64,
+    /// Bytes of features held for sessions whose manifest has not come, all together (the
+    /// oldest such sessions are dropped beyond it).
+    #[arg(long, default_value_t = 64 << 20)]
+    pub max_orphan_bytes: usize,
+    /// Bytes of features held for all open sessions together (a vector beyond it is dropped).
+    #[arg(long, default_value_t = 1 << 30)]
+    pub max_feature_bytes: usize,
 }
 
 impl ConsensusArgs {
@@ -71,6 +78,8 @@ impl ConsensusArgs {
             max_partitions: self.max_partitions,
             max_mvec_pairs: self.max_mvec_pairs,
             max_decision_bytes: self.max_decision_bytes,
+            max_orphan_bytes: self.max_orphan_bytes,
+            max_feature_bytes: self.max_feature_bytes,
         })
     }
 }
