@@ -3,7 +3,7 @@
 //! JPEG, the frame message, a Zenoh put. Prints CPU time per frame (user + system, this process
 //! only; the camera simulator runs in its own), the peak resident memory and the frames' sizes.
 //!
-//!     tools/aravis.sh && cargo bench -p urs-camera-edge --bench footprint
+//!     tools/aravis.sh && cargo bench -p urs-camera-edge --bench footprint --features gige
 //!
 //! `URS_ARV_FAKE_CAMERA` overrides the fake camera's path, `URS_FOOTPRINT_FRAMES` the number of
 //! frames (default 100). Without the fake camera it says so and does nothing.

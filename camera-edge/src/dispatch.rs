@@ -2,6 +2,17 @@
 //! re-dispatch when a worker is lost or an ack does not come in time. Time comes from an injected
 //! monotonic [`Clock`](urs_core::Clock), so every rule is tested in simulated time; the session loop
 //! ([`crate::session`]) only feeds it the bus's events and publishes what it assigns.
+//!
+//! Against a peer that holds a worker's certificate (issue 14):
+//! - only the session's own views can be acknowledged, and only by a worker the frame was sent
+//!   to ([`Ack`]): a forged rejection for a view the manifest lacks, or from a worker that was
+//!   never sent that frame, is refused and never counts;
+//! - a worker's announced capacity is clamped to [`MAX_WORKER_CAPACITY`], and a worker that has
+//!   not answered yet gets at most [`PROBATION_FRAMES`] frames in flight (one more per answer, up
+//!   to its capacity), so a ghost token cannot draw every frame;
+//! - a worker whose frames time out [`MAX_STRIKES`] times without an answer in between is taken
+//!   out of dispatch (benched) and its frames go to the others; a late answer from it puts it
+//!   back.
 
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::time::Duration;
@@ -18,6 +29,31 @@ pub struct DispatchLimits {
     pub max_attempts: u32,
     /// Give up when no worker is alive for this long.
     pub worker_wait: Duration,
+}
+
+/// The largest capacity a worker's liveliness token may announce; more is clamped to it.
+pub const MAX_WORKER_CAPACITY: u32 = 64;
+
+/// Frames in flight to a worker that has not answered any yet.
+pub const PROBATION_FRAMES: u32 = 4;
+
+/// Timed-out frames without an answer in between after which a worker is taken out of dispatch.
+pub const MAX_STRIKES: u32 = 2;
+
+/// Workers (live and benched) the dispatcher keeps at most; more tokens are refused.
+pub const MAX_WORKERS: usize = 256;
+
+/// What an acknowledgement did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Ack {
+    /// The frame is done now.
+    Accepted,
+    /// It already was (a duplicate, e.g. after a re-dispatch).
+    Duplicate,
+    /// The view is not one of the session's: refused.
+    UnknownView,
+    /// The frame was never sent to the worker that answers: refused.
+    NotSent,
 }
 
 /// Why the dispatcher gave up on a session.
@@ -63,12 +99,35 @@ pub struct Late {
     pub worker: String,
     /// Its dispatches so far.
     pub attempt: u32,
+    /// The worker was taken out of dispatch by this timeout ([`MAX_STRIKES`]).
+    pub benched: bool,
 }
 
 #[derive(Debug)]
 struct WorkerSlot {
     capacity: u32,
     in_flight: BTreeSet<ViewRef>,
+    /// Frames it answered.
+    answered: u32,
+    /// Timed-out frames since its last answer.
+    strikes: u32,
+}
+
+impl WorkerSlot {
+    fn new(capacity: u32) -> Self {
+        WorkerSlot {
+            capacity: capacity.clamp(1, MAX_WORKER_CAPACITY),
+            in_flight: BTreeSet::new(),
+            answered: 0,
+            strikes: 0,
+        }
+    }
+
+    /// Frames it may have in flight now: its capacity, less while it is on probation.
+    fn room(&self) -> u32 {
+        self.capacity
+            .min(PROBATION_FRAMES.saturating_add(self.answered))
+    }
 }
 
 #[derive(Debug)]
@@ -84,6 +143,12 @@ pub struct Dispatcher {
     limits: DispatchLimits,
     total: usize,
     workers: BTreeMap<String, WorkerSlot>,
+    /// Workers taken out of dispatch (their capacity kept, for a late answer to restore them).
+    benched: BTreeMap<String, u32>,
+    /// The session's views.
+    known: BTreeSet<ViewRef>,
+    /// The workers each frame was sent to.
+    sent_to: BTreeMap<ViewRef, BTreeSet<String>>,
     pending: VecDeque<ViewRef>,
     in_flight: BTreeMap<ViewRef, InFlight>,
     attempts: BTreeMap<ViewRef, u32>,
@@ -112,13 +177,17 @@ impl Dispatcher {
         limits: DispatchLimits,
         clock: SharedClock,
     ) -> Self {
-        let pending: VecDeque<ViewRef> = views.into_iter().collect();
+        let mut known = BTreeSet::new();
+        let pending: VecDeque<ViewRef> = views.into_iter().filter(|v| known.insert(*v)).collect();
         let now = clock.monotonic();
         Dispatcher {
             clock,
             limits,
             total: pending.len(),
             workers: BTreeMap::new(),
+            benched: BTreeMap::new(),
+            known,
+            sent_to: BTreeMap::new(),
             pending,
             in_flight: BTreeMap::new(),
             attempts: BTreeMap::new(),
@@ -147,15 +216,29 @@ impl Dispatcher {
         self.in_flight.get(&view).map(|f| f.worker.as_str())
     }
 
-    /// A worker's liveliness token appeared (a known worker keeps its frames and capacity).
-    pub fn worker_joined(&mut self, id: &str, capacity: u32) {
+    /// Workers taken out of dispatch for not answering.
+    pub fn benched(&self) -> Vec<String> {
+        self.benched.keys().cloned().collect()
+    }
+
+    /// A worker's liveliness token appeared (a known worker keeps its frames and capacity; a
+    /// benched one stays out until it answers). Its capacity is clamped to
+    /// [`MAX_WORKER_CAPACITY`].
+    /// Returns false when the token is refused: a benched worker, or a new one beyond
+    /// [`MAX_WORKERS`].
+    pub fn worker_joined(&mut self, id: &str, capacity: u32) -> bool {
+        if self.benched.contains_key(id) {
+            return false;
+        }
+        if !self.workers.contains_key(id) && self.workers.len() + self.benched.len() >= MAX_WORKERS
+        {
+            return false;
+        }
         self.workers
             .entry(id.to_string())
-            .or_insert_with(|| WorkerSlot {
-                capacity: capacity.max(1),
-                in_flight: BTreeSet::new(),
-            });
+            .or_insert_with(|| WorkerSlot::new(capacity));
         self.no_worker_since = None;
+        true
     }
 
     /// A worker's token disappeared: its frames go back to the front of the queue, in their
@@ -166,6 +249,7 @@ impl Dispatcher {
             .remove(id)
             .map(|w| w.in_flight.into_iter().collect())
             .unwrap_or_default();
+        self.benched.remove(id);
         for v in lost.iter().rev() {
             self.in_flight.remove(v);
             if !self.done.contains(v) {
@@ -182,10 +266,10 @@ impl Dispatcher {
     fn pick_worker(&self) -> Option<String> {
         self.workers
             .iter()
-            .filter(|(_, w)| (w.in_flight.len() as u32) < w.capacity)
+            .filter(|(_, w)| (w.in_flight.len() as u32) < w.room())
             .max_by(|(ia, a), (ib, b)| {
-                let fa = a.capacity - a.in_flight.len() as u32;
-                let fb = b.capacity - b.in_flight.len() as u32;
+                let fa = a.room() - a.in_flight.len() as u32;
+                let fb = b.room() - b.in_flight.len() as u32;
                 fa.cmp(&fb).then_with(|| ib.cmp(ia))
             })
             .map(|(id, _)| id.clone())
@@ -209,6 +293,7 @@ impl Dispatcher {
         if let Some(w) = self.workers.get_mut(&worker) {
             w.in_flight.insert(view);
         }
+        self.sent_to.entry(view).or_default().insert(worker.clone());
         self.in_flight.insert(
             view,
             InFlight {
@@ -224,11 +309,27 @@ impl Dispatcher {
         }))
     }
 
-    /// Marks a frame acknowledged (its features or a rejection came back); false if it already
-    /// was.
-    pub fn ack(&mut self, view: ViewRef) -> bool {
+    /// An answer (features or a rejection) for `view` from `worker`: the frame is done if the
+    /// view is the session's and the frame was sent to that worker (see [`Ack`]). An answer also
+    /// clears the worker's strikes, and puts a benched worker back into dispatch.
+    pub fn ack(&mut self, view: ViewRef, worker: &str) -> Ack {
+        if !self.known.contains(&view) {
+            return Ack::UnknownView;
+        }
+        if !self.sent_to.get(&view).is_some_and(|w| w.contains(worker)) {
+            return Ack::NotSent;
+        }
+        if let Some(capacity) = self.benched.remove(worker) {
+            self.workers
+                .insert(worker.to_string(), WorkerSlot::new(capacity));
+            self.no_worker_since = None;
+        }
+        if let Some(w) = self.workers.get_mut(worker) {
+            w.strikes = 0;
+            w.answered = w.answered.saturating_add(1);
+        }
         if !self.done.insert(view) {
-            return false;
+            return Ack::Duplicate;
         }
         if let Some(f) = self.in_flight.remove(&view) {
             if let Some(w) = self.workers.get_mut(&f.worker) {
@@ -236,7 +337,7 @@ impl Dispatcher {
             }
         }
         self.pending.retain(|v| *v != view);
-        true
+        Ack::Accepted
     }
 
     fn requeue(&mut self, view: ViewRef) {
@@ -262,10 +363,23 @@ impl Dispatcher {
                 view: *v,
                 worker: f.worker.clone(),
                 attempt: f.attempts,
+                benched: false,
             })
             .collect();
-        for l in &late {
+        let mut late = late;
+        for l in &mut late {
             self.requeue(l.view);
+            let Some(w) = self.workers.get_mut(&l.worker) else {
+                continue;
+            };
+            w.strikes += 1;
+            if w.strikes >= MAX_STRIKES {
+                let capacity = w.capacity;
+                // Out of dispatch: its other frames go to the others too.
+                self.worker_left(&l.worker);
+                self.benched.insert(l.worker.clone(), capacity);
+                l.benched = true;
+            }
         }
         if let Some(since) = self.no_worker_since {
             let waited = now.saturating_sub(since);
@@ -322,9 +436,9 @@ mod tests {
         let got: Vec<String> = drain(&mut d).into_iter().map(|(_, w)| w).collect();
         assert_eq!(got, ["a", "b", "a", "b"], "both are full after four");
         assert!(d.assign().is_none());
-        assert!(d.ack(v(1, 0)));
+        assert_eq!(d.ack(v(1, 0), "b"), Ack::Accepted);
         assert_eq!(drain(&mut d), vec![(v(4, 0), "b".to_string())]);
-        assert!(!d.ack(v(1, 0)), "second ack is a duplicate");
+        assert_eq!(d.ack(v(1, 0), "b"), Ack::Duplicate);
     }
 
     #[test]
@@ -336,7 +450,7 @@ mod tests {
         assert_eq!(lost, vec![v(0, 0), v(2, 0)]);
         assert_eq!(d.pending(), vec![v(0, 0), v(2, 0), v(9, 0)]);
         assert!(d.assign().is_none(), "b is full");
-        assert!(d.ack(v(1, 0)));
+        assert_eq!(d.ack(v(1, 0), "b"), Ack::Accepted);
         let again = d.assign().unwrap().unwrap();
         assert_eq!(
             (again.view, again.worker.as_str(), again.attempt),
@@ -348,7 +462,7 @@ mod tests {
     fn an_acked_frame_is_never_requeued() {
         let (mut d, clock) = dispatcher(&[v(0, 0)], &[("a", 1)]);
         drain(&mut d);
-        assert!(d.ack(v(0, 0)));
+        assert_eq!(d.ack(v(0, 0), "a"), Ack::Accepted);
         clock.advance(Duration::from_secs(5));
         d.worker_joined("a", 1);
         assert!(d.tick().unwrap().is_empty());
@@ -366,7 +480,7 @@ mod tests {
             d.tick().unwrap().is_empty(),
             "exactly the timeout is not late yet"
         );
-        d.ack(v(1, 0));
+        d.ack(v(1, 0), "b");
         clock.advance(Duration::from_millis(1));
         let late = d.tick().unwrap();
         assert_eq!(
@@ -374,7 +488,8 @@ mod tests {
             vec![Late {
                 view: v(0, 0),
                 worker: "a".into(),
-                attempt: 1
+                attempt: 1,
+                benched: false,
             }]
         );
         // The freed worker with the most room takes it again (ties: the lowest id).
@@ -384,7 +499,7 @@ mod tests {
 
     #[test]
     fn a_frame_gives_up_after_max_attempts() {
-        let (mut d, clock) = dispatcher(&[v(3, 1)], &[("a", 1)]);
+        let (mut d, clock) = dispatcher(&[v(3, 1)], &[("a", 1), ("b", 1), ("c", 1)]);
         for attempt in 1..=3 {
             let a = d.assign().unwrap().unwrap();
             assert_eq!(a.attempt, attempt);
@@ -398,6 +513,82 @@ mod tests {
                 attempts: 3
             })
         );
+    }
+
+    #[test]
+    fn only_the_sessions_views_from_the_worker_sent_them_count() {
+        let (mut d, _) = dispatcher(&[v(0, 0), v(1, 0)], &[("a", 1), ("b", 1)]);
+        assert_eq!(drain(&mut d).len(), 2);
+        // Forged answers: views the manifest lacks, and a frame another worker was sent.
+        for object in 2..100 {
+            assert_eq!(d.ack(v(object, 0), "a"), Ack::UnknownView);
+        }
+        assert_eq!(d.ack(v(0, 7), "a"), Ack::UnknownView);
+        assert_eq!(d.ack(v(1, 0), "a"), Ack::NotSent);
+        assert_eq!(d.ack(v(0, 0), "ghost"), Ack::NotSent);
+        assert!(!d.is_done() && d.done_count() == 0);
+        assert_eq!(d.ack(v(0, 0), "a"), Ack::Accepted);
+        assert_eq!(d.ack(v(1, 0), "b"), Ack::Accepted);
+        assert!(d.is_done());
+    }
+
+    #[test]
+    fn an_absurd_capacity_is_clamped_and_a_new_worker_is_on_probation() {
+        let views: Vec<ViewRef> = (0..28).map(|i| v(i, 0)).collect();
+        let (mut d, _) = dispatcher(&views, &[("ghost", 4_000_000_000), ("w", 8)]);
+        let got = drain(&mut d);
+        let ghost = got.iter().filter(|(_, w)| w == "ghost").count();
+        assert_eq!(ghost as u32, PROBATION_FRAMES, "{got:?}");
+        // Each answer lets a worker take one more, up to its (clamped) capacity.
+        let (mut d, _) = dispatcher(&views, &[("big", 4_000_000_000)]);
+        let mut answered = 0;
+        while let Some(a) = d.assign() {
+            let a = a.unwrap();
+            assert_eq!(d.ack(a.view, "big"), Ack::Accepted);
+            answered += 1;
+        }
+        assert_eq!(answered, 28);
+        let (mut d, _) = dispatcher(&(0..200).map(|i| v(i, 0)).collect::<Vec<_>>(), &[]);
+        d.worker_joined("big", u32::MAX);
+        for _ in 0..100 {
+            if let Some(a) = d.assign() {
+                d.ack(a.unwrap().view, "big");
+            }
+        }
+        let in_flight = drain(&mut d).len() as u32;
+        assert_eq!(in_flight, MAX_WORKER_CAPACITY);
+    }
+
+    #[test]
+    fn a_worker_that_never_answers_is_taken_out_and_back_on_a_late_answer() {
+        let views: Vec<ViewRef> = (0..6).map(|i| v(i, 0)).collect();
+        let (mut d, clock) = dispatcher(&views, &[("silent", 8), ("w", 2)]);
+        let first = drain(&mut d);
+        let silent: Vec<ViewRef> = first
+            .iter()
+            .filter(|(_, w)| w == "silent")
+            .map(|(v, _)| *v)
+            .collect();
+        assert_eq!(silent.len() as u32, PROBATION_FRAMES);
+        for (view, w) in &first {
+            if w == "w" {
+                d.ack(*view, "w");
+            }
+        }
+        clock.advance(Duration::from_millis(101));
+        let late = d.tick().unwrap();
+        assert!(
+            late.iter().any(|l| l.benched && l.worker == "silent"),
+            "{late:?}"
+        );
+        assert_eq!(d.benched(), vec!["silent".to_string()]);
+        // Its token coming again does not bring it back; everything goes to w now.
+        d.worker_joined("silent", 8);
+        let next = drain(&mut d);
+        assert!(next.iter().all(|(_, w)| w == "w"), "{next:?}");
+        // A late answer does.
+        assert_eq!(d.ack(silent[0], "silent"), Ack::Accepted);
+        assert!(d.benched().is_empty());
     }
 
     #[test]

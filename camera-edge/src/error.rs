@@ -29,14 +29,10 @@ pub enum EdgeError {
         #[source]
         source: image::ImageError,
     },
-    /// The viewpoints file cannot be read or makes no sense.
-    #[error("viewpoints {}: {reason}", .path.display())]
-    Viewpoints {
-        /// The file.
-        path: PathBuf,
-        /// What is wrong with it.
-        reason: String,
-    },
+    /// The arm-mounted plan: its viewpoints file cannot be read or makes no sense, or no view
+    /// of an object could be taken.
+    #[error(transparent)]
+    Viewpoints(#[from] crate::viewpoints::ViewpointError),
     /// The session cannot be built from the configuration given.
     #[error("session: {0}")]
     Session(String),

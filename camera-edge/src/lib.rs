@@ -18,6 +18,8 @@
 //! - [`prepare`]: the session's manifest and frames, from a folder or a camera (off the runtime);
 //! - [`dispatch`]: which worker gets which frame, acks and re-dispatch (pure, clock injected);
 //! - [`session`]: the session on the bus; [`state`]: its state served to a late consensus;
+//! - [`inbox`]: the bounded (count and bytes) queues every subscription feeds;
+//! - [`recovery`]: settling the sessions a dead camera-edge left open;
 //! - [`lifecycle`]: a session's end (executed only on the arm-bridge's `session_complete`);
 //! - [`record`]: the crash-safe record of open sessions, for a restart to settle;
 //! - [`viewpoints`]: the arm-mounted plan (asks the arm-bridge for each viewpoint).
@@ -25,9 +27,12 @@
 pub mod config;
 pub mod dispatch;
 mod error;
+pub mod inbox;
 pub mod lifecycle;
+mod outcome;
 pub mod prepare;
 pub mod record;
+pub mod recovery;
 pub mod session;
 pub mod state;
 pub mod viewpoints;
@@ -41,13 +46,12 @@ pub use dispatch::{DispatchError, DispatchLimits, Dispatcher};
 pub use error::EdgeError;
 pub use lifecycle::{End, Failure, Lifecycle, Outcome, Phase};
 pub use prepare::{
-    located_poses, open_camera, prepare_from_config, prepare_live, prepare_session,
-    prepare_session_with, PreparedSession,
+    check_camera_driver, located_poses, open_camera, prepare_from_config, prepare_live,
+    prepare_session, prepare_session_with, PreparedSession,
 };
 pub use record::{RecordError, StateDir};
-pub use session::{
-    recover_open_sessions, run_session, run_session_with_clock, DispatchReport, Recovered,
-};
+pub use recovery::{recover_open_sessions, Recovered};
+pub use session::{run_session, run_session_with_clock, DispatchReport};
 
 /// The role camera-edge announces its configuration under.
 pub const ROLE: &str = "camera-edge";
@@ -71,6 +75,17 @@ pub mod counters {
     pub const BAD_OUTCOMES: &str = "bad_outcome_samples";
     /// Times the cell was asked for a session's end (decision, arm status).
     pub const END_QUERIES: &str = "end_queries";
+    /// Samples an inbox dropped: over its count or byte bound, or refused by its cheap check
+    /// (a result for a view the session lacks, a payload over the limits).
+    pub const SHED: &str = "samples_shed";
+    /// Answers refused: for a view the session lacks, or from a worker the frame was not sent to.
+    pub const REFUSED_ACKS: &str = "acks_refused";
+    /// Workers taken out of dispatch for not answering.
+    pub const WORKERS_BENCHED: &str = "workers_benched";
+    /// Worker tokens refused (a benched worker, or over the dispatcher's bound).
+    pub const WORKERS_REFUSED: &str = "worker_tokens_refused";
+    /// Different manifests seen under the session's own id (the session is failed).
+    pub const CONFLICTING_MANIFESTS: &str = "conflicting_manifests";
 }
 
 /// The exit status of `urs node camera-edge` for a session that ran: 0 when it was executed,
@@ -97,6 +112,8 @@ pub async fn serve(
     bus: &urs_bus::BusConfig,
     config: &CameraConfig,
 ) -> Result<DispatchReport, EdgeError> {
+    // A camera whose driver is not built in fails now, naming the feature, not mid-session.
+    prepare::check_camera_driver(config)?;
     let clock: SharedClock = SystemClock::shared();
     let session = urs_bus::open(bus).await?;
     let counters = Counters::default();

@@ -345,8 +345,27 @@ pub fn prepare_from_config(
     prepare_session(config, &objects, &dir.display().to_string(), clock.as_ref())
 }
 
+/// Checks, without opening anything, that this build has the driver of the camera a capture
+/// plan names (`urs_camera::check_driver`): `serve` calls it first, so that a driver left out
+/// of the build fails at start with the cargo feature to enable. The folder plan needs none.
+pub fn check_camera_driver(config: &CameraConfig) -> Result<(), EdgeError> {
+    if config.plan == Plan::Folder {
+        return Ok(());
+    }
+    urs_camera::check_driver(&camera_settings(config)?)?;
+    Ok(())
+}
+
 /// Opens the camera `camera` names (a settings file, or a device with default settings).
 pub fn open_camera(config: &CameraConfig) -> Result<Box<dyn urs_camera::Camera>, EdgeError> {
+    let cam = urs_camera::open(&camera_settings(config)?)?;
+    let info = cam.info();
+    info!(kind = %info.kind, id = info.id, model = info.model, "camera open");
+    Ok(cam)
+}
+
+/// The settings of the camera `camera` names: a settings file, or a device with default settings.
+fn camera_settings(config: &CameraConfig) -> Result<urs_camera::CameraSettings, EdgeError> {
     let spec = config
         .camera
         .as_deref()
@@ -361,10 +380,7 @@ pub fn open_camera(config: &CameraConfig) -> Result<Box<dyn urs_camera::Camera>,
         s.validate()?;
         s
     };
-    let cam = urs_camera::open(&settings)?;
-    let info = cam.info();
-    info!(kind = %info.kind, id = info.id, model = info.model, "camera open");
-    Ok(cam)
+    Ok(settings)
 }
 
 /// The overhead plan, start to end: one capture, segmented into its objects, posed through the

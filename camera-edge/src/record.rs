@@ -3,7 +3,7 @@
 //! manifest goes out and removed once the session has its end. The process that runs the
 //! session holds an exclusive lock on its file, so a record whose lock can be taken belongs to a
 //! camera-edge that died (kill -9, a crash, a power cut): [`StateDir::orphans`] finds those, for
-//! the restarted camera-edge to settle (see [`crate::session::recover_open_sessions`]).
+//! the restarted camera-edge to settle (see [`crate::recovery::recover_open_sessions`]).
 
 use std::fs::{self, File, OpenOptions, TryLockError};
 use std::io::Write;

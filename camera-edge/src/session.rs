@@ -1,49 +1,74 @@
 //! One session on the bus: subscribe to its results, publish the manifest once the required
 //! roles are present, hand the frames out as the [`Dispatcher`] says, then follow the session to
 //! its end (see [`crate::lifecycle`]): executed when the arm-bridge reports `session_complete`
-//! for it, failed on a `SessionError`, an arm `rejected`/`failed` of it, or camera-edge's own
-//! deadlines. Its state is served until that end. While it waits, camera-edge also asks (every
-//! `query_interval_ms`) consensus for the decision and the arm-bridge for the session's end, since
-//! a message published while the router is down is lost.
+//! for it, failed on a `SessionError`, an arm `rejected`/`failed` of it, a second, different
+//! manifest under its id (code `conflicting_manifest`, published for every node), or
+//! camera-edge's own deadlines. Its state is served until that end. While it waits, camera-edge
+//! also asks (every `query_interval_ms`) consensus for the decision and the arm-bridge for the
+//! session's end, since a message published while the router is down is lost.
+//!
+//! Everything the session receives goes through bounded inboxes ([`crate::inbox`], bounds
+//! below): a result for a view the session lacks is dropped before it is queued, and an answer
+//! counts only from a worker its frame was sent to ([`crate::dispatch::Ack`]). The session's
+//! store holds the manifest and at most one answer per view.
 //!
 //! With a state folder ([`CameraConfig::state_dir`]) the session is recorded as open before its
 //! manifest goes out and the record removed at its end; a restarted camera-edge settles the
-//! sessions a dead one left open ([`recover_open_sessions`]).
+//! sessions a dead one left open ([`crate::recovery`]).
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
+use std::sync::Arc;
 use std::time::Duration;
 
-use tokio::sync::mpsc;
-use tracing::error;
-
-use tracing::{debug, info, warn};
-use urs_bus::zenoh::handlers::FifoChannelHandler;
-use urs_bus::zenoh::pubsub::Subscriber;
-use urs_bus::zenoh::query::{Query, Queryable};
-use urs_bus::zenoh::sample::{Sample, SampleKind};
+use tracing::{debug, error, info, warn};
+use urs_bus::zenoh::query::Query;
+use urs_bus::zenoh::sample::SampleKind;
 use urs_bus::zenoh::Session;
-use urs_bus::{publish_with_retry, BusError, Counters};
+use urs_bus::{publish_with_retry, Counters};
 use urs_core::{SharedClock, SystemClock};
 use urs_protocol::keys::select;
-use urs_protocol::{decode_keyed, ErrorCode, Inbound, Key, SessionError, ViewRef};
+use urs_protocol::{decode_keyed, limits, ErrorCode, Inbound, Key, ViewRef};
 
 use crate::config::CameraConfig;
 use crate::counters;
-use crate::dispatch::{DispatchLimits, Dispatcher};
-use crate::lifecycle::{End, Failure, Lifecycle, Outcome, Phase};
+use crate::dispatch::{Ack, DispatchLimits, Dispatcher};
+use crate::inbox::{self, Bounds, Inbox, Msg};
+use crate::lifecycle::{Failure, Lifecycle, Outcome, Phase};
+use crate::outcome::{on_message, on_outcome, publish_error, Asker, Waits, TICK};
 use crate::prepare::PreparedSession;
-use crate::record::{OpenRecord, OpenSession, StateDir};
+use crate::record::{OpenSession, StateDir};
+use crate::recovery::{close_record, Recovered, SettledRecords};
 use crate::state::{answer_query, SessionStore};
 use crate::EdgeError;
 
-/// The stage camera-edge's session errors name.
-pub const STAGE: &str = "camera-edge";
+pub use crate::outcome::STAGE;
+pub use crate::recovery::RESTARTED;
 
-/// The reason of the error a restarted camera-edge publishes for a session a dead one left open.
-pub const RESTARTED: &str = "camera-edge restarted mid-session; run the batch again";
-
-/// How often the dispatcher looks at its timeouts.
-const TICK: Duration = Duration::from_millis(50);
+/// Features and rejections held at most, waiting for the loop.
+pub const RESULT_BOUNDS: Bounds = Bounds {
+    items: 1024,
+    bytes: 64 << 20,
+};
+/// Decisions, session errors, arm statuses (each inbox) held at most.
+pub const OUTCOME_BOUNDS: Bounds = Bounds {
+    items: 256,
+    bytes: 16 << 20,
+};
+/// Manifests under the session's id held at most.
+pub const MANIFEST_BOUNDS: Bounds = Bounds {
+    items: 16,
+    bytes: 16 << 20,
+};
+/// Worker liveliness tokens held at most.
+pub const TOKEN_BOUNDS: Bounds = Bounds {
+    items: 256,
+    bytes: 1 << 20,
+};
+/// State queries (a consensus catching up, a worker asking for a frame again) held at most.
+pub const QUERY_BOUNDS: Bounds = Bounds {
+    items: 64,
+    bytes: 1 << 20,
+};
 
 /// What a session's dispatch did.
 #[derive(Debug, Clone, Default, serde::Serialize)]
@@ -90,52 +115,13 @@ pub struct DispatchReport {
     pub settled_records: SettledRecords,
 }
 
-/// Open-session records settled at start, waiting to be removed once reported.
-#[derive(Debug, Clone, Default)]
-pub struct SettledRecords(std::sync::Arc<std::sync::Mutex<Vec<OpenRecord>>>);
-
-impl SettledRecords {
-    fn push(&self, record: OpenRecord) {
-        self.0
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .push(record);
-    }
-}
-
 impl DispatchReport {
     /// Removes the records of the sessions this report lists as `recovered`; call it once the
     /// report is out (printed, returned to its caller).
     pub fn close_settled(&self) {
-        let records: Vec<OpenRecord> = std::mem::take(
-            &mut *self
-                .settled_records
-                .0
-                .lock()
-                .unwrap_or_else(|p| p.into_inner()),
-        );
-        for r in records {
-            close_record(Some(r));
-        }
+        self.settled_records.close_all();
     }
-}
 
-/// A session a dead camera-edge left open, and what its restart made of it.
-#[derive(Debug, Clone, serde::Serialize)]
-pub struct Recovered {
-    /// Session id.
-    pub session: String,
-    /// Executed (the cell finished it meanwhile) or failed (failed loudly now).
-    pub outcome: Outcome,
-    /// What made it fail.
-    pub failure: Option<Failure>,
-    /// Why, in words.
-    pub reason: String,
-    /// Whether a `SessionError` was published for it.
-    pub error_published: bool,
-}
-
-impl DispatchReport {
     /// Copies the session's end into the report.
     fn set_end(&mut self, lifecycle: &Lifecycle) {
         self.decided = lifecycle.decided();
@@ -149,60 +135,127 @@ impl DispatchReport {
     }
 }
 
-type Sub = Subscriber<FifoChannelHandler<Sample>>;
-
 /// The session's subscriptions, declared before the manifest goes out: the decision can come
 /// right after the last frame.
 struct Subscriptions {
-    features: Sub,
-    rejected: Sub,
-    decisions: Sub,
-    errors: Sub,
-    arm: Sub,
-    workers: Sub,
-    state: Queryable<FifoChannelHandler<Query>>,
+    results: Inbox<Msg>,
+    decisions: Inbox<Msg>,
+    errors: Inbox<Msg>,
+    arm: Inbox<Msg>,
+    manifests: Inbox<Msg>,
+    workers: Inbox<Msg>,
+    state: Inbox<Query>,
 }
 
-fn zenoh_error(op: &'static str, key: &str) -> impl FnOnce(urs_bus::zenoh::Error) -> EdgeError {
-    let key = key.to_string();
-    move |e| {
-        EdgeError::Bus(BusError::Zenoh {
-            op,
-            key,
-            reason: e.to_string(),
-        })
-    }
-}
-
-async fn subscriber(session: &Session, key: &str) -> Result<Sub, EdgeError> {
-    session
-        .declare_subscriber(key)
-        .await
-        .map_err(zenoh_error("subscribe", key))
-}
-
-async fn subscribe(session: &Session, cell: &str, sid: &str) -> Result<Subscriptions, EdgeError> {
+async fn subscribe(
+    session: &Session,
+    cell: &str,
+    sid: &str,
+    views: BTreeSet<ViewRef>,
+    counters: &Counters,
+) -> Result<Subscriptions, EdgeError> {
     let [features_key, rejected_key] = select::session_results(cell, sid);
     let [decision_key, error_key] = select::session_outcome(cell, sid);
-    let state_key = select::session_state(cell, sid);
-    let workers_key = select::workers(cell);
+    let manifest_key = Key::Manifest {
+        cell: cell.to_string(),
+        session: sid.to_string(),
+    }
+    .to_string();
+    let small = |_: &str, len: usize| len <= limits::MAX_SMALL_MESSAGE_BYTES;
+    // An answer for a view the session lacks is dropped before it is queued.
+    let views = Arc::new(views);
+    let known = move |key: &str, len: usize| {
+        len <= limits::MAX_SMALL_MESSAGE_BYTES
+            && match Key::parse(key) {
+                Ok(
+                    Key::Features { object, view, .. } | Key::FrameRejected { object, view, .. },
+                ) => views.contains(&ViewRef { object, view }),
+                _ => false,
+            }
+    };
+    let results = inbox::subscribe(
+        session,
+        "results",
+        &[features_key, rejected_key],
+        false,
+        RESULT_BOUNDS,
+        counters,
+        known,
+    )
+    .await?;
     Ok(Subscriptions {
-        features: subscriber(session, &features_key).await?,
-        rejected: subscriber(session, &rejected_key).await?,
-        state: session
-            .declare_queryable(&state_key)
-            .await
-            .map_err(zenoh_error("queryable", &state_key))?,
-        decisions: subscriber(session, &decision_key).await?,
-        errors: subscriber(session, &error_key).await?,
-        arm: subscriber(session, &select::arm_status(cell)).await?,
-        workers: session
-            .liveliness()
-            .declare_subscriber(&workers_key)
-            .history(true)
-            .await
-            .map_err(zenoh_error("liveliness subscribe", &workers_key))?,
+        results,
+        state: inbox::queryable(
+            session,
+            "state queries",
+            &select::session_state(cell, sid),
+            QUERY_BOUNDS,
+            counters,
+        )
+        .await?,
+        decisions: inbox::subscribe(
+            session,
+            "decisions",
+            &[decision_key],
+            false,
+            OUTCOME_BOUNDS,
+            counters,
+            small,
+        )
+        .await?,
+        errors: inbox::subscribe(
+            session,
+            "errors",
+            &[error_key],
+            false,
+            OUTCOME_BOUNDS,
+            counters,
+            small,
+        )
+        .await?,
+        arm: inbox::subscribe(
+            session,
+            "arm status",
+            &[select::arm_status(cell)],
+            false,
+            OUTCOME_BOUNDS,
+            counters,
+            small,
+        )
+        .await?,
+        manifests: inbox::subscribe(
+            session,
+            "manifests",
+            &[manifest_key],
+            false,
+            MANIFEST_BOUNDS,
+            counters,
+            |_, len| len <= limits::MAX_FRAME_MESSAGE_BYTES,
+        )
+        .await?,
+        workers: inbox::subscribe(
+            session,
+            "worker tokens",
+            &[select::workers(cell)],
+            true,
+            TOKEN_BOUNDS,
+            counters,
+            |key, _| matches!(Key::parse(key), Ok(Key::Worker { .. })),
+        )
+        .await?,
     })
+}
+
+/// What the session loop heard next.
+enum Event {
+    Token(Msg),
+    Result(Msg),
+    Outcome(Msg),
+    Asked(Inbound),
+    Manifest(Msg),
+    Query(Query),
+    Tick,
+    Closed,
 }
 
 /// One session being dispatched.
@@ -258,14 +311,66 @@ impl Run<'_> {
         Ok(())
     }
 
-    fn on_worker_token(&mut self, token: &Sample) {
-        match Key::parse(token.key_expr().as_str()) {
+    /// The next thing that happens to the session: one select over every inbox, for both the
+    /// dispatch loop and the wait for the session's end.
+    async fn next_event(
+        &mut self,
+        subs: &mut Subscriptions,
+        tick: &mut tokio::time::Interval,
+    ) -> Event {
+        let closed = |m: Option<Msg>, f: fn(Msg) -> Event| m.map(f).unwrap_or(Event::Closed);
+        tokio::select! {
+            m = subs.workers.recv() => closed(m, Event::Token),
+            m = subs.results.recv() => closed(m, Event::Result),
+            m = subs.decisions.recv() => closed(m, Event::Outcome),
+            m = subs.errors.recv() => closed(m, Event::Outcome),
+            m = subs.arm.recv() => closed(m, Event::Outcome),
+            m = subs.manifests.recv() => closed(m, Event::Manifest),
+            m = self.asker.rx.recv() => m.map(Event::Asked).unwrap_or(Event::Tick),
+            q = subs.state.recv() => q.map(Event::Query).unwrap_or(Event::Closed),
+            _ = tick.tick() => Event::Tick,
+        }
+    }
+
+    /// Handles every event but a tick; false when the inboxes closed.
+    async fn handle(&mut self, event: Event) -> bool {
+        match event {
+            Event::Token(m) => self.on_worker_token(&m),
+            Event::Result(m) => self.on_result(&m),
+            Event::Outcome(m) => on_outcome(&mut self.lifecycle, self.counters, &m.key, &m.bytes),
+            Event::Asked(message) => on_message(&mut self.lifecycle, &message),
+            Event::Manifest(m) => self.on_manifest(&m).await,
+            Event::Query(q) => {
+                answer_query(
+                    &q,
+                    &self.store,
+                    self.prepared,
+                    self.counters,
+                    &mut self.report,
+                )
+                .await
+            }
+            Event::Tick => {}
+            Event::Closed => return false,
+        }
+        true
+    }
+
+    fn on_worker_token(&mut self, token: &Msg) {
+        match Key::parse(&token.key) {
             Ok(Key::Worker {
                 worker, capacity, ..
-            }) => match token.kind() {
+            }) => match token.kind {
                 SampleKind::Put => {
-                    info!(worker, capacity, "worker joined");
-                    self.dispatcher.worker_joined(&worker, capacity);
+                    if self.dispatcher.worker_joined(&worker, capacity) {
+                        info!(worker, capacity, "worker joined");
+                    } else {
+                        self.counters.incr(counters::WORKERS_REFUSED);
+                        warn!(
+                            worker,
+                            "worker token refused (benched, or too many workers)"
+                        );
+                    }
                 }
                 SampleKind::Delete => {
                     let lost = self.dispatcher.worker_left(&worker);
@@ -276,15 +381,15 @@ impl Run<'_> {
                     );
                 }
             },
-            _ => debug!("ignoring liveliness token {}", token.key_expr()),
+            _ => debug!("ignoring liveliness token {}", token.key),
         }
     }
 
-    /// A features or rejection sample: the acknowledgement of one frame of this session.
-    fn on_result(&mut self, sample: &Sample) {
-        let key = sample.key_expr().as_str();
-        let bytes = sample.payload().to_bytes();
-        let (view, worker, rejected) = match decode_keyed(key, &bytes) {
+    /// A features or rejection sample: the acknowledgement of one frame of this session, if it
+    /// is about one of its views and comes from a worker that frame was sent to.
+    fn on_result(&mut self, sample: &Msg) {
+        let key = sample.key.as_str();
+        let (view, worker, rejected) = match decode_keyed(key, &sample.bytes) {
             Ok((_, Inbound::Features(f))) if f.session == self.sid => (
                 ViewRef {
                     object: f.object,
@@ -311,11 +416,28 @@ impl Run<'_> {
                 return;
             }
         };
-        if !self.dispatcher.ack(view) {
-            self.counters.incr(counters::DUPLICATE_ACKS);
-            return;
+        match self.dispatcher.ack(view, &worker) {
+            Ack::Accepted => {}
+            Ack::Duplicate => {
+                self.counters.incr(counters::DUPLICATE_ACKS);
+                return;
+            }
+            Ack::UnknownView | Ack::NotSent => {
+                self.counters.incr(counters::REFUSED_ACKS);
+                let n = self.counters.get(counters::REFUSED_ACKS);
+                if n == 1 || n.is_multiple_of(1000) {
+                    warn!(
+                        object = view.object,
+                        view = view.view,
+                        worker,
+                        refused = n,
+                        "refused an answer for a view this session lacks or a frame not sent to that worker"
+                    );
+                }
+                return;
+            }
         }
-        self.store.push(key.to_string(), bytes.to_vec());
+        self.store.push(key.to_string(), sample.bytes.clone());
         match rejected {
             None => *self.report.per_worker.entry(worker).or_default() += 1,
             Some(reason) => {
@@ -329,6 +451,40 @@ impl Run<'_> {
                 self.report.rejected.push(view);
             }
         }
+    }
+
+    /// A manifest on the session's own key: its own is ignored; a different one (forged by
+    /// another camera certificate) fails the session loudly, in every node.
+    async fn on_manifest(&mut self, sample: &Msg) {
+        let theirs = match decode_keyed(&sample.key, &sample.bytes) {
+            Ok((_, Inbound::Manifest(m))) => m,
+            Ok(_) | Err(_) => {
+                self.counters.incr(counters::BAD_OUTCOMES);
+                return;
+            }
+        };
+        if theirs == self.prepared.manifest || self.lifecycle.is_over() {
+            return;
+        }
+        self.counters.incr(counters::CONFLICTING_MANIFESTS);
+        let reason = format!(
+            "a second, different manifest under session {} (source {:?}, created_ns {}, {} objects): the session cannot be trusted",
+            self.sid,
+            theirs.source,
+            theirs.created_ns,
+            theirs.objects.len()
+        );
+        error!(session = %self.sid, "{reason}");
+        publish_error(
+            self.session,
+            &self.cell,
+            &self.sid,
+            ErrorCode::ConflictingManifest,
+            &reason,
+            self.counters,
+        )
+        .await;
+        self.lifecycle.fail(Failure::SessionError, reason);
     }
 
     fn on_tick(&mut self) -> Result<(), EdgeError> {
@@ -347,53 +503,31 @@ impl Run<'_> {
                 attempt = l.attempt,
                 "no answer in time; re-dispatching"
             );
+            if l.benched {
+                self.counters.incr(counters::WORKERS_BENCHED);
+                warn!(
+                    worker = l.worker,
+                    "worker taken out of dispatch: its frames time out without an answer"
+                );
+            }
         }
         Ok(())
     }
 
-    /// A sample on the session's decision or error key, or an arm's status: it moves the
-    /// session on only if it decodes, validates and is about this session.
-    fn on_outcome(&mut self, key: &str, bytes: &[u8]) {
-        on_outcome(&mut self.lifecycle, self.counters, key, bytes);
-    }
-
     /// Dispatches until every frame is acknowledged (or the session ends before that: a
     /// session error).
-    async fn dispatch(&mut self, subs: &Subscriptions) -> Result<(), EdgeError> {
+    async fn dispatch(&mut self, subs: &mut Subscriptions) -> Result<(), EdgeError> {
         let mut tick = tokio::time::interval(TICK);
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         while !self.dispatcher.is_done() && !self.lifecycle.is_over() {
             self.send_assigned().await?;
-            tokio::select! {
-                token = subs.workers.recv_async() => {
-                    let Ok(token) = token else { break };
-                    self.on_worker_token(&token);
+            match self.next_event(subs, &mut tick).await {
+                Event::Tick => self.on_tick()?,
+                event => {
+                    if !self.handle(event).await {
+                        break;
+                    }
                 }
-                s = subs.features.recv_async() => {
-                    let Ok(s) = s else { break };
-                    self.on_result(&s);
-                }
-                s = subs.rejected.recv_async() => {
-                    let Ok(s) = s else { break };
-                    self.on_result(&s);
-                }
-                s = subs.decisions.recv_async() => {
-                    let Ok(s) = s else { break };
-                    self.on_outcome(s.key_expr().as_str(), &s.payload().to_bytes());
-                }
-                s = subs.errors.recv_async() => {
-                    let Ok(s) = s else { break };
-                    self.on_outcome(s.key_expr().as_str(), &s.payload().to_bytes());
-                }
-                s = subs.arm.recv_async() => {
-                    let Ok(s) = s else { break };
-                    self.on_outcome(s.key_expr().as_str(), &s.payload().to_bytes());
-                }
-                q = subs.state.recv_async() => {
-                    let Ok(q) = q else { break };
-                    answer_query(&q, &self.store, self.prepared, self.counters, &mut self.report).await;
-                }
-                _ = tick.tick() => self.on_tick()?,
             }
         }
         Ok(())
@@ -402,7 +536,7 @@ impl Run<'_> {
     /// Follows the session to its end, serving its state meanwhile: up to `decision_wait` for
     /// the decision, then up to `execution_wait` (from the decision) for the arm's end, asking
     /// the cell every `query_interval`, on `clock`'s monotonic time.
-    async fn await_end(&mut self, subs: &Subscriptions, waits: &Waits, clock: &SharedClock) {
+    async fn await_end(&mut self, subs: &mut Subscriptions, waits: &Waits, clock: &SharedClock) {
         let mut tick = tokio::time::interval(TICK);
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         let start = clock.monotonic();
@@ -410,29 +544,8 @@ impl Run<'_> {
         let mut execution_deadline = None;
         let mut next_ask = start + waits.query_interval;
         while !self.lifecycle.is_over() {
-            tokio::select! {
-                s = subs.decisions.recv_async() => {
-                    let Ok(s) = s else { break };
-                    self.on_outcome(s.key_expr().as_str(), &s.payload().to_bytes());
-                }
-                s = subs.errors.recv_async() => {
-                    let Ok(s) = s else { break };
-                    self.on_outcome(s.key_expr().as_str(), &s.payload().to_bytes());
-                }
-                s = subs.arm.recv_async() => {
-                    let Ok(s) = s else { break };
-                    self.on_outcome(s.key_expr().as_str(), &s.payload().to_bytes());
-                }
-                item = self.asker.rx.recv() => {
-                    if let Some((key, bytes)) = item {
-                        self.on_outcome(&key, &bytes);
-                    }
-                }
-                q = subs.state.recv_async() => {
-                    let Ok(q) = q else { break };
-                    answer_query(&q, &self.store, self.prepared, self.counters, &mut self.report).await;
-                }
-                _ = tick.tick() => {
+            match self.next_event(subs, &mut tick).await {
+                Event::Tick => {
                     let now = clock.monotonic();
                     if self.lifecycle.decided() {
                         let deadline = *execution_deadline.get_or_insert(now + waits.execution);
@@ -448,168 +561,12 @@ impl Run<'_> {
                         self.asker.ask(!self.lifecycle.decided());
                     }
                 }
-            }
-        }
-    }
-}
-
-/// Applies one (key, payload) of the session's outcome channels to its lifecycle.
-fn on_outcome(lifecycle: &mut Lifecycle, counters: &Counters, key: &str, bytes: &[u8]) {
-    match decode_keyed(key, bytes) {
-        Ok((_, message)) => {
-            if lifecycle.on_message(&message) {
-                match lifecycle.end() {
-                    Some(end) if end.outcome == Outcome::Executed => {
-                        info!(session = lifecycle.session(), "session executed");
-                    }
-                    Some(end) => {
-                        warn!(
-                            session = lifecycle.session(),
-                            "session failed: {}", end.reason
-                        );
-                    }
-                    None => {
-                        info!(session = lifecycle.session(), phase = ?lifecycle.phase(), "session moved on")
+                event => {
+                    if !self.handle(event).await {
+                        break;
                     }
                 }
             }
-        }
-        Err(e) => {
-            counters.incr(counters::BAD_OUTCOMES);
-            warn!("undecodable sample on {key}, ignored: {e}");
-        }
-    }
-}
-
-/// camera-edge's deadlines after the last acknowledgement.
-struct Waits {
-    decision: Duration,
-    execution: Duration,
-    query_interval: Duration,
-}
-
-impl Waits {
-    fn of(config: &CameraConfig) -> Self {
-        Waits {
-            decision: Duration::from_millis(config.decision_wait_ms),
-            execution: Duration::from_millis(config.execution_wait_ms),
-            query_interval: Duration::from_millis(config.query_interval_ms.max(1)),
-        }
-    }
-}
-
-/// Asks the cell for what a session's end may have been missed: consensus for its decision,
-/// the arm-bridges for its latest status. Answers come back on `rx` as (key, bytes), to go
-/// through the same checks as live messages.
-struct Asker {
-    session: Session,
-    decision: String,
-    arm: String,
-    timeout: Duration,
-    tx: mpsc::Sender<(String, Vec<u8>)>,
-    rx: mpsc::Receiver<(String, Vec<u8>)>,
-}
-
-impl Asker {
-    fn new(session: &Session, cell: &str, sid: &str, timeout: Duration) -> Self {
-        let (tx, rx) = mpsc::channel(64);
-        let [decision, _] = select::session_outcome(cell, sid);
-        Asker {
-            session: session.clone(),
-            decision,
-            arm: format!("{}?session={sid}", select::arm_status(cell)),
-            timeout,
-            tx,
-            rx,
-        }
-    }
-
-    /// Sends the queries (the decision's only when `decision`), off this task.
-    fn ask(&self, decision: bool) {
-        if decision {
-            self.query(self.decision.clone());
-        }
-        self.query(self.arm.clone());
-    }
-
-    fn query(&self, selector: String) {
-        use urs_bus::zenoh::query::{ConsolidationMode, QueryTarget};
-        use urs_bus::zenoh::sample::Locality;
-        let (session, timeout, tx) = (self.session.clone(), self.timeout, self.tx.clone());
-        tokio::spawn(async move {
-            let replies = match session
-                .get(&selector)
-                .target(QueryTarget::All)
-                .consolidation(ConsolidationMode::None)
-                // Not this node's own state queryable.
-                .allowed_destination(Locality::Remote)
-                .timeout(timeout)
-                .await
-            {
-                Ok(r) => r,
-                Err(e) => {
-                    debug!("query {selector}: {e}");
-                    return;
-                }
-            };
-            while let Ok(reply) = replies.recv_async().await {
-                if let Ok(sample) = reply.result() {
-                    let item = (
-                        sample.key_expr().to_string(),
-                        sample.payload().to_bytes().to_vec(),
-                    );
-                    if tx.send(item).await.is_err() {
-                        return;
-                    }
-                }
-            }
-        });
-    }
-}
-
-/// Publishes the error that tells every node a session failed at camera-edge.
-async fn publish_error(
-    session: &Session,
-    cell: &str,
-    sid: &str,
-    code: ErrorCode,
-    reason: &str,
-    counters: &Counters,
-) -> bool {
-    let key = Key::SessionError {
-        cell: cell.to_string(),
-        session: sid.to_string(),
-    };
-    let error = SessionError {
-        session: sid.to_string(),
-        cell: cell.to_string(),
-        stage: STAGE.into(),
-        code,
-        reason: reason.to_string(),
-        missing: Vec::new(),
-    };
-    match publish_with_retry(session, &key, &error, counters).await {
-        Ok(()) => true,
-        Err(e) => {
-            error!(
-                session = sid,
-                "the session's error could not be published: {e}"
-            );
-            false
-        }
-    }
-}
-
-/// Closes a session's record (if it has one); a failure to is logged (the next start would
-/// find the session open and ask the cell for its end again).
-fn close_record(record: Option<OpenRecord>) {
-    if let Some(r) = record {
-        let sid = r.session.session.clone();
-        if let Err(e) = r.close() {
-            error!(
-                session = sid,
-                "the session's open record could not be removed: {e}"
-            );
         }
     }
 }
@@ -636,7 +593,8 @@ pub async fn run_session_with_clock(
     let manifest = &prepared.manifest;
     let cell = manifest.cell.clone();
     let sid = manifest.session.clone();
-    let subs = subscribe(session, &cell, &sid).await?;
+    let views: BTreeSet<ViewRef> = prepared.frames.keys().copied().collect();
+    let mut subs = subscribe(session, &cell, &sid, views, counters).await?;
     let manifest_key = Key::Manifest {
         cell: cell.clone(),
         session: sid.clone(),
@@ -699,9 +657,9 @@ pub async fn run_session_with_clock(
         },
         lifecycle: Lifecycle::announced(&sid)
             .of_manifest(manifest.created_ns, manifest.objects.len()),
-        asker: Asker::new(session, &cell, &sid, waits.query_interval),
+        asker: Asker::new(session, &cell, &sid, waits.query_interval, counters),
     };
-    if let Err(e) = run.dispatch(&subs).await {
+    if let Err(e) = run.dispatch(&mut subs).await {
         // The session cannot go on: every node hears it failed here.
         let reason = format!("dispatch gave up: {e}");
         publish_error(session, &cell, &sid, ErrorCode::Timeout, &reason, counters).await;
@@ -713,7 +671,7 @@ pub async fn run_session_with_clock(
         run.lifecycle.featured();
         info!(session = %sid, frames = run.report.frames, sent = run.report.frames_sent, "every frame acknowledged");
         if config.decision_wait_ms > 0 {
-            run.await_end(&subs, &waits, &clock).await;
+            run.await_end(&mut subs, &waits, &clock).await;
         } else {
             run.lifecycle.fail(
                 Failure::Timeout,
@@ -741,143 +699,4 @@ pub async fn run_session_with_clock(
     }
     close_record(record);
     Ok(run.report)
-}
-
-/// Settles the sessions of `config.cell` a dead camera-edge left open in `config.state_dir`
-/// (nothing without one): each is asked for its end (consensus's decision, the arm-bridges'
-/// latest status), a few times, `query_interval_ms` apart. One the arm-bridge completed is
-/// executed (it is not run again); one that is decided and still executing is followed up to
-/// `execution_wait_ms`; any other is failed loudly: a `SessionError` (stage `camera-edge`, code
-/// `timeout`, reason [`RESTARTED`]) goes out for every node to see, and the log says so.
-/// Camera-edge fails rather than resumes them: their frames were only in the dead process's
-/// memory (a camera's captures cannot be taken again as they were), and a failed session is
-/// simply run again.
-pub async fn recover_open_sessions(
-    session: &Session,
-    config: &CameraConfig,
-    counters: &Counters,
-    clock: &SharedClock,
-) -> Result<(Vec<Recovered>, SettledRecords), EdgeError> {
-    let records = SettledRecords::default();
-    let Some(dir) = &config.state_dir else {
-        return Ok((Vec::new(), records));
-    };
-    let orphans = StateDir::new(dir)
-        .orphans(&config.cell)
-        .map_err(EdgeError::State)?;
-    let waits = Waits::of(config);
-    let mut settled = Vec::new();
-    for record in orphans {
-        let sid = record.session.session.clone();
-        warn!(
-            session = sid,
-            pid = record.session.pid,
-            "a session left open by a camera-edge that died; asking the cell for its end"
-        );
-        let end = settle(session, &config.cell, &sid, &waits, counters, clock).await?;
-        let mut recovered = Recovered {
-            session: sid.clone(),
-            outcome: end.outcome,
-            failure: end.failure,
-            reason: end.reason.clone(),
-            error_published: false,
-        };
-        if end.outcome == Outcome::Executed {
-            info!(
-                session = sid,
-                "the session left open was executed meanwhile"
-            );
-        } else {
-            let reason = if end.reason.is_empty() {
-                RESTARTED.to_string()
-            } else {
-                format!("{RESTARTED} ({})", end.reason)
-            };
-            recovered.error_published = publish_error(
-                session,
-                &config.cell,
-                &sid,
-                ErrorCode::Timeout,
-                &reason,
-                counters,
-            )
-            .await;
-            error!(session = sid, "session failed: {reason}");
-            recovered.failure = Some(Failure::Restarted);
-            recovered.reason = reason;
-        }
-        // Removed once the report naming it is out, not now: see `DispatchReport::close_settled`.
-        records.push(record);
-        settled.push(recovered);
-    }
-    Ok((settled, records))
-}
-
-/// How many times a restarted camera-edge asks for an open session's end before it fails it.
-const RECOVERY_ASKS: u32 = 3;
-
-/// Asks the cell for one session's end (live messages heard meanwhile count too).
-async fn settle(
-    session: &Session,
-    cell: &str,
-    sid: &str,
-    waits: &Waits,
-    counters: &Counters,
-    clock: &SharedClock,
-) -> Result<End, EdgeError> {
-    let [decision_key, error_key] = select::session_outcome(cell, sid);
-    let decisions = subscriber(session, &decision_key).await?;
-    let errors = subscriber(session, &error_key).await?;
-    let arm = subscriber(session, &select::arm_status(cell)).await?;
-    let mut asker = Asker::new(session, cell, sid, waits.query_interval);
-    let mut lifecycle = Lifecycle::announced(sid);
-    let mut tick = tokio::time::interval(TICK);
-    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    let start = clock.monotonic();
-    let mut asked = 0u32;
-    let mut next_ask = start;
-    let mut execution_deadline = None;
-    while !lifecycle.is_over() {
-        tokio::select! {
-            s = decisions.recv_async() => {
-                let Ok(s) = s else { break };
-                on_outcome(&mut lifecycle, counters, s.key_expr().as_str(), &s.payload().to_bytes());
-            }
-            s = errors.recv_async() => {
-                let Ok(s) = s else { break };
-                on_outcome(&mut lifecycle, counters, s.key_expr().as_str(), &s.payload().to_bytes());
-            }
-            s = arm.recv_async() => {
-                let Ok(s) = s else { break };
-                on_outcome(&mut lifecycle, counters, s.key_expr().as_str(), &s.payload().to_bytes());
-            }
-            item = asker.rx.recv() => {
-                if let Some((key, bytes)) = item {
-                    on_outcome(&mut lifecycle, counters, &key, &bytes);
-                }
-            }
-            _ = tick.tick() => {
-                let now = clock.monotonic();
-                if lifecycle.decided() {
-                    // Decided and being executed: followed to its end.
-                    let deadline = *execution_deadline.get_or_insert(now + waits.execution);
-                    if now >= deadline {
-                        lifecycle.time_out(waits.execution.as_millis() as u64);
-                    }
-                } else if asked >= RECOVERY_ASKS && now >= next_ask {
-                    lifecycle.fail(Failure::Restarted, String::new());
-                }
-                if now >= next_ask && !lifecycle.is_over() {
-                    next_ask = now + waits.query_interval;
-                    asked += 1;
-                    counters.incr(counters::END_QUERIES);
-                    asker.ask(!lifecycle.decided());
-                }
-            }
-        }
-    }
-    Ok(lifecycle
-        .end()
-        .cloned()
-        .unwrap_or_else(|| End::failed(Failure::Restarted, String::new())))
 }

@@ -21,6 +21,98 @@ use urs_vision::{SourceObject, ViewImage};
 
 use crate::EdgeError;
 
+/// Why the arm-mounted plan, or one of its views, failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ViewpointError {
+    /// The viewpoints file cannot be read.
+    #[error("viewpoints {}: {source}", .path.display())]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// What reading said.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The viewpoints file is not a plan.
+    #[error("viewpoints {}: {source}", .path.display())]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// What parsing said.
+        #[source]
+        source: serde_json::Error,
+    },
+    /// The plan's arm id is not a valid key segment.
+    #[error("viewpoints: arm id: {0}")]
+    ArmId(#[source] urs_protocol::KeyError),
+    /// The plan lists no object.
+    #[error("no objects: list where each object lies")]
+    NoObjects,
+    /// The plan lists no viewpoint, or more than the protocol allows.
+    #[error("{count} viewpoints (1 to {max} allowed)")]
+    ViewpointCount {
+        /// Viewpoints listed.
+        count: usize,
+        /// [`urs_protocol::limits::MAX_VIEWS`].
+        max: u32,
+    },
+    /// An object's pose is unusable.
+    #[error("{0}")]
+    ObjectPose(String),
+    /// A viewpoint has a value that is not a finite number.
+    #[error("viewpoint {0} has a value that is not a finite number")]
+    NotFinite(usize),
+    /// The view request could not be encoded.
+    #[error("view request: {0}")]
+    Encode(#[source] urs_protocol::ProtocolError),
+    /// Zenoh refused the query.
+    #[error("query {key}: {source}")]
+    Query {
+        /// The arm's view key.
+        key: String,
+        /// Zenoh's error.
+        #[source]
+        source: urs_bus::zenoh::Error,
+    },
+    /// The arm did not answer in time.
+    #[error(
+        "arm {arm} did not answer on {key} within {timeout_ms} ms (is its arm-bridge running?)"
+    )]
+    NoAnswer {
+        /// The arm.
+        arm: String,
+        /// The arm's view key.
+        key: String,
+        /// The timeout.
+        timeout_ms: u64,
+    },
+    /// The reply is not a view reply.
+    #[error("a {0:?} in reply to a view request")]
+    WrongReply(urs_protocol::MessageKind),
+    /// The reply does not decode (or disagrees with its key).
+    #[error("malformed view reply: {0}")]
+    Malformed(#[source] urs_protocol::InboundError),
+    /// The arm answered with an error.
+    #[error("arm {arm} answered with an error: {reason}")]
+    ErrorReply {
+        /// The arm.
+        arm: String,
+        /// Its error's payload, as text.
+        reason: String,
+    },
+    /// The arm refused the viewpoint.
+    #[error("the arm refused the viewpoint: {0}")]
+    Refused(String),
+    /// No view of an object could be taken.
+    #[error("object {object}: no view could be taken ({reasons})")]
+    NoView {
+        /// The object.
+        object: usize,
+        /// Each view's reason.
+        reasons: String,
+    },
+}
+
 /// One viewpoint, relative to the object: the camera above it, looking down.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -83,43 +175,44 @@ impl Default for ViewpointPlan {
 
 impl ViewpointPlan {
     /// Reads and checks a viewpoints file.
-    pub fn load(path: &Path) -> Result<Self, EdgeError> {
-        let bad = |reason: String| EdgeError::Viewpoints {
+    pub fn load(path: &Path) -> Result<Self, ViewpointError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ViewpointError::Read {
             path: path.to_path_buf(),
-            reason,
-        };
-        let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
-        let plan: ViewpointPlan = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
-        plan.check().map_err(bad)?;
+            source,
+        })?;
+        let plan: ViewpointPlan =
+            serde_json::from_str(&text).map_err(|source| ViewpointError::Parse {
+                path: path.to_path_buf(),
+                source,
+            })?;
+        plan.check()?;
         Ok(plan)
     }
 
     /// Checks the plan's values.
-    pub fn check(&self) -> Result<(), String> {
-        urs_protocol::keys::validate_id("arm", &self.arm).map_err(|e| e.to_string())?;
+    pub fn check(&self) -> Result<(), ViewpointError> {
+        urs_protocol::keys::validate_id("arm", &self.arm).map_err(ViewpointError::ArmId)?;
         if self.objects.is_empty() {
-            return Err("no objects: list where each object lies".into());
+            return Err(ViewpointError::NoObjects);
         }
         if self.viewpoints.is_empty()
             || self.viewpoints.len() > urs_protocol::limits::MAX_VIEWS as usize
         {
-            return Err(format!(
-                "{} viewpoints (1 to {} allowed)",
-                self.viewpoints.len(),
-                urs_protocol::limits::MAX_VIEWS
-            ));
+            return Err(ViewpointError::ViewpointCount {
+                count: self.viewpoints.len(),
+                max: urs_protocol::limits::MAX_VIEWS,
+            });
         }
         for (i, o) in self.objects.iter().enumerate() {
-            o.check(&format!("object {i}"))?;
+            o.check(&format!("object {i}"))
+                .map_err(ViewpointError::ObjectPose)?;
         }
         for (i, v) in self.viewpoints.iter().enumerate() {
             if ![v.dx_m, v.dy_m, v.height_m, v.yaw_rad]
                 .iter()
                 .all(|x| x.is_finite())
             {
-                return Err(format!(
-                    "viewpoint {i} has a value that is not a finite number"
-                ));
+                return Err(ViewpointError::NotFinite(i));
             }
         }
         Ok(())
@@ -161,36 +254,36 @@ pub async fn request_view(
     cell: &str,
     request: &ViewRequest,
     timeout: Duration,
-) -> Result<ViewReply, String> {
+) -> Result<ViewReply, ViewpointError> {
     let key = select::arm_view(cell, &request.arm);
-    let payload = encode(request).map_err(|e| e.to_string())?;
+    let payload = encode(request).map_err(ViewpointError::Encode)?;
     let replies = session
         .get(&key)
         .payload(payload)
         .timeout(timeout)
         .await
-        .map_err(|e| format!("query {key}: {e}"))?;
+        .map_err(|source| ViewpointError::Query {
+            key: key.clone(),
+            source,
+        })?;
     match tokio::time::timeout(timeout, replies.recv_async()).await {
-        Err(_) | Ok(Err(_)) => Err(format!(
-            "arm {} did not answer on {key} within {} ms (is its arm-bridge running?)",
-            request.arm,
-            timeout.as_millis()
-        )),
+        Err(_) | Ok(Err(_)) => Err(ViewpointError::NoAnswer {
+            arm: request.arm.clone(),
+            key,
+            timeout_ms: timeout.as_millis() as u64,
+        }),
         Ok(Ok(reply)) => match reply.result() {
             Ok(sample) => {
                 match decode_keyed(sample.key_expr().as_str(), &sample.payload().to_bytes()) {
                     Ok((_, Inbound::ViewReply(r))) => Ok(r),
-                    Ok((_, other)) => {
-                        Err(format!("a {:?} in reply to a view request", other.kind()))
-                    }
-                    Err(e) => Err(format!("malformed view reply: {e}")),
+                    Ok((_, other)) => Err(ViewpointError::WrongReply(other.kind())),
+                    Err(e) => Err(ViewpointError::Malformed(e)),
                 }
             }
-            Err(e) => Err(format!(
-                "arm {} answered with an error: {}",
-                request.arm,
-                String::from_utf8_lossy(&e.payload().to_bytes())
-            )),
+            Err(e) => Err(ViewpointError::ErrorReply {
+                arm: request.arm.clone(),
+                reason: String::from_utf8_lossy(&e.payload().to_bytes()).into_owned(),
+            }),
         },
     }
 }
@@ -260,7 +353,7 @@ pub async fn capture_views(
     jpeg_quality: u8,
     counters: &Counters,
 ) -> Result<ArmMountedCapture, EdgeError> {
-    plan.check().map_err(EdgeError::Session)?;
+    plan.check()?;
     let timeout = Duration::from_millis(plan.timeout_ms.max(1));
     let mut objects = Vec::with_capacity(plan.objects.len());
     let mut failed = Vec::new();
@@ -276,8 +369,8 @@ pub async fn capture_views(
             };
             let reached = match request_view(session, cell, &request, timeout).await {
                 Ok(r) if r.reached => Ok(r),
-                Ok(r) => Err(format!("the arm refused the viewpoint: {}", r.reason)),
-                Err(e) => Err(e),
+                Ok(r) => Err(ViewpointError::Refused(r.reason).to_string()),
+                Err(e) => Err(e.to_string()),
             };
             let view = match reached {
                 Ok(reply) => {
@@ -311,10 +404,11 @@ pub async fn capture_views(
                 .filter(|f| f.0 == o as u32)
                 .map(|f| format!("view {}: {}", f.1, f.2))
                 .collect();
-            return Err(EdgeError::Session(format!(
-                "object {o}: no view could be taken ({})",
-                reasons.join("; ")
-            )));
+            return Err(ViewpointError::NoView {
+                object: o,
+                reasons: reasons.join("; "),
+            }
+            .into());
         }
         objects.push(SourceObject {
             name: format!("object{o}"),
@@ -337,7 +431,7 @@ mod tests {
     fn defaults_and_checks() {
         let mut plan = ViewpointPlan::default();
         assert_eq!(plan.viewpoints.len(), 4);
-        assert!(plan.check().unwrap_err().contains("no objects"));
+        assert!(matches!(plan.check(), Err(ViewpointError::NoObjects)));
         plan.objects.push(Pose {
             x_m: 0.4,
             y_m: 0.1,
@@ -350,7 +444,7 @@ mod tests {
             (p.z_m - 0.30).abs() < 1e-12 && (p.yaw_rad - std::f64::consts::FRAC_PI_2).abs() < 1e-12
         );
         plan.viewpoints[0].height_m = f64::NAN;
-        assert!(plan.check().unwrap_err().contains("finite"));
+        assert!(matches!(plan.check(), Err(ViewpointError::NotFinite(0))));
         let parsed: ViewpointPlan = serde_json::from_str(
             r#"{"objects": [{"x_m": 0.4, "y_m": 0.0, "z_m": 0.0, "yaw_rad": 0.0}]}"#,
         )

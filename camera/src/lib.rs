@@ -128,9 +128,15 @@ pub enum CameraError {
     /// A located object has no pose on the table.
     #[error("pose of an object: {0}")]
     Calibration(#[from] CalibrationError),
-    /// The backend was left out of this build.
-    #[error("{0} cameras are not supported by this build (cargo feature `{0}` is off)")]
-    BackendDisabled(&'static str),
+    /// The driver `device` needs was left out of this build (its cargo feature is off, as it is
+    /// by default): the message says which feature to build with.
+    #[error("{}", disabled_message(feature, device))]
+    BackendDisabled {
+        /// The cargo feature to enable (`gige`, `v4l2`).
+        feature: &'static str,
+        /// The device asked for.
+        device: String,
+    },
 }
 
 /// How a camera is reached.
@@ -251,23 +257,89 @@ pub fn list_cameras() -> Vec<CameraInfo> {
     all
 }
 
+/// The driver [`open`] takes for `device`: a `/dev/video*` path is V4L2, an existing image file
+/// or folder is a [`FileCamera`], anything else (an Aravis device id, an IP address, or nothing:
+/// the first camera found) is GigE Vision.
+pub fn driver_for(device: &str) -> CameraKind {
+    if device.starts_with("/dev/video") {
+        CameraKind::V4l2
+    } else if !device.is_empty() && std::path::Path::new(device).exists() {
+        CameraKind::File
+    } else {
+        CameraKind::Gige
+    }
+}
+
+/// Whether this build has the driver `settings.device` needs ([`driver_for`]), without opening
+/// anything: [`CameraError::BackendDisabled`], naming the cargo feature to enable, when it does
+/// not. Nodes call it at start, so that a missing driver fails there and not mid-session.
+pub fn check_driver(settings: &CameraSettings) -> Result<CameraKind, CameraError> {
+    let device = settings.device.as_deref().unwrap_or("");
+    let kind = driver_for(device);
+    let built_in = match kind {
+        CameraKind::File => true,
+        CameraKind::V4l2 => cfg!(all(feature = "v4l2", target_os = "linux")),
+        CameraKind::Gige => cfg!(feature = "gige"),
+    };
+    if built_in {
+        return Ok(kind);
+    }
+    Err(CameraError::BackendDisabled {
+        feature: feature_of(kind),
+        device: device.to_string(),
+    })
+}
+
+/// The cargo feature of a driver that needs one.
+fn feature_of(kind: CameraKind) -> &'static str {
+    match kind {
+        CameraKind::V4l2 => "v4l2",
+        _ => "gige",
+    }
+}
+
+/// What [`CameraError::BackendDisabled`] says: the driver, the feature, what it needs.
+fn disabled_message(feature: &str, device: &str) -> String {
+    let (driver, needs) = match feature {
+        "v4l2" => ("V4L2", "Linux only"),
+        _ => (
+            "GigE Vision (Aravis)",
+            "needs libaravis-0.8: tools/aravis.sh or libaravis-dev",
+        ),
+    };
+    let mut msg = format!(
+        "camera {device:?} needs the {driver} driver, which is not built into this binary: \
+         rebuild with `--features {feature}` (`cargo build --release -p urs --features {feature}`; \
+         {needs})"
+    );
+    if feature == "gige" && !device.is_empty() {
+        msg.push_str(&format!(
+            "; {device:?} is no existing image file or folder, so it was taken for a GigE \
+             camera's id or address"
+        ));
+    }
+    msg
+}
+
 /// Opens the camera `settings.device` names: a `/dev/video*` path (V4L2), an existing image file
 /// or folder ([`FileCamera`]), else an Aravis device id or IP address (none: the first GigE camera).
+/// A driver left out of this build is [`CameraError::BackendDisabled`] ([`check_driver`]).
 pub fn open(settings: &CameraSettings) -> Result<Box<dyn Camera>, CameraError> {
+    let kind = check_driver(settings)?;
     let device = settings.device.as_deref().unwrap_or("");
-    if device.starts_with("/dev/video") {
+    match kind {
+        CameraKind::File => Ok(Box::new(FileCamera::open(device)?)),
         #[cfg(all(feature = "v4l2", target_os = "linux"))]
-        return Ok(Box::new(v4l2::V4l2Camera::open(settings)?));
-        #[cfg(not(all(feature = "v4l2", target_os = "linux")))]
-        return Err(CameraError::BackendDisabled("v4l2"));
+        CameraKind::V4l2 => Ok(Box::new(v4l2::V4l2Camera::open(settings)?)),
+        #[cfg(feature = "gige")]
+        CameraKind::Gige => Ok(Box::new(gige::GigeCamera::open(settings)?)),
+        // check_driver refused the drivers compiled out.
+        #[allow(unreachable_patterns)]
+        other => Err(CameraError::BackendDisabled {
+            feature: feature_of(other),
+            device: device.to_string(),
+        }),
     }
-    if !device.is_empty() && std::path::Path::new(device).exists() {
-        return Ok(Box::new(FileCamera::open(device)?));
-    }
-    #[cfg(feature = "gige")]
-    return Ok(Box::new(gige::GigeCamera::open(settings)?));
-    #[cfg(not(feature = "gige"))]
-    Err(CameraError::BackendDisabled("gige"))
 }
 
 /// The host's wall clock, nanoseconds since the Unix epoch (0 if the clock is before it).
@@ -276,4 +348,49 @@ pub(crate) fn now_ns() -> u64 {
         .duration_since(UNIX_EPOCH)
         .map(|d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
         .unwrap_or(0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn settings(device: &str) -> CameraSettings {
+        CameraSettings {
+            device: Some(device.into()),
+            ..CameraSettings::default()
+        }
+    }
+
+    #[test]
+    fn drivers_are_chosen_by_the_device() {
+        let dir = std::env::temp_dir().display().to_string();
+        assert_eq!(driver_for("/dev/video0"), CameraKind::V4l2);
+        assert_eq!(driver_for(&dir), CameraKind::File);
+        assert_eq!(driver_for("192.168.1.20"), CameraKind::Gige);
+        assert_eq!(driver_for(""), CameraKind::Gige);
+        // Image files need no driver, whatever the build.
+        assert_eq!(check_driver(&settings(&dir)).ok(), Some(CameraKind::File));
+    }
+
+    #[cfg(not(feature = "gige"))]
+    #[test]
+    fn a_gige_camera_without_the_driver_names_the_feature() {
+        let s = settings("Aravis-Fake-GV01");
+        let msg = check_driver(&s).map(|_| ()).unwrap_err().to_string();
+        assert!(msg.contains("`--features gige`"), "{msg}");
+        assert!(msg.contains("Aravis-Fake-GV01"), "{msg}");
+        assert!(msg.contains("libaravis"), "{msg}");
+        let opened = open(&s).map(|_| ()).unwrap_err().to_string();
+        assert_eq!(opened, msg);
+    }
+
+    #[cfg(not(all(feature = "v4l2", target_os = "linux")))]
+    #[test]
+    fn a_v4l2_camera_without_the_driver_names_the_feature() {
+        let msg = check_driver(&settings("/dev/video0"))
+            .map(|_| ())
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("`--features v4l2`"), "{msg}");
+    }
 }

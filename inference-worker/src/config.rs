@@ -36,6 +36,11 @@ pub struct WorkerConfig {
     /// How long to wait for camera-edge to send a damaged frame again, milliseconds; 0 rejects a
     /// damaged frame at once (default 1000).
     pub refetch_timeout_ms: u64,
+    /// Frames waiting for the network at most; more are shed, counted and logged (camera-edge
+    /// sends them again) (default 64).
+    pub queue_frames: usize,
+    /// Bytes of frames waiting for the network at most (default 128 MiB).
+    pub queue_bytes: usize,
 }
 
 impl Default for WorkerConfig {
@@ -52,6 +57,8 @@ impl Default for WorkerConfig {
             hold_ms: 20,
             synthetic_dim: 64,
             refetch_timeout_ms: 1000,
+            queue_frames: 64,
+            queue_bytes: 128 * 1024 * 1024,
         }
     }
 }

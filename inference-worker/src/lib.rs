@@ -10,25 +10,36 @@
 //! Configuration: `urs/<cell>/config/inference-worker/<worker>` ([`urs_protocol::NodeConfig`]), the
 //! [`WorkerConfig`] with the model's feature space and sha256 ([`urs_embed::WorkerEmbedding`]).
 //! A frame that arrives damaged (a message that does not decode, or an image that does not) is asked
-//! for once more from camera-edge's buffer, with a `get` on its own frame key, before it is rejected.
+//! for once more from camera-edge's buffer, with a `get` on its own frame key, before it is rejected;
+//! the re-fetch runs off the frame path, rate-limited per session ([`REFETCH_PER_SEC`]), and the
+//! frame queue is bounded in count and bytes, so garbage cannot stall the worker (see `intake`).
 
 pub mod config;
+mod intake;
 mod outbox;
+mod refetch;
 
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use tracing::{debug, info, warn};
 use urs_bus::zenoh::Session;
 use urs_bus::{BusError, Clock, Counters, Shutdown};
 use urs_embed::{Backend, EmbedError, EmbedInput};
 use urs_protocol::keys::select;
-use urs_protocol::{decode_keyed, Features, Frame, Inbound, InboundError, Key};
+use urs_protocol::{Features, Key};
 
 pub use config::{EffectiveConfig, WorkerConfig};
+pub use refetch::{REFETCH_BURST, REFETCH_PER_SEC};
+
+use intake::{Damaged, DamagedQueue, FrameQueue};
 use outbox::Outbox;
 
 /// The role this node announces its configuration under.
 pub const ROLE: &str = "inference-worker";
+
+/// Damaged frames waiting for the re-fetch task at most (each a key and a reason, or a frame
+/// whose image failed); more are shed.
+pub const MAX_DAMAGED_QUEUED: usize = 16;
 
 /// Errors of the inference worker.
 #[derive(Debug, thiserror::Error)]
@@ -59,17 +70,19 @@ pub mod counters {
     pub const BAD_KEY: &str = "frames_bad_key";
     /// Damaged frames camera-edge sent again on request.
     pub const REFETCHED: &str = "frames_refetched";
-}
-
-struct Job {
-    key: Key,
-    frame: Frame,
-    /// Already asked for again once: a second failure is final.
-    refetched: bool,
+    /// Frames shed because the frame queue was full (in count or bytes).
+    pub const FRAMES_SHED: &str = "frames_shed";
+    /// Damaged frames shed because the re-fetch task's queue was full.
+    pub const DAMAGED_SHED: &str = "damaged_frames_shed";
+    /// Damaged frames not asked for again: their session was over its re-fetch rate.
+    pub const REFETCH_LIMITED: &str = "refetches_rate_limited";
 }
 
 /// Runs a worker until `shutdown`: announces its configuration and itself, takes its frames,
-/// publishes features.
+/// publishes features. Frames are sorted as they arrive ([`intake`]): those that decode queue
+/// for the network (at most [`WorkerConfig::queue_frames`] and [`WorkerConfig::queue_bytes`]),
+/// damaged ones go to the re-fetch task, so garbage can neither stall the worker nor delay its
+/// stop: `shutdown` is honoured between batches and while one runs.
 pub async fn run(
     session: Session,
     config: WorkerConfig,
@@ -107,11 +120,39 @@ pub async fn run(
             })
         }
     };
+    let (frames, mut queue) =
+        FrameQueue::new(config.queue_frames, config.queue_bytes, counters.clone());
+    let (damaged, damaged_rx) = DamagedQueue::new(MAX_DAMAGED_QUEUED, counters.clone());
     let frames_key = select::frames_for_worker(&config.cell, &worker);
-    let subscriber = session
-        .declare_subscriber(&frames_key)
-        .await
-        .map_err(zerr("subscribe", frames_key.clone()))?;
+    let subscriber = {
+        let (frames, damaged, counters) = (frames.clone(), damaged.clone(), counters.clone());
+        session
+            .declare_subscriber(&frames_key)
+            .callback(move |sample| {
+                intake::on_sample(
+                    sample.key_expr().as_str(),
+                    &sample.payload().to_bytes(),
+                    &frames,
+                    &damaged,
+                    &counters,
+                )
+            })
+            .await
+            .map_err(zerr("subscribe", frames_key.clone()))?
+    };
+    let out = Outbox {
+        session: session.clone(),
+        worker: worker.clone(),
+        counters: counters.clone(),
+        refetch_timeout: std::time::Duration::from_millis(config.refetch_timeout_ms),
+    };
+    let refetcher = tokio::spawn(refetch::run(
+        damaged_rx,
+        out.clone(),
+        frames.clone(),
+        clock.clone(),
+        counters.clone(),
+    ));
     let token_key = Key::Worker {
         cell: config.cell.clone(),
         worker: worker.clone(),
@@ -126,145 +167,98 @@ pub async fn run(
         .map_err(zerr("liveliness token", token_key.clone()))?;
     info!(worker, model = %model_id, "inference worker ready on {frames_key}");
 
-    let out = Outbox {
-        session: &session,
-        worker: &worker,
-        counters: &counters,
-        refetch_timeout: Duration::from_millis(config.refetch_timeout_ms),
-    };
     let mut backend = Some(backend);
     let batch = config.batch.max(1);
-    loop {
+    'frames: loop {
         let first = tokio::select! {
             _ = shutdown.wait() => break,
-            s = subscriber.recv_async() => match s {
-                Ok(s) => s,
-                Err(_) => break,
+            j = queue.recv() => match j {
+                Some(j) => j,
+                None => break,
             },
         };
-        let mut samples = vec![first];
-        while samples.len() < batch {
-            match subscriber.try_recv() {
-                Ok(Some(s)) => samples.push(s),
-                _ => break,
+        let mut jobs = vec![first];
+        while jobs.len() < batch {
+            match queue.try_recv() {
+                Some(j) => jobs.push(j),
+                None => break,
             }
         }
-        let mut jobs = Vec::new();
-        for sample in samples {
-            let key_text = sample.key_expr().as_str();
-            let (key, reason) = match decode_keyed(key_text, &sample.payload().to_bytes()) {
-                Ok((key @ Key::Frame { .. }, Inbound::Frame(frame))) => {
-                    jobs.push(Job {
-                        key,
-                        frame,
-                        refetched: false,
-                    });
-                    continue;
-                }
-                Err(InboundError::Decode { source, .. }) => {
-                    (Key::parse(key_text), format!("malformed frame: {source}"))
-                }
-                Err(e @ InboundError::Mismatch { .. }) => (
-                    Key::parse(key_text),
-                    format!("frame contents do not match its key: {e}"),
-                ),
-                _ => {
-                    counters.incr(counters::BAD_KEY);
-                    warn!("ignoring a sample on {key_text}: not a frame key");
-                    continue;
-                }
-            };
-            let Ok(key @ Key::Frame { .. }) = key else {
-                counters.incr(counters::BAD_KEY);
-                continue;
-            };
-            counters.incr(counters::MALFORMED);
-            warn!("{reason} on {key_text}");
-            match out.refetch(&key).await {
-                Some(frame) => jobs.push(Job {
-                    key,
-                    frame,
-                    refetched: true,
-                }),
-                None => out.reject(&key, reason).await,
-            }
-        }
-        // A frame whose image fails is asked for again once; the copy runs in a second pass.
-        while !jobs.is_empty() {
-            let Some(mut emb) = backend.take() else {
-                break;
-            };
-            let started = Instant::now();
-            // Decoding and the network are CPU-bound: off the async runtime.
-            let (emb, done, results) = tokio::task::spawn_blocking(move || {
-                let images: Vec<EmbedInput<'_>> = jobs
-                    .iter()
-                    .map(|j| EmbedInput {
-                        data: j.frame.data.as_slice(),
-                        encoding: j.frame.encoding,
-                        roi: j.frame.roi,
-                    })
-                    .collect();
-                let results = emb.embed(&images);
-                (emb, jobs, results)
-            })
-            .await
-            .map_err(WorkerError::Task)?;
-            let per_frame_us = (started.elapsed().as_micros() as u64) / done.len().max(1) as u64;
-            backend = Some(emb);
-            let mut retry = Vec::new();
-            for (job, result) in done.into_iter().zip(results) {
-                match result {
-                    Ok(values) => {
-                        let features = Features {
-                            session: job.frame.session.clone(),
-                            object: job.frame.object,
-                            view: job.frame.view,
-                            model_id: model_id.clone(),
-                            model_sha256: model_sha256.clone(),
-                            dim: values.len() as u32,
-                            values,
-                            worker: worker.clone(),
-                            capture_ns: job.frame.capture_ns,
-                            compute_us: per_frame_us,
-                        };
-                        let key = Key::Features {
-                            cell: job.key.cell().to_string(),
-                            session: job.frame.session,
-                            object: job.frame.object,
-                            view: job.frame.view,
-                        };
-                        if out.publish(&key, &features).await {
-                            counters.incr(counters::FEATURES);
-                        }
+        let Some(mut emb) = backend.take() else {
+            break;
+        };
+        let started = Instant::now();
+        // Decoding and the network are CPU-bound: off the async runtime.
+        let task = tokio::task::spawn_blocking(move || {
+            let images: Vec<EmbedInput<'_>> = jobs
+                .iter()
+                .map(|j| EmbedInput {
+                    data: j.frame.data.as_slice(),
+                    encoding: j.frame.encoding,
+                    roi: j.frame.roi,
+                })
+                .collect();
+            let results = emb.embed(&images);
+            (emb, jobs, results)
+        });
+        let (emb, done, results) = tokio::select! {
+            // A stop does not wait for the batch (its thread finishes on its own).
+            _ = shutdown.wait() => break 'frames,
+            r = task => r.map_err(WorkerError::Task)?,
+        };
+        let per_frame_us = (started.elapsed().as_micros() as u64) / done.len().max(1) as u64;
+        backend = Some(emb);
+        for (job, result) in done.into_iter().zip(results) {
+            match result {
+                Ok(values) => {
+                    let features = Features {
+                        session: job.frame.session.clone(),
+                        object: job.frame.object,
+                        view: job.frame.view,
+                        model_id: model_id.clone(),
+                        model_sha256: model_sha256.clone(),
+                        dim: values.len() as u32,
+                        values,
+                        worker: worker.clone(),
+                        capture_ns: job.frame.capture_ns,
+                        compute_us: per_frame_us,
+                    };
+                    let key = Key::Features {
+                        cell: job.key.cell().to_string(),
+                        session: job.frame.session,
+                        object: job.frame.object,
+                        view: job.frame.view,
+                    };
+                    if out.publish(&key, &features).await {
+                        counters.incr(counters::FEATURES);
                     }
-                    Err(e) => {
-                        // Another copy only helps if it differs from the one that failed.
-                        if !job.refetched {
-                            if let Some(frame) = out.refetch(&job.key).await {
-                                if frame.data != job.frame.data
-                                    || frame.encoding != job.frame.encoding
-                                {
-                                    retry.push(Job {
-                                        key: job.key,
-                                        frame,
-                                        refetched: true,
-                                    });
-                                    continue;
-                                }
-                            }
-                        }
+                }
+                // Another copy only helps if it differs from the one that failed: asked for
+                // once, by the re-fetch task.
+                Err(e) if !job.refetched => {
+                    warn!("{}: {e}; asking camera-edge for it again", job.key);
+                    let d = Damaged {
+                        key: job.key.clone(),
+                        reason: urs_protocol::limits::clip_text(e.to_string()),
+                        failed_data: Some(job.frame.data),
+                    };
+                    if !damaged.offer(d) {
                         counters.incr(counters::REJECTED);
-                        warn!("rejecting {}: {e}", job.key);
                         out.reject(&job.key, e.to_string()).await;
                     }
                 }
+                Err(e) => {
+                    counters.incr(counters::REJECTED);
+                    warn!("rejecting {}: {e}", job.key);
+                    out.reject(&job.key, e.to_string()).await;
+                }
             }
-            jobs = retry;
         }
         debug!(now_ns = clock.now_ns(), "batch done");
     }
     drop(token);
+    drop(subscriber);
+    refetcher.abort();
     info!(worker, "inference worker stopped");
     Ok(())
 }

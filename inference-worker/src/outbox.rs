@@ -11,19 +11,20 @@ use urs_protocol::{decode_keyed, Frame, FrameRejected, Inbound, Key};
 use crate::counters;
 
 /// What the worker sends besides its features' computation: publishes, rejections, re-fetches.
-pub(crate) struct Outbox<'a> {
-    pub(crate) session: &'a Session,
-    pub(crate) worker: &'a str,
-    pub(crate) counters: &'a Counters,
+#[derive(Clone)]
+pub(crate) struct Outbox {
+    pub(crate) session: Session,
+    pub(crate) worker: String,
+    pub(crate) counters: Counters,
     pub(crate) refetch_timeout: Duration,
 }
 
-impl Outbox<'_> {
+impl Outbox {
     /// Publishes with the bus's retry policy; a message lost after every retry is logged (and
     /// counted by the bus) and the worker goes on with the next frame: camera-edge re-dispatches
     /// what is never answered.
     pub(crate) async fn publish<M: urs_protocol::Message>(&self, key: &Key, message: &M) -> bool {
-        match publish_with_retry(self.session, key, message, self.counters).await {
+        match publish_with_retry(&self.session, key, message, &self.counters).await {
             Ok(()) => true,
             Err(e) => {
                 error!("lost {key} after every retry: {e}");

@@ -7,6 +7,12 @@ use urs_protocol::{limits, ImageEncoding};
 /// Most bytes a decoder may allocate for one image (a 16384² RGBA image and its scratch).
 pub const MAX_DECODE_ALLOC: u64 = 512 * 1024 * 1024;
 
+/// Most pixels (width × height, from the header) an image may declare to be decoded: 25
+/// megapixels, about 75 MB of RGB8, more than a 20 MP industrial camera's 5472×3648. A small file
+/// that declares more (a PNG of 195 KB that inflates to 8192×8192, 67 Mpx) is refused from its
+/// header, before any pixel buffer is allocated.
+pub const MAX_DECODE_PIXELS: u64 = 25_000_000;
+
 /// Why encoded bytes give no image.
 #[derive(Debug, thiserror::Error)]
 pub enum DecodeError {
@@ -23,6 +29,21 @@ pub enum DecodeError {
         /// The decoder's error.
         #[source]
         source: image::ImageError,
+    },
+    /// The header declares more pixels than [`MAX_DECODE_PIXELS`]: refused before decoding.
+    #[error(
+        "cannot decode {}: the header declares {width}x{height} pixels, over the limit of {limit} pixels",
+        .encoding.as_str()
+    )]
+    TooManyPixels {
+        /// What the bytes were said to be.
+        encoding: ImageEncoding,
+        /// Declared width.
+        width: u32,
+        /// Declared height.
+        height: u32,
+        /// [`MAX_DECODE_PIXELS`].
+        limit: u64,
     },
 }
 
@@ -60,10 +81,20 @@ fn reader(data: &[u8], encoding: ImageEncoding) -> image::ImageReader<std::io::C
 }
 
 /// Decodes an encoded image to RGB8, refusing truncated JPEGs and images whose header declares a
-/// size over the protocol's limits (before any pixel buffer is allocated).
+/// size over the protocol's limits or more than [`MAX_DECODE_PIXELS`] pixels (both before any
+/// pixel buffer is allocated).
 pub fn decode_rgb(data: &[u8], encoding: ImageEncoding) -> Result<RgbImage, DecodeError> {
     if encoding == ImageEncoding::Jpeg && !has_jpeg_end_marker(data) {
         return Err(DecodeError::Truncated);
+    }
+    let (width, height) = header_size(data, encoding)?;
+    if u64::from(width) * u64::from(height) > MAX_DECODE_PIXELS {
+        return Err(DecodeError::TooManyPixels {
+            encoding,
+            width,
+            height,
+            limit: MAX_DECODE_PIXELS,
+        });
     }
     reader(data, encoding)
         .decode()
@@ -117,5 +148,31 @@ mod tests {
         let err = decode_rgb(b"not a png", ImageEncoding::Png).unwrap_err();
         assert!(err.to_string().starts_with("cannot decode png: "), "{err}");
         assert!(std::error::Error::source(&err).is_some());
+    }
+
+    /// A PNG bomb: 8192×8192 of one colour compresses to a few hundred KB; it is refused from its
+    /// header, fast and without allocating its 200 MB of pixels.
+    #[test]
+    fn an_image_declaring_too_many_pixels_is_refused_before_decoding() {
+        let img = image::GrayImage::new(8192, 8192);
+        let mut out = std::io::Cursor::new(Vec::new());
+        img.write_to(&mut out, ImageFormat::Png).unwrap();
+        let png = out.into_inner();
+        assert!(png.len() < 400_000, "{} bytes", png.len());
+        let started = std::time::Instant::now();
+        let err = decode_rgb(&png, ImageEncoding::Png).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                DecodeError::TooManyPixels {
+                    width: 8192,
+                    height: 8192,
+                    ..
+                }
+            ),
+            "{err}"
+        );
+        assert!(err.to_string().contains("8192x8192"), "{err}");
+        assert!(started.elapsed() < std::time::Duration::from_millis(200));
     }
 }

@@ -19,7 +19,7 @@ pub mod region;
 pub mod source;
 
 pub use calibration::{Calibration, CalibrationError, PointPair};
-pub use decode::{decode_rgb, header_size, image_format, DecodeError};
+pub use decode::{decode_rgb, header_size, image_format, DecodeError, MAX_DECODE_PIXELS};
 pub use locate::{
     locate, locate_all, median_background, object_region, object_regions, Background, LocateError,
     LocateParams, Located,
@@ -28,5 +28,5 @@ pub use object_box::object_box;
 pub use region::{crop_rgb, iou, square_region, RoiExt, CROP_MARGIN};
 pub use source::{
     bundled_sample_dir, fit_within, load_folder, read_view, Layout, SourceError, SourceObject,
-    UnknownName, ViewImage,
+    UnknownName, ViewImage, IMAGE_EXTENSIONS,
 };

@@ -31,13 +31,13 @@ pub enum SourceError {
     #[error("{} is not a folder", .0.display())]
     NotAFolder(PathBuf),
     /// The folder holds no object sub-folder with images.
-    #[error("{} holds no sub-folder with .jpg/.png images", .0.display())]
+    #[error("{} holds no sub-folder with images (.jpg/.png/.pgm/.ppm/.bmp/.tif/.webp)", .0.display())]
     NoImages(PathBuf),
     /// The tool layout was asked for, and the folder is not in it.
     #[error("{} is not in the tool layout (<class>/<i><j>.jpg)", .0.display())]
     NotToolLayout(PathBuf),
-    /// A file that is not a `.jpg`, `.jpeg` or `.png`.
-    #[error("{}: not a .jpg/.jpeg/.png file", .0.display())]
+    /// A file that is not one of [`IMAGE_EXTENSIONS`].
+    #[error("{}: not an image file (.jpg/.jpeg/.png/.pgm/.ppm/.pnm/.pbm/.bmp/.tif/.tiff/.webp)", .0.display())]
     NotAnImage(PathBuf),
     /// A file larger than a frame may carry.
     #[error("{}: {bytes} bytes, more than the {max} a frame may carry", .path.display())]
@@ -58,7 +58,8 @@ pub enum SourceError {
         #[source]
         source: DecodeError,
     },
-    /// Re-encoding a shrunk view failed.
+    /// Re-encoding a shrunk view failed, or a PGM/PPM/BMP/TIFF/WebP file could not be decoded
+    /// and re-encoded as PNG.
     #[error("{}: {source}", .path.display())]
     Encode {
         /// The file.
@@ -173,12 +174,33 @@ pub struct SourceObject {
     pub views: Vec<ViewImage>,
 }
 
+/// The file extensions a folder source reads (any case). JPEG and PNG are sent as they are; the
+/// others (PGM/PPM/PNM/PBM, BMP, TIFF, WebP) are decoded when read and sent as lossless PNG.
+pub const IMAGE_EXTENSIONS: [&str; 11] = [
+    "jpg", "jpeg", "png", "pgm", "ppm", "pnm", "pbm", "bmp", "tif", "tiff", "webp",
+];
+
+/// The `image` crate's format of an extension that is sent transcoded to PNG.
+fn transcoded_format(ext: &str) -> Option<image::ImageFormat> {
+    match ext {
+        "pgm" | "ppm" | "pnm" | "pbm" => Some(image::ImageFormat::Pnm),
+        "bmp" => Some(image::ImageFormat::Bmp),
+        "tif" | "tiff" => Some(image::ImageFormat::Tiff),
+        "webp" => Some(image::ImageFormat::WebP),
+        _ => None,
+    }
+}
+
+fn extension(path: &Path) -> Option<String> {
+    Some(path.extension()?.to_str()?.to_ascii_lowercase())
+}
+
 fn encoding_of(path: &Path) -> Option<ImageEncoding> {
-    let ext = path.extension()?.to_str()?.to_ascii_lowercase();
+    let ext = extension(path)?;
     match ext.as_str() {
         "jpg" | "jpeg" => Some(ImageEncoding::Jpeg),
         "png" => Some(ImageEncoding::Png),
-        _ => None,
+        other => transcoded_format(other).map(|_| ImageEncoding::Png),
     }
 }
 
@@ -228,7 +250,20 @@ pub fn read_view(path: &Path) -> Result<ViewImage, SourceError> {
             max: limits::MAX_IMAGE_BYTES,
         });
     }
-    let data = std::fs::read(path).map_err(io)?;
+    let mut data = std::fs::read(path).map_err(io)?;
+    if let Some(format) = extension(path).as_deref().and_then(transcoded_format) {
+        data = to_png(&data, format).map_err(|source| SourceError::Encode {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        if data.len() > limits::MAX_IMAGE_BYTES {
+            return Err(SourceError::TooLarge {
+                path: path.to_path_buf(),
+                bytes: data.len() as u64,
+                max: limits::MAX_IMAGE_BYTES,
+            });
+        }
+    }
     let (width, height) = header_size(&data, encoding).map_err(|source| SourceError::Decode {
         path: path.to_path_buf(),
         source,
@@ -240,6 +275,14 @@ pub fn read_view(path: &Path) -> Result<ViewImage, SourceError> {
         height,
         data,
     })
+}
+
+/// Decodes an image of `format` and encodes its RGB pixels as PNG.
+fn to_png(data: &[u8], format: image::ImageFormat) -> Result<Vec<u8>, image::ImageError> {
+    let rgb = image::load_from_memory_with_format(data, format)?.into_rgb8();
+    let mut out = Vec::new();
+    rgb.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)?;
+    Ok(out)
 }
 
 impl ViewImage {
@@ -390,5 +433,44 @@ mod tests {
         assert_eq!(tool_name(Path::new("a/104.jpg")), Some((10, 4)));
         assert_eq!(tool_name(Path::new("a/4.jpg")), None);
         assert_eq!(tool_name(Path::new("a/x4.jpg")), None);
+    }
+
+    #[test]
+    fn other_still_formats_are_read_as_png() {
+        let dir = std::env::temp_dir().join(format!("urs-vision-formats-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        // A 3x2 grey PGM (P5), the format face datasets ship in.
+        let pgm = dir.join("face.PGM");
+        let mut bytes = b"P5\n3 2\n255\n".to_vec();
+        bytes.extend_from_slice(&[0, 50, 100, 150, 200, 250]);
+        std::fs::write(&pgm, &bytes).unwrap();
+        let v = read_view(&pgm).unwrap();
+        assert_eq!((v.encoding, v.width, v.height), (ImageEncoding::Png, 3, 2));
+        let rgb = v.decode().unwrap();
+        assert_eq!(rgb.get_pixel(1, 0).0, [50, 50, 50]);
+        assert_eq!(rgb.get_pixel(2, 1).0, [250, 250, 250]);
+        // BMP, TIFF and WebP (lossless) through the image crate's own encoders.
+        let img =
+            image::RgbImage::from_fn(4, 3, |x, y| image::Rgb([x as u8 * 60, y as u8 * 80, 7]));
+        for (name, format) in [
+            ("a.bmp", image::ImageFormat::Bmp),
+            ("a.tif", image::ImageFormat::Tiff),
+            ("a.webp", image::ImageFormat::WebP),
+        ] {
+            let path = dir.join(name);
+            img.save_with_format(&path, format).unwrap();
+            let v = read_view(&path).unwrap();
+            assert_eq!(v.encoding, ImageEncoding::Png, "{name}");
+            assert_eq!(v.decode().unwrap(), img, "{name}");
+        }
+        // A broken PGM is a clear error, not a panic.
+        let bad = dir.join("bad.pgm");
+        std::fs::write(&bad, b"P5\n3 2\n255\n\x00").unwrap();
+        assert!(matches!(read_view(&bad), Err(SourceError::Encode { .. })));
+        assert!(matches!(
+            read_view(&dir.join("x.gif")),
+            Err(SourceError::NotAnImage(_))
+        ));
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

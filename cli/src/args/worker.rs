@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use clap::builder::{PossibleValuesParser, TypedValueParser};
-use urs_embed::{BackendKind, EmbedConfig};
+use urs_embed::{BackendKind, Device, EmbedConfig};
 use urs_inference_worker::WorkerConfig;
 
 /// Options of a worker.
@@ -37,6 +37,10 @@ pub struct WorkerArgs {
     /// ONNX Runtime intra-op threads.
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
+    /// Where the network runs: cpu, or cuda (ONNX Runtime's CUDA execution provider, from
+    /// `URS_GPU=1 tools/setup.sh`); without a usable GPU the worker fails at start.
+    #[arg(long, default_value_t = Device::Cpu, value_parser = device_parser())]
+    pub device: Device,
     /// Largest batch run through the network at once.
     #[arg(long, default_value_t = 4)]
     pub batch: usize,
@@ -56,6 +60,17 @@ pub struct WorkerArgs {
     /// damaged frame at once).
     #[arg(long, default_value_t = 1000)]
     pub refetch_timeout_ms: u64,
+    /// Frames waiting for the network at most; more are shed (counted, logged).
+    #[arg(long, default_value_t = 64)]
+    pub queue_frames: usize,
+    /// Bytes of frames waiting for the network at most.
+    #[arg(long, default_value_t = 128 * 1024 * 1024)]
+    pub queue_bytes: usize,
+}
+
+/// `--device`: one of [`Device::ALL`], listed in the help.
+fn device_parser() -> impl TypedValueParser<Value = Device> {
+    PossibleValuesParser::new(Device::ALL.map(Device::as_str)).try_map(|s| s.parse::<Device>())
 }
 
 /// `--backend`: one of [`BackendKind::ALL`], listed in the help.
@@ -80,6 +95,7 @@ impl WorkerArgs {
                 sqrt: self.sqrt,
                 l2: self.l2,
                 threads: self.threads,
+                device: self.device,
             },
             model_dir: self.model_dir,
             ort_lib: self.ort_lib,
@@ -89,6 +105,8 @@ impl WorkerArgs {
             hold_ms: self.hold_ms,
             synthetic_dim: self.synthetic_dim,
             refetch_timeout_ms: self.refetch_timeout_ms,
+            queue_frames: self.queue_frames,
+            queue_bytes: self.queue_bytes,
         })
     }
 }
@@ -120,6 +138,8 @@ mod tests {
             "false",
             "--threads",
             "3",
+            "--device",
+            "cuda",
             "--batch",
             "2",
             "--capacity",
@@ -150,6 +170,7 @@ mod tests {
                     sqrt: false,
                     l2: false,
                     threads: 3,
+                    device: Device::Cuda,
                 },
                 model_dir: Some("/m".into()),
                 ort_lib: Some("/o.so".into()),
@@ -159,6 +180,7 @@ mod tests {
                 hold_ms: 7,
                 synthetic_dim: 9,
                 refetch_timeout_ms: 0,
+                ..WorkerConfig::default()
             }
         );
         assert!(urs_bus::parse_args::<WorkerArgs>(&["--backend", "gpu"]).is_err());

@@ -1,0 +1,172 @@
+//! What camera-edge does with a session's end, shared by a running session
+//! ([`crate::session`]) and the recovery of one a dead camera-edge left open
+//! ([`crate::recovery`]): its deadlines, the questions it asks the cell (through
+//! [`urs_bus::query_remote`]), the messages that move a [`Lifecycle`] on, and the error it
+//! publishes when it gives a session up.
+
+use std::time::Duration;
+
+use tokio::sync::mpsc;
+use tracing::{error, info, warn};
+use urs_bus::zenoh::Session;
+use urs_bus::{publish_with_retry, Counters, QueryBounds};
+use urs_protocol::keys::select;
+use urs_protocol::{decode_keyed, ErrorCode, Inbound, Key, MessageKind, SessionError};
+
+use crate::config::CameraConfig;
+use crate::counters;
+use crate::lifecycle::{Lifecycle, Outcome};
+
+/// The stage camera-edge's session errors name.
+pub const STAGE: &str = "camera-edge";
+
+/// How often the session loops look at their timeouts.
+pub(crate) const TICK: Duration = Duration::from_millis(50);
+
+/// camera-edge's deadlines after the last acknowledgement.
+pub(crate) struct Waits {
+    pub(crate) decision: Duration,
+    pub(crate) execution: Duration,
+    pub(crate) query_interval: Duration,
+}
+
+impl Waits {
+    pub(crate) fn of(config: &CameraConfig) -> Self {
+        Waits {
+            decision: Duration::from_millis(config.decision_wait_ms),
+            execution: Duration::from_millis(config.execution_wait_ms),
+            query_interval: Duration::from_millis(config.query_interval_ms.max(1)),
+        }
+    }
+}
+
+/// Replies kept per question at most (a decision, arm statuses), and their bytes.
+const ASK_BOUNDS: (usize, usize) = (64, 4 << 20);
+
+/// Asks the cell for what a session's end may have been missed: consensus for its decision,
+/// the arm-bridges for its latest status. Answers come back on `rx`, decoded and checked by
+/// [`urs_bus::query_remote`], to go through the same rules as live messages.
+pub(crate) struct Asker {
+    session: Session,
+    decision: String,
+    arm: String,
+    timeout: Duration,
+    counters: Counters,
+    tx: mpsc::Sender<Inbound>,
+    pub(crate) rx: mpsc::Receiver<Inbound>,
+}
+
+impl Asker {
+    pub(crate) fn new(
+        session: &Session,
+        cell: &str,
+        sid: &str,
+        timeout: Duration,
+        counters: &Counters,
+    ) -> Self {
+        let (tx, rx) = mpsc::channel(ASK_BOUNDS.0);
+        let [decision, _] = select::session_outcome(cell, sid);
+        Asker {
+            session: session.clone(),
+            decision,
+            arm: format!("{}?session={sid}", select::arm_status(cell)),
+            timeout,
+            counters: counters.clone(),
+            tx,
+            rx,
+        }
+    }
+
+    /// Sends the queries (the decision's only when `decision`), off this task.
+    pub(crate) fn ask(&self, decision: bool) {
+        if decision {
+            self.query(self.decision.clone(), MessageKind::Decision);
+        }
+        self.query(self.arm.clone(), MessageKind::ArmStatus);
+    }
+
+    fn query(&self, selector: String, kind: MessageKind) {
+        let (session, tx, counters) =
+            (self.session.clone(), self.tx.clone(), self.counters.clone());
+        let bounds = QueryBounds {
+            timeout: self.timeout,
+            max_replies: ASK_BOUNDS.0,
+            max_bytes: ASK_BOUNDS.1,
+            // Not this node's own state queryable.
+            remote_only: true,
+        };
+        tokio::spawn(async move {
+            let got = urs_bus::query_remote(&session, &selector, &[kind], bounds, &counters).await;
+            for (_, message) in got.replies {
+                // Full: the loop is behind; what is dropped is asked again next interval.
+                if tx.try_send(message).is_err() {
+                    return;
+                }
+            }
+        });
+    }
+}
+
+/// Applies one decoded message of the session's outcome channels to its lifecycle.
+pub(crate) fn on_message(lifecycle: &mut Lifecycle, message: &Inbound) {
+    if lifecycle.on_message(message) {
+        match lifecycle.end() {
+            Some(end) if end.outcome == Outcome::Executed => {
+                info!(session = lifecycle.session(), "session executed");
+            }
+            Some(end) => {
+                warn!(
+                    session = lifecycle.session(),
+                    "session failed: {}", end.reason
+                );
+            }
+            None => {
+                info!(session = lifecycle.session(), phase = ?lifecycle.phase(), "session moved on")
+            }
+        }
+    }
+}
+
+/// Applies one (key, payload) of the session's outcome channels to its lifecycle.
+pub(crate) fn on_outcome(lifecycle: &mut Lifecycle, counters: &Counters, key: &str, bytes: &[u8]) {
+    match decode_keyed(key, bytes) {
+        Ok((_, message)) => on_message(lifecycle, &message),
+        Err(e) => {
+            counters.incr(counters::BAD_OUTCOMES);
+            warn!("undecodable sample on {key}, ignored: {e}");
+        }
+    }
+}
+
+/// Publishes the error that tells every node a session failed at camera-edge.
+pub(crate) async fn publish_error(
+    session: &Session,
+    cell: &str,
+    sid: &str,
+    code: ErrorCode,
+    reason: &str,
+    counters: &Counters,
+) -> bool {
+    let key = Key::SessionError {
+        cell: cell.to_string(),
+        session: sid.to_string(),
+    };
+    let error = SessionError {
+        session: sid.to_string(),
+        cell: cell.to_string(),
+        stage: STAGE.into(),
+        code,
+        reason: urs_protocol::limits::clip_text(reason.to_string()),
+        missing: Vec::new(),
+    };
+    match publish_with_retry(session, &key, &error, counters).await {
+        Ok(()) => true,
+        Err(e) => {
+            error!(
+                session = sid,
+                "the session's error could not be published: {e}"
+            );
+            false
+        }
+    }
+}

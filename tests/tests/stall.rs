@@ -1,0 +1,435 @@
+//! A peer with one legitimate certificate cannot stall the cell's edge (issue 14): each test runs
+//! a real session of a small cell under TLS and the generated ACL
+//! ([`urs_tests::attack_cell`]: router, arm-bridge, consensus, a synthetic worker `worker-1`,
+//! camera-edge `cam0`) while an attacker holding the camera's or another worker's certificate
+//! does one thing:
+//!
+//! - **garbage frames**: 400 tiny undecodable messages on `worker-1`'s frame keys. Before: each
+//!   one triggered a re-fetch with a 1 s timeout whose reply queued behind the garbage in the
+//!   worker's blocking 256-sample FIFO, so the worker stalled, every session it served failed,
+//!   and it ignored SIGINT. Now: the session completes, and the worker stops on SIGINT within a
+//!   second while the garbage keeps coming;
+//! - **forged rejections** for views the manifest lacks (as `worker-2`). Before: each counted
+//!   as an acknowledgement, so camera-edge stopped dispatching after a few frames and the session
+//!   never completed. Now: refused (counted), every frame is dispatched, the session executes;
+//! - **a ghost token** `urs/<cell>/worker/worker-2/4000000000` that never answers. Before: it
+//!   had the most free capacity, drew every frame, and got them back after each timeout until
+//!   camera-edge gave up. Now: its capacity is clamped, a worker that has not answered has at
+//!   most 4 frames in flight, and it is taken out of dispatch after its first timeouts;
+//! - **a silent worker** (capacity 8, takes its frames, never answers): taken out of dispatch
+//!   the same way, its frames go to `worker-1`, the session completes;
+//! - **a PNG bomb** (a ~200 KB PNG that declares 8192x8192) sent to a real ONNX worker. Before:
+//!   decoded (about 1 s and 390 MB) and embedded. Now: refused from its header in milliseconds,
+//!   with a rejection, and the worker's peak memory does not move.
+#![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
+
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use urs_bus::zenoh::Session;
+use urs_bus::{publish, publish_bytes};
+use urs_pki::Role;
+use urs_protocol::{Frame, FrameRejected, ImageEncoding, Key};
+use urs_tests::attack_cell::{vm_hwm_kib, AttackCell, CELL};
+use urs_tests::model_options;
+
+/// One cell at a time: the machine has two cores.
+static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
+/// How long a session of the small cell may take, attack included.
+const SESSION: Duration = Duration::from_secs(40);
+
+async fn finish(cell: &mut AttackCell) -> urs_tests::attack_cell::CameraRun {
+    // Waiting blocks: in place, so the attacker's tasks keep running on the other threads.
+    tokio::task::block_in_place(|| cell.finish_camera(SESSION))
+}
+
+fn assert_executed(cell: &AttackCell, run: &urs_tests::attack_cell::CameraRun, what: &str) {
+    assert!(
+        run.executed(),
+        "{what}: the session did not execute: {:?} {} after {:?}\n--- camera\n{}\n--- worker\n{}\n--- consensus\n{}",
+        run.status,
+        run.report,
+        run.elapsed,
+        cell.log_tail("camera", 30),
+        cell.log_tail("worker", 30),
+        cell.log_tail("consensus", 20),
+    );
+}
+
+/// Sends `n` tiny garbage messages on `worker`'s frame keys of session `sid` (real and
+/// made-up views), pausing 10 ms every 50.
+async fn garbage_frames(attacker: &Session, sid: &str, worker: &str, n: usize) {
+    for i in 0..n {
+        let key = Key::Frame {
+            cell: CELL.into(),
+            session: sid.into(),
+            worker: worker.into(),
+            object: (i % 6) as u32,
+            view: (i % 2) as u32,
+        };
+        publish_bytes(attacker, &key.to_string(), vec![i as u8; 1 + i % 7])
+            .await
+            .unwrap();
+        if i % 50 == 49 {
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn garbage_frames_neither_stall_the_worker_nor_delay_its_stop() {
+    let _serial = SERIAL.lock().await;
+    let mut cell = AttackCell::start("stall-garbage", &[]);
+    let attacker = cell.tls.client(CELL, Role::Camera, "cam0").await;
+    let sid = "g1";
+    cell.start_camera(sid, &[]);
+    // 400 during the session (it starts once the roles are up), then a steady trickle.
+    let started = Instant::now();
+    garbage_frames(&attacker, sid, "worker-1", 400).await;
+    let stop = Arc::new(AtomicBool::new(false));
+    let trickle = {
+        let (attacker, stop) = (attacker.clone(), stop.clone());
+        tokio::spawn(async move {
+            while !stop.load(Ordering::Relaxed) {
+                garbage_frames(&attacker, "g1", "worker-1", 50).await;
+            }
+        })
+    };
+    let run = finish(&mut cell).await;
+    assert_executed(&cell, &run, "400 garbage frames");
+    eprintln!(
+        "garbage frames: session executed in {:.1} s ({} frames sent)",
+        started.elapsed().as_secs_f64(),
+        run.report["frames_sent"]
+    );
+
+    // Under a flood of garbage, the worker stops on SIGINT within a second.
+    let flood = {
+        let attacker = attacker.clone();
+        tokio::spawn(async move {
+            loop {
+                garbage_frames(&attacker, "g2", "worker-1", 400).await;
+            }
+        })
+    };
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let t = Instant::now();
+    let status =
+        tokio::task::block_in_place(|| cell.proc("worker").interrupt(Duration::from_secs(5)));
+    let took = t.elapsed();
+    flood.abort();
+    stop.store(true, Ordering::Relaxed);
+    trickle.abort();
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "the worker did not stop on SIGINT under a flood: {status:?}\n{}",
+        cell.log_tail("worker", 20)
+    );
+    assert!(
+        took < Duration::from_secs(1),
+        "the worker took {took:?} to stop"
+    );
+    eprintln!(
+        "worker stopped on SIGINT under a flood in {} ms",
+        took.as_millis()
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn forged_rejections_for_views_the_manifest_lacks_are_no_acknowledgements() {
+    let _serial = SERIAL.lock().await;
+    let mut cell = AttackCell::start("stall-forged", &[]);
+    let attacker = cell.tls.client(CELL, Role::Worker, "worker-2").await;
+    let sid = "f1";
+    cell.start_camera(sid, &[]);
+    let stop = Arc::new(AtomicBool::new(false));
+    let sent = Arc::new(AtomicUsize::new(0));
+    let forger = {
+        let (attacker, stop, sent) = (attacker.clone(), stop.clone(), sent.clone());
+        tokio::spawn(async move {
+            // From before the manifest to the session's end: every forged view, again and again.
+            while !stop.load(Ordering::Relaxed) {
+                for object in 100..140u32 {
+                    for view in [0u32, 7] {
+                        let r = FrameRejected {
+                            session: "f1".into(),
+                            object,
+                            view,
+                            worker: "worker-1".into(),
+                            reason: "forged".into(),
+                        };
+                        let key = Key::FrameRejected {
+                            cell: CELL.into(),
+                            session: "f1".into(),
+                            object,
+                            view,
+                        };
+                        let _ = publish(&attacker, &key, &r).await;
+                        sent.fetch_add(1, Ordering::Relaxed);
+                    }
+                }
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        })
+    };
+    let run = finish(&mut cell).await;
+    stop.store(true, Ordering::Relaxed);
+    forger.abort();
+    assert_executed(&cell, &run, "forged rejections");
+    let views = 2 * cell.objects as u64;
+    assert!(
+        run.report["frames_sent"].as_u64().unwrap() >= views,
+        "every frame dispatched: {}",
+        run.report
+    );
+    assert_eq!(
+        run.report["rejected"],
+        serde_json::json!([]),
+        "{}",
+        run.report
+    );
+    eprintln!(
+        "forged rejections: {} sent, session executed in {:.1} s",
+        sent.load(Ordering::Relaxed),
+        run.elapsed.as_secs_f64()
+    );
+}
+
+/// What keeps the silent worker up: its frame subscription and its token.
+type Silent = (
+    urs_bus::zenoh::pubsub::Subscriber<()>,
+    urs_bus::zenoh::liveliness::LivelinessToken,
+);
+
+/// Declares `worker-2`'s token with `capacity` and counts the frames it is sent (it never
+/// answers).
+async fn silent_worker(attacker: &Session, capacity: u32) -> (Arc<AtomicUsize>, Silent) {
+    let frames = Arc::new(AtomicUsize::new(0));
+    let sub = {
+        let frames = frames.clone();
+        attacker
+            .declare_subscriber(format!("urs/{CELL}/session/*/frame/worker-2/*/*"))
+            .callback(move |_| {
+                frames.fetch_add(1, Ordering::Relaxed);
+            })
+            .await
+            .unwrap()
+    };
+    let token = attacker
+        .liveliness()
+        .declare_token(format!("urs/{CELL}/worker/worker-2/{capacity}"))
+        .await
+        .unwrap();
+    (frames, (sub, token))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_ghost_token_with_an_absurd_capacity_does_not_draw_the_frames() {
+    let _serial = SERIAL.lock().await;
+    let mut cell = AttackCell::start("stall-ghost", &[]);
+    let attacker = cell.tls.client(CELL, Role::Worker, "worker-2").await;
+    let (drawn, _ghost) = silent_worker(&attacker, 4_000_000_000).await;
+    cell.start_camera("h1", &["--ack-timeout-ms", "1500"]);
+    let run = finish(&mut cell).await;
+    assert_executed(&cell, &run, "a ghost token");
+    let drawn = drawn.load(Ordering::Relaxed);
+    let views = 2 * cell.objects;
+    assert!(
+        drawn <= urs_camera_edge::dispatch::PROBATION_FRAMES as usize && drawn < views,
+        "the ghost drew {drawn} of {views} frames"
+    );
+    assert!(
+        cell.tls.log("camera").contains("taken out of dispatch"),
+        "the ghost is benched"
+    );
+    eprintln!(
+        "ghost token: drew {drawn} of {views} frames; session executed in {:.1} s",
+        run.elapsed.as_secs_f64()
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_silent_worker_is_taken_out_of_dispatch() {
+    let _serial = SERIAL.lock().await;
+    let mut cell = AttackCell::start("stall-silent", &[]);
+    let attacker = cell.tls.client(CELL, Role::Worker, "worker-2").await;
+    let (drawn, _silent) = silent_worker(&attacker, 8).await;
+    cell.start_camera("q1", &["--ack-timeout-ms", "1500"]);
+    let run = finish(&mut cell).await;
+    assert_executed(&cell, &run, "a silent worker");
+    let log = cell.tls.log("camera");
+    assert!(
+        log.contains("worker taken out of dispatch") && log.contains("worker-2"),
+        "the silent worker is benched:\n{}",
+        cell.log_tail("camera", 30)
+    );
+    let per_worker = &run.report["per_worker"];
+    assert!(per_worker.get("worker-2").is_none(), "{per_worker}");
+    eprintln!(
+        "silent worker: took {} frames, benched; session executed in {:.1} s",
+        drawn.load(Ordering::Relaxed),
+        run.elapsed.as_secs_f64()
+    );
+}
+
+/// A PNG of `side`x`side` grey pixels (a few hundred KB for 8192).
+fn png_bomb(side: u32) -> Vec<u8> {
+    let img = image::GrayImage::new(side, side);
+    let mut out = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut out, image::ImageFormat::Png).unwrap();
+    out.into_inner()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_png_bomb_is_refused_fast_and_the_workers_memory_stays_flat() {
+    let Some(model) = model_options() else { return };
+    let _serial = SERIAL.lock().await;
+    let tls =
+        urs_tests::tls::TlsRouter::start("stall-bomb", urs_tests::tls::standard_site(&[CELL]));
+    let dir = model.model_dir.clone().unwrap().display().to_string();
+    let lib = model.ort_lib.clone().unwrap().display().to_string();
+    tls.spawn_node(
+        "worker",
+        "inference-worker",
+        CELL,
+        Role::Worker,
+        "worker-1",
+        &[
+            "--id",
+            "worker-1",
+            "--model-dir",
+            &dir,
+            "--ort-lib",
+            &lib,
+            "--batch",
+            "1",
+        ],
+    );
+    let worker = tls.take("worker");
+    let pid = worker.child.id();
+    let attacker = tls.client(CELL, Role::Camera, "cam0").await;
+    let answers = Arc::new(std::sync::Mutex::new(Vec::<(Instant, String)>::new()));
+    // The camera's certificate may follow features and rejections (the ACL's keys exactly).
+    let mut subs = Vec::new();
+    for kind in ["features", "rejected"] {
+        let answers = answers.clone();
+        subs.push(
+            attacker
+                .declare_subscriber(format!("urs/{CELL}/session/bomb/{kind}/*/*"))
+                .callback(move |s| {
+                    answers
+                        .lock()
+                        .unwrap()
+                        .push((Instant::now(), s.key_expr().to_string()));
+                })
+                .await
+                .unwrap(),
+        );
+    }
+    // The worker is up (its token), and warm: one real view embedded first.
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let replies = attacker
+            .liveliness()
+            .get(format!("urs/{CELL}/worker/worker-1/*"))
+            .await
+            .unwrap();
+        if replies.recv_async().await.is_ok() {
+            break;
+        }
+        assert!(Instant::now() < deadline, "the worker never came up");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let sample = std::fs::read_dir(urs_tests::sample_dir())
+        .unwrap()
+        .filter_map(Result::ok)
+        .find(|e| e.path().is_dir())
+        .unwrap()
+        .path()
+        .join("11.jpg");
+    let jpeg = std::fs::read(sample).unwrap();
+    let frame = |object: u32, encoding, data: Vec<u8>, side: u32| Frame {
+        session: "bomb".into(),
+        object,
+        view: 0,
+        capture_ns: 1,
+        encoding,
+        width: side,
+        height: side,
+        data,
+        roi: None,
+    };
+    let key = |object: u32| Key::Frame {
+        cell: CELL.into(),
+        session: "bomb".into(),
+        worker: "worker-1".into(),
+        object,
+        view: 0,
+    };
+    publish(
+        &attacker,
+        &key(0),
+        &frame(0, ImageEncoding::Jpeg, jpeg, 640),
+    )
+    .await
+    .unwrap();
+    let wait_for = |what: &'static str| {
+        let answers = answers.clone();
+        async move {
+            let deadline = Instant::now() + Duration::from_secs(60);
+            loop {
+                if let Some((t, _)) = answers
+                    .lock()
+                    .unwrap()
+                    .iter()
+                    .find(|(_, k)| k.contains(what))
+                {
+                    return *t;
+                }
+                assert!(Instant::now() < deadline, "no {what} in 60 s");
+                tokio::time::sleep(Duration::from_millis(10)).await;
+            }
+        }
+    };
+    wait_for("features/0/0").await;
+    let before = vm_hwm_kib(pid).unwrap();
+    let bomb = png_bomb(8192);
+    let size = bomb.len();
+    let sent = Instant::now();
+    publish(
+        &attacker,
+        &key(1),
+        &frame(1, ImageEncoding::Png, bomb, 8192),
+    )
+    .await
+    .unwrap();
+    let answered = wait_for("/1/0").await;
+    let took = answered.duration_since(sent);
+    let after = vm_hwm_kib(pid).unwrap();
+    let keys: Vec<String> = answers
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(_, k)| k.clone())
+        .collect();
+    assert!(
+        keys.iter().any(|k| k.ends_with("rejected/1/0")),
+        "the bomb is rejected: {keys:?}"
+    );
+    assert!(
+        !keys.iter().any(|k| k.ends_with("features/1/0")),
+        "the bomb is not embedded: {keys:?}"
+    );
+    assert!(took < Duration::from_millis(1500), "refused in {took:?}");
+    assert!(
+        after.saturating_sub(before) < 32 * 1024,
+        "the worker's peak memory went from {before} KiB to {after} KiB"
+    );
+    eprintln!(
+        "png bomb ({size} bytes, 8192x8192): rejected in {} ms; worker VmHWM {before} -> {after} KiB",
+        took.as_millis()
+    );
+    drop(worker);
+}
