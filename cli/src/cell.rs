@@ -139,6 +139,8 @@ impl LocalCell {
                 cell: cell_id.to_string(),
                 keys: format!("urs/{cell_id}/**"),
                 output: path.clone(),
+                // The demo's recording is the file named on its command line, each run anew.
+                overwrite: true,
                 ..urs_recorder::RecorderConfig::default()
             };
             cell.recorder = Some(tokio::spawn(urs_recorder::run(

@@ -1,6 +1,7 @@
-//! The recorder node: writes everything under a key expression (default `urs/**`) to MCAP, one
-//! channel per key, one schema per message type, zstd chunks, message indexes and a summary, so
-//! the files open in any MCAP reader. The format itself lives in `urs-recording`.
+//! The recorder node: writes everything under a key expression (default `urs/**`) to MCAP, a
+//! channel per cell and message kind (each message with its key), one schema per message type,
+//! message indexes and a summary, so the files open in any MCAP reader. The format itself lives
+//! in `urs-recording`.
 //!
 //! In: every sample under `keys` (minus `exclude`), and the configurations of the nodes already
 //! running (it queries `urs/*/config/*/*` once at start: nodes answer with their
@@ -8,18 +9,30 @@
 //! `urs/<cell>/node/recorder/<id>` and its own configuration `urs/<cell>/config/recorder/<id>`.
 //! The recorder never slows the pipeline: samples go through a bounded queue to a writer thread,
 //! and if the disk cannot keep up the overflow is counted and reported, not waited for.
+//!
+//! It never stops silently and never overwrites: into a folder (`output_dir`) each file is new,
+//! numbered on from the files already there; a named `output` that exists is refused unless
+//! `overwrite`. The writer closes its chunk every `flush_ms` (default 200 ms), so a recorder
+//! killed with -9 loses at most that much (`urs record --recover` saves the rest). A write
+//! failure (the disk, `max_total_bytes` reached) is logged, the file closed as far as it can
+//! be, and [`run`] returns the error (the process exits non-zero, and its service restarts it).
+//! Every file carries the messages dropped while it was written, by reason (queue full,
+//! oversized, write error: metadata record `urs.dropped`, shown by `urs info`).
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
+use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
 use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
-use tracing::{info, warn};
+use tracing::{error, info, warn};
 use urs_bus::zenoh::key_expr::KeyExpr;
 use urs_bus::zenoh::Session;
 use urs_bus::{BusError, Clock, Counters, Shutdown};
-use urs_recording::{RecordingError, RecordingSummary, SplitPolicy, SplitWriter};
+use urs_recording::{
+    Dropped, Output, RecordingError, RecordingSummary, SinkOptions, SplitPolicy, SplitWriter,
+};
 
 /// Errors of the recorder.
 #[derive(Debug, thiserror::Error)]
@@ -64,18 +77,34 @@ pub struct RecorderConfig {
     pub cell: String,
     /// Key expression to record (default `urs/**`).
     pub keys: String,
-    /// Output file (default `urs.mcap`).
+    /// Output file (default `urs.mcap`; refused if it exists, unless `overwrite`). Unused when
+    /// `output_dir` is given.
     pub output: PathBuf,
+    /// Output folder: files `<cell>-<nnnnnn>-<start time>.mcap`, numbered on from those already
+    /// there (default none: `output`).
+    pub output_dir: Option<PathBuf>,
+    /// Replace an existing `output` (default false).
+    pub overwrite: bool,
     /// Samples queued for the writer before new ones are dropped and counted (default 8192).
     pub queue: usize,
     /// Keys not to record, even when they match `keys` (key expressions; default none).
     pub exclude: Vec<String>,
-    /// Start a new file (`<name>-0001.mcap`, ...) once this many megabytes of payload are written
-    /// (default: never).
+    /// Start a new file (`<name>-0001.mcap`, ..., or the folder's next number) once this many
+    /// megabytes of payload are written (default: never).
     pub split_size_mb: Option<u64>,
     /// Start a new file once the current one spans this many seconds (default: never).
     pub split_duration_s: Option<u64>,
-    /// Do not write the viewable JSON copies (Foxglove images, JSON decisions; default false).
+    /// Stop (non-zero exit) before the recorder's files take more than this many bytes, the
+    /// folder's earlier files included (default: no limit).
+    pub max_total_bytes: Option<u64>,
+    /// Close the open chunk and hand it to the OS at least this often, ms: what a recorder
+    /// killed with -9 can lose (default 200).
+    pub flush_ms: u64,
+    /// Messages larger than this are dropped and counted as oversized (default 32 MiB).
+    pub max_message_bytes: usize,
+    /// zstd-compress chunks (default false: frames are JPEG, which does not compress).
+    pub compress: bool,
+    /// Do not write the viewable copies (Foxglove images, JSON; default false).
     pub no_viz: bool,
 }
 
@@ -85,10 +114,16 @@ impl Default for RecorderConfig {
             cell: "cell0".into(),
             keys: "urs/**".into(),
             output: PathBuf::from("urs.mcap"),
+            output_dir: None,
+            overwrite: false,
             queue: 8192,
             exclude: Vec::new(),
             split_size_mb: None,
             split_duration_s: None,
+            max_total_bytes: None,
+            flush_ms: 200,
+            max_message_bytes: 32 * 1024 * 1024,
+            compress: false,
             no_viz: false,
         }
     }
@@ -100,13 +135,35 @@ impl RecorderConfig {
         urs_recording::split_path(&self.output, n)
     }
 
-    /// When to start a new file.
+    /// When to start a new file, and when to stop.
     pub fn split_policy(&self) -> SplitPolicy {
         SplitPolicy {
             max_bytes: self.split_size_mb.map(|mb| mb.saturating_mul(1_000_000)),
             max_span_ns: self
                 .split_duration_s
                 .map(|s| s.saturating_mul(1_000_000_000)),
+            max_total_bytes: self.max_total_bytes,
+        }
+    }
+
+    /// Where the files go.
+    pub fn output(&self) -> Output {
+        match &self.output_dir {
+            Some(dir) => Output::Dir {
+                dir: dir.clone(),
+                prefix: self.cell.clone(),
+            },
+            None => Output::File(self.output.clone()),
+        }
+    }
+
+    /// How each file is written.
+    pub fn sink_options(&self) -> SinkOptions {
+        SinkOptions {
+            viewable: !self.no_viz,
+            compress: self.compress,
+            overwrite: self.overwrite,
+            ..SinkOptions::default()
         }
     }
 }
@@ -115,46 +172,134 @@ impl RecorderConfig {
 pub mod counters {
     /// Messages written.
     pub const WRITTEN: &str = "messages_recorded";
-    /// Messages dropped because the writer fell behind.
+    /// Messages dropped, every reason.
     pub const DROPPED: &str = "messages_dropped";
+    /// Messages dropped because the writer fell behind (its queue was full).
+    pub const DROPPED_QUEUE_FULL: &str = "messages_dropped_queue_full";
+    /// Messages dropped because they were larger than `max_message_bytes`.
+    pub const DROPPED_OVERSIZED: &str = "messages_dropped_oversized";
+    /// Messages dropped because writing had failed.
+    pub const DROPPED_WRITE_ERROR: &str = "messages_dropped_write_error";
     /// Payloads that are not urs messages (recorded raw, without schema).
     pub const UNPARSED: &str = "messages_unparsed";
 }
 
-struct Sample {
-    key: String,
-    payload: Vec<u8>,
-    log_time_ns: u64,
-    publish_time_ns: u64,
+/// One received sample, as queued for the writer thread.
+pub struct Sample {
+    /// The key it arrived on.
+    pub key: String,
+    /// Its payload.
+    pub payload: Vec<u8>,
+    /// Receive time, ns.
+    pub log_time_ns: u64,
+    /// Sender time, ns.
+    pub publish_time_ns: u64,
+}
+
+/// The recorder's writer: a thread writing what the bounded queue hands it, closing a chunk
+/// every `flush_every`; `try_send` on the queue never waits (what [`run`] does with every
+/// sample; public for the throughput bench). The thread ends when the sender is dropped, or at
+/// the first write failure (after closing the file).
+pub fn start_writer(
+    writer: SplitWriter,
+    queue: usize,
+    counters: Counters,
+    flush_every: Duration,
+) -> (
+    SyncSender<Sample>,
+    JoinHandle<Result<RecordingSummary, RecordingError>>,
+    tokio::sync::oneshot::Receiver<()>,
+) {
+    let (tx, rx) = sync_channel::<Sample>(queue.max(1));
+    let (ended_tx, ended) = tokio::sync::oneshot::channel();
+    let handle = writer_thread(writer, rx, counters, flush_every, ended_tx);
+    (tx, handle, ended)
+}
+
+fn dropped_of(counters: &Counters) -> Dropped {
+    Dropped {
+        queue_full: counters.get(counters::DROPPED_QUEUE_FULL),
+        oversized: counters.get(counters::DROPPED_OVERSIZED),
+        write_error: counters.get(counters::DROPPED_WRITE_ERROR),
+    }
+}
+
+fn drop_count(counters: &Counters, why: &'static str) {
+    counters.incr(why);
+    counters.incr(counters::DROPPED);
 }
 
 fn writer_thread(
     mut writer: SplitWriter,
     rx: Receiver<Sample>,
     counters: Counters,
+    flush_every: Duration,
+    ended: tokio::sync::oneshot::Sender<()>,
 ) -> JoinHandle<Result<RecordingSummary, RecordingError>> {
     std::thread::spawn(move || {
-        while let Ok(s) = rx.recv() {
-            let part = writer.part();
-            let written = writer.write(&s.key, &s.payload, s.log_time_ns, s.publish_time_ns);
-            if writer.part() != part {
-                info!(file = %writer.current_path().display(), "recording continues in a new file");
+        let result = write_all(&mut writer, &rx, &counters, flush_every);
+        // Whatever still waits is lost: counted before the file is closed.
+        if result.is_err() {
+            drop(rx);
+        }
+        writer.set_dropped(dropped_of(&counters));
+        let finished = writer.finish();
+        let _ = ended.send(());
+        match (result, finished) {
+            (Ok(()), finished) => finished,
+            (Err(e), Ok(summary)) => {
+                error!(file = %summary.files.last().map_or(String::new(), |f| f.display().to_string()), "recording stopped: {e}; the file is closed");
+                Err(e)
             }
-            match written {
-                Ok(kind) => {
-                    if kind.is_none() {
-                        counters.incr(counters::UNPARSED);
-                    }
-                    counters.incr(counters::WRITTEN);
-                }
-                Err(e) => {
-                    warn!("recording stopped: {e}");
-                    return Err(e);
-                }
+            (Err(e), Err(close)) => {
+                error!("recording stopped: {e}; closing the file failed too: {close} (`urs record --recover` saves what it holds)");
+                Err(e)
             }
         }
-        writer.finish()
     })
+}
+
+fn write_all(
+    writer: &mut SplitWriter,
+    rx: &Receiver<Sample>,
+    counters: &Counters,
+    flush_every: Duration,
+) -> Result<(), RecordingError> {
+    let mut last_flush = Instant::now();
+    loop {
+        let wait = flush_every.saturating_sub(last_flush.elapsed());
+        match rx.recv_timeout(wait) {
+            Ok(s) => {
+                let part = writer.part();
+                let written = writer.write(&s.key, &s.payload, s.log_time_ns, s.publish_time_ns);
+                if writer.part() != part {
+                    info!(file = %writer.current_path().display(), "recording continues in a new file");
+                }
+                match written {
+                    Ok(kind) => {
+                        if kind.is_none() {
+                            counters.incr(counters::UNPARSED);
+                        }
+                        counters.incr(counters::WRITTEN);
+                    }
+                    Err(e) => {
+                        drop_count(counters, counters::DROPPED_WRITE_ERROR);
+                        while rx.try_recv().is_ok() {
+                            drop_count(counters, counters::DROPPED_WRITE_ERROR);
+                        }
+                        return Err(e);
+                    }
+                }
+            }
+            Err(RecvTimeoutError::Timeout) => {}
+            Err(RecvTimeoutError::Disconnected) => return Ok(()),
+        }
+        if last_flush.elapsed() >= flush_every {
+            writer.set_dropped(dropped_of(counters));
+            writer.flush()?;
+            last_flush = Instant::now();
+        }
+    }
 }
 
 /// What the subscriber loop hands to the writer thread: the filter, the clock and the queue.
@@ -164,6 +309,7 @@ struct Intake {
     clock: std::sync::Arc<dyn Clock>,
     tx: SyncSender<Sample>,
     dropped: u64,
+    max_message_bytes: usize,
     counters: Counters,
 }
 
@@ -178,6 +324,17 @@ impl Intake {
             return;
         }
         let log_time_ns = self.clock.now_ns();
+        if s.payload().len() > self.max_message_bytes {
+            warn!(
+                key = s.key_expr().as_str(),
+                bytes = s.payload().len(),
+                limit = self.max_message_bytes,
+                "message too large to record: dropped"
+            );
+            self.dropped += 1;
+            drop_count(&self.counters, counters::DROPPED_OVERSIZED);
+            return;
+        }
         let sample = Sample {
             key: s.key_expr().as_str().to_string(),
             payload: s.payload().to_bytes().into_owned(),
@@ -199,10 +356,11 @@ impl Intake {
                     );
                 }
                 self.dropped += 1;
-                self.counters.incr(counters::DROPPED);
+                drop_count(&self.counters, counters::DROPPED_QUEUE_FULL);
             }
             Err(TrySendError::Disconnected(_)) => {
-                self.counters.incr(counters::DROPPED);
+                self.dropped += 1;
+                drop_count(&self.counters, counters::DROPPED_WRITE_ERROR);
             }
         }
     }
@@ -221,12 +379,14 @@ pub async fn run(
     let mut metadata = metadata;
     metadata.insert("recorded_keys".into(), config.keys.clone());
     metadata.insert("excluded_keys".into(), config.exclude.join(" "));
-    let writer = SplitWriter::create(
-        &config.output,
+    let writer = SplitWriter::create_with(
+        config.output(),
         metadata,
-        !config.no_viz,
+        config.sink_options(),
         config.split_policy(),
+        clock.now_ns(),
     )?;
+    let first_file = writer.current_path().to_path_buf();
     let exclude: Vec<KeyExpr<'static>> = config
         .exclude
         .iter()
@@ -283,21 +443,29 @@ pub async fn run(
             None
         }
     };
-    let (tx, rx) = sync_channel::<Sample>(config.queue.max(1));
-    let handle = writer_thread(writer, rx, counters.clone());
-    info!(keys = config.keys, file = %config.output.display(), "recording");
+
+    let (tx, handle, mut ended) = start_writer(
+        writer,
+        config.queue,
+        counters.clone(),
+        Duration::from_millis(config.flush_ms.max(1)),
+    );
+    info!(keys = config.keys, file = %first_file.display(), "recording");
     let mut intake = Intake {
         exclude,
         only: KeyExpr::try_from(config.keys.clone()).ok(),
         clock,
         tx,
         dropped: 0,
-        counters,
+        max_message_bytes: config.max_message_bytes,
+        counters: counters.clone(),
     };
     let mut configs_seen: std::collections::BTreeSet<String> = Default::default();
     loop {
         tokio::select! {
             _ = shutdown.wait() => break,
+            // The writer stopped (a write failed): the error is returned below.
+            _ = &mut ended => break,
             s = subscriber.recv_async() => match s {
                 Ok(s) => {
                     if s.key_expr().as_str().contains("/config/") {
@@ -334,7 +502,7 @@ pub async fn run(
     }
     let dropped = intake.dropped;
     drop(intake);
-    let path = config.output.clone();
+    let path = first_file;
     let mut summary = tokio::task::spawn_blocking(move || handle.join())
         .await
         .map_err(|source| RecorderError::Join {
@@ -343,6 +511,7 @@ pub async fn run(
         })?
         .map_err(|_| RecorderError::WriterPanicked { path })??;
     summary.dropped = dropped;
+    summary.dropped_by_reason = dropped_of(&counters);
     info!(file = %summary.path.display(), messages = summary.messages, dropped, "recording finished");
     Ok(summary)
 }
@@ -403,7 +572,8 @@ mod tests {
             c.split_policy(),
             SplitPolicy {
                 max_bytes: Some(2_000_000),
-                max_span_ns: Some(3_000_000_000)
+                max_span_ns: Some(3_000_000_000),
+                max_total_bytes: None,
             }
         );
     }

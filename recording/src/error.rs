@@ -51,4 +51,32 @@ pub enum RecordingError {
         #[source]
         source: mcap::McapError,
     },
+    /// The file exists and the writer was not told to replace it.
+    #[error("recording {path}: the file exists (a recorder never overwrites one; remove it, or pass --overwrite)")]
+    Exists {
+        /// The file.
+        path: PathBuf,
+    },
+    /// A key too long for the envelope (more than 65535 bytes).
+    #[error("recording {path}: a key of {len} bytes is too long to record")]
+    KeyTooLong {
+        /// The file.
+        path: PathBuf,
+        /// The key's length.
+        len: usize,
+    },
+    /// The recorder's files reached the most bytes they may take (`--max-total-bytes`).
+    #[error(
+        "recording {path}: stopped: --max-total-bytes {limit} reached ({used} bytes in {dir})"
+    )]
+    QuotaReached {
+        /// The file being written.
+        path: PathBuf,
+        /// The folder of the recorder's files.
+        dir: PathBuf,
+        /// The limit.
+        limit: u64,
+        /// Bytes used (earlier files plus what this recorder wrote).
+        used: u64,
+    },
 }

@@ -1,23 +1,30 @@
 //! The urs recording format, with no transport: what a recorder writes and what the offline tools
 //! (`urs info`, `urs replay`, `urs verify`) read.
 //!
-//! - [`McapSink`] writes one MCAP file: one channel per key, one schema per message kind (the
-//!   protocol's schema texts), zstd chunks, message indexes and a summary, plus viewable JSON copies
-//!   of frames (Foxglove `CompressedImage`) and decisions.
-//! - [`SplitWriter`] is a sink that starts a new file (`<name>-0001.mcap`, ...) past a size or a
-//!   time span ([`SplitPolicy`]).
-//! - [`Recording`] reads a whole file back ([`RecordedMessage`]s and metadata records);
-//!   [`Recording::decoded`] gives each urs message through `urs_protocol::decode_keyed`;
-//!   [`recover`] rewrites the readable part of a damaged file.
+//! - [`McapSink`] writes one MCAP file: a channel per cell and message kind
+//!   (`urs/<cell>/Frame`, ...; [`layout`]), each message in a small envelope with the Zenoh key
+//!   it arrived on, one schema per message kind (the protocol's schema texts), chunks with
+//!   message indexes and a summary, plus viewable copies on channels of their own.
+//! - [`SplitWriter`] is a sink that starts a new file past a size or a time span
+//!   ([`SplitPolicy`]), into a named file and its `-0001` parts or into a folder, numbered on
+//!   from the files already there ([`Output`]), never overwriting one.
+//! - [`MessageReader`] streams a file in bounded memory (one chunk at a time);
+//!   [`Recording`] holds a file's messages ([`RecordedMessage`]s, with their keys, in both the
+//!   keyed layout and the first, per-key one) and metadata records; [`Recording::decoded`]
+//!   gives each urs message through `urs_protocol::decode_keyed`; [`recover`] rewrites the
+//!   readable part of a damaged file.
 //!
 //! The bytes written depend only on what is written, so the same input gives the same file.
 
 mod error;
+pub mod layout;
 pub mod read;
 mod split;
+pub mod viewable;
 mod write;
 
 pub use error::RecordingError;
-pub use read::{recover, RecordedMessage, Recording, Recovered};
-pub use split::{split_path, SplitPolicy, SplitWriter};
-pub use write::{viz_camera_topic, viz_decision_topic, McapSink, RecordingSummary};
+pub use read::{recover, MessageReader, RecordedMessage, Recording, Recovered};
+pub use split::{split_path, Output, SplitPolicy, SplitWriter};
+pub use viewable::{json_schema, json_schema_name, ViewSchema, ViewableCopy, Viewables};
+pub use write::{Dropped, McapSink, RecordingSummary, SinkOptions};

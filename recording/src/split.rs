@@ -5,7 +5,8 @@ use std::path::{Path, PathBuf};
 
 use urs_protocol::MessageKind;
 
-use crate::{McapSink, RecordingError, RecordingSummary};
+use crate::layout::{dir_file_name, dir_files};
+use crate::{Dropped, McapSink, RecordingError, RecordingSummary, SinkOptions};
 
 /// The path of the n-th file of a split recording: `base` itself for n = 0, then
 /// `<stem>-0001.<ext>`, `<stem>-0002.<ext>`, ... beside it.
@@ -18,70 +19,139 @@ pub fn split_path(base: &Path, n: u32) -> PathBuf {
     base.with_file_name(format!("{stem}-{n:04}.{ext}"))
 }
 
-/// When to close a file and open the next (never, when both are `None`).
+/// When to close a file and open the next (never, when both are `None`), and when to stop.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct SplitPolicy {
     /// Payload bytes written to one file before the next starts.
     pub max_bytes: Option<u64>,
     /// Log-time span of one file, nanoseconds, before the next starts.
     pub max_span_ns: Option<u64>,
+    /// Bytes the recorder's files may take in all (the earlier files of its folder included):
+    /// past it, writing fails with [`RecordingError::QuotaReached`].
+    pub max_total_bytes: Option<u64>,
+}
+
+/// Where a [`SplitWriter`] writes.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Output {
+    /// This file, then `<stem>-0001.<ext>`, ... beside it ([`split_path`]); none may exist
+    /// (unless the sink options say overwrite).
+    File(PathBuf),
+    /// A folder: files named by number and start time ([`crate::layout::dir_file_name`]), the
+    /// number continuing from the highest already there (a restarted recorder never reuses
+    /// one).
+    Dir {
+        /// The folder.
+        dir: PathBuf,
+        /// The files' name prefix (the recorder uses the cell).
+        prefix: String,
+    },
 }
 
 /// A recording written to one file, or to several by [`SplitPolicy`]: every file carries the same
 /// metadata record and is complete (summary and indexes) on its own. Each new file starts with the
 /// latest node configuration of every node seen so far (`urs/<cell>/config/<role>/<id>`), so that
-/// one file alone says what the nodes ran with (`urs verify` re-runs with it).
+/// one file alone says what the nodes ran with (`urs verify` re-runs with it). Each file also
+/// carries the messages dropped while it was written ([`Dropped`], metadata record
+/// `urs.dropped`, updated at each [`Self::flush`]).
 pub struct SplitWriter {
-    base: PathBuf,
+    output: Output,
     metadata: BTreeMap<String, String>,
-    viz: bool,
+    options: SinkOptions,
     policy: SplitPolicy,
     sink: McapSink,
     part: u32,
+    number: u64,
     bytes: u64,
     first_ns: Option<u64>,
     total: RecordingSummary,
     /// The latest node configuration of each node: key, payload, publish time.
     configs: BTreeMap<String, (Vec<u8>, u64)>,
+    /// Bytes of the folder's earlier files.
+    existing_bytes: u64,
+    /// Payload bytes written by this writer.
+    written_bytes: u64,
+    /// Dropped counts (cumulative, from the caller), when the current file began and as last
+    /// written into it.
+    dropped: Dropped,
+    dropped_at_open: Dropped,
+    dropped_written: Option<Dropped>,
 }
 
 impl SplitWriter {
-    /// Creates the first file, `base`; `viz` writes the viewable JSON copies of frames and
-    /// decisions.
+    /// Creates the first file, `base` (refused if it exists); `viz` writes the viewable copies.
     pub fn create(
         base: &Path,
         metadata: BTreeMap<String, String>,
         viz: bool,
         policy: SplitPolicy,
     ) -> Result<Self, RecordingError> {
-        let sink = Self::sink(base, &metadata, viz)?;
-        Ok(Self {
-            base: base.to_path_buf(),
+        let options = SinkOptions {
+            viewable: viz,
+            ..SinkOptions::default()
+        };
+        Self::create_with(
+            Output::File(base.to_path_buf()),
             metadata,
-            viz,
+            options,
+            policy,
+            0,
+        )
+    }
+
+    /// Creates the first file of `output`; `start_ns` names it in a folder.
+    pub fn create_with(
+        output: Output,
+        metadata: BTreeMap<String, String>,
+        options: SinkOptions,
+        policy: SplitPolicy,
+        start_ns: u64,
+    ) -> Result<Self, RecordingError> {
+        let (number, existing_bytes) = match &output {
+            Output::File(_) => (0, 0),
+            Output::Dir { dir, prefix } => {
+                let files = dir_files(dir, prefix).map_err(|source| RecordingError::Io {
+                    path: dir.clone(),
+                    source,
+                })?;
+                let next = files.last().map_or(1, |(n, _, _)| n + 1);
+                (next, files.iter().map(|(_, _, size)| size).sum())
+            }
+        };
+        let path = Self::path_of(&output, number, start_ns);
+        let sink = McapSink::create_with(&path, metadata.clone(), options)?;
+        Ok(Self {
+            output,
+            metadata,
+            options,
             policy,
             sink,
             part: 0,
+            number,
             bytes: 0,
             first_ns: None,
             total: RecordingSummary {
-                path: base.to_path_buf(),
+                path,
                 ..RecordingSummary::default()
             },
             configs: BTreeMap::new(),
+            existing_bytes,
+            written_bytes: 0,
+            dropped: Dropped::default(),
+            dropped_at_open: Dropped::default(),
+            dropped_written: None,
         })
     }
 
-    fn sink(
-        path: &Path,
-        metadata: &BTreeMap<String, String>,
-        viz: bool,
-    ) -> Result<McapSink, RecordingError> {
-        let sink = McapSink::create(path, metadata.clone())?;
-        Ok(if viz { sink } else { sink.without_viz() })
+    fn path_of(output: &Output, number: u64, start_ns: u64) -> PathBuf {
+        match output {
+            Output::File(base) => split_path(base, number as u32),
+            Output::Dir { dir, prefix } => dir.join(dir_file_name(prefix, number, start_ns)),
+        }
     }
 
-    /// The number of the file being written (0 for `base`, see [`split_path`]).
+    /// The number of the file being written (0 for `base` and counting up in file mode; the
+    /// file's number in a folder).
     pub fn part(&self) -> u32 {
         self.part
     }
@@ -89,6 +159,29 @@ impl SplitWriter {
     /// The file being written.
     pub fn current_path(&self) -> &Path {
         self.sink.path()
+    }
+
+    /// The recorder's cumulative dropped counts, written into the current file at the next
+    /// [`Self::flush`] (and when it is finished).
+    pub fn set_dropped(&mut self, dropped: Dropped) {
+        self.dropped = dropped;
+    }
+
+    fn write_dropped(&mut self) -> Result<(), RecordingError> {
+        let here = self.dropped.since(&self.dropped_at_open);
+        if self.dropped_written != Some(here) {
+            self.sink
+                .write_metadata(Dropped::RECORD, here.to_metadata())?;
+            self.dropped_written = Some(here);
+        }
+        Ok(())
+    }
+
+    /// Closes the open chunk and hands the file's bytes to the operating system (see
+    /// [`McapSink::flush`]), with the dropped counts when they changed.
+    pub fn flush(&mut self) -> Result<(), RecordingError> {
+        self.write_dropped()?;
+        self.sink.flush()
     }
 
     /// Writes one payload received on `key` (see [`McapSink::write`]), first starting a new file
@@ -100,18 +193,34 @@ impl SplitWriter {
         log_time_ns: u64,
         publish_time_ns: u64,
     ) -> Result<Option<MessageKind>, RecordingError> {
+        if let Some(limit) = self.policy.max_total_bytes {
+            let used = self.existing_bytes + self.written_bytes + payload.len() as u64;
+            if used > limit {
+                let dir = match &self.output {
+                    Output::File(base) => base.parent().map(Path::to_path_buf).unwrap_or_default(),
+                    Output::Dir { dir, .. } => dir.clone(),
+                };
+                return Err(RecordingError::QuotaReached {
+                    path: self.sink.path().to_path_buf(),
+                    dir,
+                    limit,
+                    used: used - payload.len() as u64,
+                });
+            }
+        }
         let span = self.first_ns.map_or(0, |f| log_time_ns.saturating_sub(f));
         let full = self.policy.max_bytes.is_some_and(|m| self.bytes >= m)
             || self.policy.max_span_ns.is_some_and(|m| span >= m);
         if full {
-            let next = Self::sink(
-                &split_path(&self.base, self.part + 1),
-                &self.metadata,
-                self.viz,
-            )?;
+            let path = Self::path_of(&self.output, self.number + 1, log_time_ns);
+            let next = McapSink::create_with(&path, self.metadata.clone(), self.options)?;
+            self.write_dropped()?;
             self.part += 1;
+            self.number += 1;
             let done = std::mem::replace(&mut self.sink, next).finish()?;
             merge(&mut self.total, done);
+            self.dropped_at_open = self.dropped;
+            self.dropped_written = None;
             self.bytes = 0;
             self.first_ns = None;
             // The configurations the nodes run with, again at the start of the new file.
@@ -121,6 +230,7 @@ impl SplitWriter {
         }
         self.first_ns.get_or_insert(log_time_ns);
         self.bytes += payload.len() as u64;
+        self.written_bytes += payload.len() as u64;
         let kind = self
             .sink
             .write(key, payload, log_time_ns, publish_time_ns)?;
@@ -131,8 +241,9 @@ impl SplitWriter {
         Ok(kind)
     }
 
-    /// Finishes the current file; the summary covers every file.
-    pub fn finish(self) -> Result<RecordingSummary, RecordingError> {
+    /// Finishes the current file (with its dropped counts); the summary covers every file.
+    pub fn finish(mut self) -> Result<RecordingSummary, RecordingError> {
+        self.write_dropped()?;
         let Self {
             sink, mut total, ..
         } = self;
@@ -162,7 +273,7 @@ mod tests {
         let base = dir.path().join("r.mcap");
         let policy = SplitPolicy {
             max_bytes: Some(1),
-            max_span_ns: None,
+            ..SplitPolicy::default()
         };
         let mut w = SplitWriter::create(&base, BTreeMap::new(), false, policy).unwrap();
         let config = |started_ns| NodeConfig {

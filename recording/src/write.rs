@@ -1,90 +1,193 @@
-//! Writing one MCAP file: channels and schemas are added as keys and message kinds first appear.
+//! Writing one MCAP file: a channel per cell and message kind (see [`crate::layout`]), schemas
+//! added as kinds first appear, chunks closed on a short interval by the caller
+//! ([`McapSink::flush`]) so that a killed writer loses at most that much.
 
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
-use base64::Engine;
-use urs_protocol::{
-    decode_keyed, peek_header, schema_text, Inbound, MessageKind, MESSAGE_ENCODING, SCHEMA_ENCODING,
-};
+use urs_protocol::{peek_header, schema_text, MessageKind, SCHEMA_ENCODING};
 
+use crate::layout::{
+    channel_topic, envelope_into, ENVELOPE_DOC, KEYED_ENCODING, KEYED_RAW_ENCODING,
+};
 use crate::read::RecordedMessage;
+use crate::viewable::Viewables;
 use crate::RecordingError;
+
+/// Messages a recorder could not write, by reason.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Dropped {
+    /// The writer fell behind and its queue was full.
+    pub queue_full: u64,
+    /// Larger than the recorder takes (`max_message_bytes`).
+    pub oversized: u64,
+    /// Arrived after writing failed (the recorder then stops).
+    pub write_error: u64,
+}
+
+impl Dropped {
+    /// Name of the metadata record that carries the counts of one file.
+    pub const RECORD: &'static str = "urs.dropped";
+
+    /// Every dropped message.
+    pub fn total(&self) -> u64 {
+        self.queue_full + self.oversized + self.write_error
+    }
+
+    /// Adds another count.
+    pub fn add(&mut self, other: &Dropped) {
+        self.queue_full += other.queue_full;
+        self.oversized += other.oversized;
+        self.write_error += other.write_error;
+    }
+
+    /// The counts since `earlier`.
+    pub fn since(&self, earlier: &Dropped) -> Dropped {
+        Dropped {
+            queue_full: self.queue_full.saturating_sub(earlier.queue_full),
+            oversized: self.oversized.saturating_sub(earlier.oversized),
+            write_error: self.write_error.saturating_sub(earlier.write_error),
+        }
+    }
+
+    /// As the metadata record's fields.
+    pub fn to_metadata(&self) -> BTreeMap<String, String> {
+        BTreeMap::from([
+            ("queue_full".into(), self.queue_full.to_string()),
+            ("oversized".into(), self.oversized.to_string()),
+            ("write_error".into(), self.write_error.to_string()),
+        ])
+    }
+
+    /// From the metadata record's fields (absent or unreadable fields count 0).
+    pub fn from_metadata(m: &BTreeMap<String, String>) -> Dropped {
+        let get = |k: &str| m.get(k).and_then(|v| v.parse().ok()).unwrap_or(0);
+        Dropped {
+            queue_full: get("queue_full"),
+            oversized: get("oversized"),
+            write_error: get("write_error"),
+        }
+    }
+}
 
 /// What a finished recording holds.
 #[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct RecordingSummary {
-    /// The file.
+    /// The (first) file.
     pub path: PathBuf,
     /// Messages written.
     pub messages: u64,
-    /// Messages per channel (key).
+    /// Messages per channel topic.
     pub per_channel: BTreeMap<String, u64>,
-    /// Messages dropped because the writer fell behind (filled in by the recorder).
+    /// Messages dropped (see [`Dropped`]; filled in by the recorder).
     pub dropped: u64,
+    /// Messages dropped, by reason.
+    pub dropped_by_reason: Dropped,
     /// Every file written, in order (several when split).
     pub files: Vec<PathBuf>,
 }
 
-/// JSON schema of Foxglove's `foxglove.CompressedImage`, so viewers show the frames.
-const COMPRESSED_IMAGE_SCHEMA: &str = r#"{"title":"foxglove.CompressedImage","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}},"frame_id":{"type":"string"},"data":{"type":"string","contentEncoding":"base64"},"format":{"type":"string"}}}"#;
-/// JSON schema of the decisions as JSON (the fields of `urs.Decision`).
-const DECISION_JSON_SCHEMA: &str = r#"{"title":"urs.DecisionJson","type":"object","properties":{"session":{"type":"string"},"cell":{"type":"string"},"method":{"type":"string"},"bins":{"type":"integer"},"seed":{"type":"integer"},"features_used":{"type":"integer"},"assignments":{"type":"array","items":{"type":"object","properties":{"object":{"type":"integer"},"bin":{"type":"integer"},"confidence":{"type":"number"}}}}}}"#;
-
-/// Message encoding of payloads that are not urs messages (recorded raw, without schema).
-const RAW_ENCODING: &str = "application/octet-stream";
-
-/// Topic of the viewable frames of a cell (one image stream for every object and view).
-pub fn viz_camera_topic(cell: &str) -> String {
-    format!("/urs/{cell}/camera")
+/// How a [`McapSink`] writes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SinkOptions {
+    /// Write viewable copies of the messages that have one (default true).
+    pub viewable: bool,
+    /// zstd-compress chunks (default false: the bulk is JPEG, which does not compress).
+    pub compress: bool,
+    /// Uncompressed chunk size at which a chunk is closed (default 4 MiB).
+    pub chunk_size: u64,
+    /// Replace an existing file (default false: an existing path is refused).
+    pub overwrite: bool,
 }
 
-/// Topic of the decisions of a cell as JSON.
-pub fn viz_decision_topic(cell: &str) -> String {
-    format!("/urs/{cell}/decision")
+impl Default for SinkOptions {
+    fn default() -> Self {
+        Self {
+            viewable: true,
+            compress: false,
+            chunk_size: 4 * 1024 * 1024,
+            overwrite: false,
+        }
+    }
 }
 
-/// An MCAP file being written: channels and schemas are added as keys and kinds first appear.
+/// An MCAP file being written: channels and schemas are added as kinds first appear.
 pub struct McapSink {
     path: PathBuf,
     writer: mcap::Writer<BufWriter<File>>,
     schemas: BTreeMap<String, u16>,
     channels: BTreeMap<(String, u16, String), (u16, u32)>,
-    viz: bool,
+    options: SinkOptions,
     summary: RecordingSummary,
+    envelope: Vec<u8>,
+    unflushed: bool,
+    viewables: Viewables,
+}
+
+/// Creates `path` (and its folder); refused when it exists unless `overwrite`.
+pub(crate) fn create_file(path: &Path, overwrite: bool) -> Result<File, RecordingError> {
+    let io = |source| RecordingError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(io)?;
+    }
+    let mut open = std::fs::OpenOptions::new();
+    open.write(true);
+    if overwrite {
+        open.create(true).truncate(true);
+    } else {
+        open.create_new(true);
+    }
+    open.open(path).map_err(|source| {
+        if source.kind() == std::io::ErrorKind::AlreadyExists {
+            RecordingError::Exists {
+                path: path.to_path_buf(),
+            }
+        } else {
+            io(source)
+        }
+    })
 }
 
 impl McapSink {
-    /// Creates the file and writes the metadata record (urs version and whatever the caller adds).
-    /// Frames and decisions are also written as viewable JSON (Foxglove `CompressedImage`).
+    /// Creates the file (refused if it exists) with the default [`SinkOptions`] and writes the
+    /// metadata record (urs version and whatever the caller adds).
     pub fn create(path: &Path, metadata: BTreeMap<String, String>) -> Result<Self, RecordingError> {
-        let io = |source| RecordingError::Io {
-            path: path.to_path_buf(),
-            source,
-        };
+        Self::create_with(path, metadata, SinkOptions::default())
+    }
+
+    /// Creates the file with these options and writes the metadata record.
+    pub fn create_with(
+        path: &Path,
+        metadata: BTreeMap<String, String>,
+        options: SinkOptions,
+    ) -> Result<Self, RecordingError> {
         let mcap = |source| RecordingError::Write {
             path: path.to_path_buf(),
             source,
         };
-        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).map_err(io)?;
-        }
-        let file = File::create(path).map_err(io)?;
-        // The library string is part of the file: it stays `urs-recorder` (the committed
-        // recordings and the byte-identical recording of the same input rely on it).
-        let options = mcap::WriteOptions::new()
-            .compression(Some(mcap::Compression::Zstd))
+        let file = create_file(path, options.overwrite)?;
+        // The library string is part of the file: it stays `urs-recorder` (the byte-identical
+        // recording of the same input relies on it).
+        let write_options = mcap::WriteOptions::new()
+            .compression(options.compress.then_some(mcap::Compression::Zstd))
+            .chunk_size(Some(options.chunk_size))
             .profile("urs")
             .library(format!("urs-recorder {}", env!("CARGO_PKG_VERSION")));
-        let mut writer = options.create(BufWriter::new(file)).map_err(mcap)?;
+        let mut writer = write_options
+            .create(BufWriter::with_capacity(1 << 20, file))
+            .map_err(mcap)?;
         let mut meta = metadata;
         meta.insert("urs_version".into(), env!("CARGO_PKG_VERSION").into());
         meta.insert(
             "format_version".into(),
             urs_protocol::FORMAT_VERSION.to_string(),
         );
+        meta.insert("layout".into(), "keyed".into());
         writer
             .write_metadata(&mcap::records::Metadata {
                 name: "urs".into(),
@@ -96,23 +199,31 @@ impl McapSink {
             writer,
             schemas: BTreeMap::new(),
             channels: BTreeMap::new(),
-            viz: true,
+            options,
             summary: RecordingSummary {
                 path: path.to_path_buf(),
                 ..RecordingSummary::default()
             },
+            envelope: Vec::new(),
+            unflushed: false,
+            viewables: Viewables::new(),
         })
     }
 
-    /// Turns the viewable JSON copies of frames and decisions off (smaller files).
+    /// Turns the viewable copies off (smaller files).
     pub fn without_viz(mut self) -> Self {
-        self.viz = false;
+        self.options.viewable = false;
         self
     }
 
     /// The file being written.
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// The summary so far.
+    pub fn summary(&self) -> &RecordingSummary {
+        &self.summary
     }
 
     fn mcap_err(&self, source: mcap::McapError) -> RecordingError {
@@ -139,6 +250,30 @@ impl McapSink {
         Ok(id)
     }
 
+    fn channel(
+        &mut self,
+        topic: &str,
+        schema_id: u16,
+        encoding: &str,
+    ) -> Result<(u16, u32), RecordingError> {
+        let key = (topic.to_string(), schema_id, encoding.to_string());
+        if let Some((id, seq)) = self.channels.get_mut(&key) {
+            *seq += 1;
+            return Ok((*id, *seq));
+        }
+        let metadata = if encoding == KEYED_ENCODING || encoding == KEYED_RAW_ENCODING {
+            BTreeMap::from([("envelope".to_string(), ENVELOPE_DOC.to_string())])
+        } else {
+            BTreeMap::new()
+        };
+        let id = self
+            .writer
+            .add_channel(schema_id, topic, encoding, &metadata)
+            .map_err(|e| self.mcap_err(e))?;
+        self.channels.insert(key, (id, 1));
+        Ok((id, 1))
+    }
+
     /// Writes one message on a channel given by topic, schema (name, encoding, text) and message
     /// encoding; the channel is created on first use.
     pub fn write_raw(
@@ -155,21 +290,7 @@ impl McapSink {
             Some((name, enc, text)) => self.schema_id(name, enc, text)?,
             None => 0,
         };
-        let key = (topic.to_string(), schema_id, encoding.to_string());
-        let (channel_id, sequence) = match self.channels.get_mut(&key) {
-            Some((id, seq)) => {
-                *seq += 1;
-                (*id, *seq)
-            }
-            None => {
-                let id = self
-                    .writer
-                    .add_channel(schema_id, topic, encoding, &BTreeMap::new())
-                    .map_err(|e| self.mcap_err(e))?;
-                self.channels.insert(key, (id, 1));
-                (id, 1)
-            }
-        };
+        let (channel_id, sequence) = self.channel(topic, schema_id, encoding)?;
         self.writer
             .write_to_known_channel(
                 &mcap::records::MessageHeader {
@@ -181,17 +302,67 @@ impl McapSink {
                 data,
             )
             .map_err(|e| self.mcap_err(e))?;
+        self.unflushed = true;
         self.summary.messages += 1;
-        *self
-            .summary
-            .per_channel
-            .entry(topic.to_string())
-            .or_default() += 1;
+        match self.summary.per_channel.get_mut(topic) {
+            Some(n) => *n += 1,
+            None => {
+                self.summary.per_channel.insert(topic.to_string(), 1);
+            }
+        }
         Ok(())
     }
 
-    /// Copies a message read from another recording (same channel, schema and times).
+    /// Writes one payload received on `key` on its kind's channel, in the envelope that keeps
+    /// the key (no viewable copy). Returns the kind, `None` for a payload that is not a urs
+    /// message (written on the cell's `unparsed` channel).
+    pub fn write_keyed(
+        &mut self,
+        key: &str,
+        payload: &[u8],
+        log_time_ns: u64,
+        publish_time_ns: u64,
+    ) -> Result<Option<MessageKind>, RecordingError> {
+        let kind = peek_header(payload).ok().map(|h| h.kind);
+        let topic = channel_topic(key, kind);
+        let mut envelope = std::mem::take(&mut self.envelope);
+        if envelope_into(key, payload, &mut envelope).is_none() {
+            self.envelope = envelope;
+            return Err(RecordingError::KeyTooLong {
+                path: self.path.clone(),
+                len: key.len(),
+            });
+        }
+        let written = match kind {
+            Some(k) => self.write_raw(
+                &topic,
+                Some((k.schema_name(), SCHEMA_ENCODING, schema_text(k).as_bytes())),
+                KEYED_ENCODING,
+                log_time_ns,
+                publish_time_ns,
+                &envelope,
+            ),
+            None => self.write_raw(
+                &topic,
+                None,
+                KEYED_RAW_ENCODING,
+                log_time_ns,
+                publish_time_ns,
+                &envelope,
+            ),
+        };
+        self.envelope = envelope;
+        written.map(|()| kind)
+    }
+
+    /// Copies a message read from another recording: a urs message (or a payload that is not
+    /// one) onto its kind's channel with its key, anything else (a viewable copy) on its own
+    /// channel, same schema and times.
     pub fn write_message(&mut self, m: &RecordedMessage) -> Result<(), RecordingError> {
+        if m.is_urs() || m.encoding == crate::read::RAW_ENCODING {
+            self.write_keyed(&m.topic, &m.data, m.log_time_ns, m.publish_time_ns)?;
+            return Ok(());
+        }
         let schema = m
             .schema
             .as_deref()
@@ -206,10 +377,9 @@ impl McapSink {
         )
     }
 
-    /// Writes one payload received on `key`: the raw bytes on the key's channel with the schema of
-    /// the kind its header names, plus, for frames and decisions whose key and body agree, a
-    /// viewable JSON copy. Returns the kind, or `None` for a payload that is not a urs message
-    /// (recorded raw, without schema).
+    /// Writes one payload received on `key`: the payload on its kind's channel (see
+    /// [`Self::write_keyed`]), plus its viewable copies when on. Returns the kind, or `None`
+    /// for a payload that is not a urs message.
     pub fn write(
         &mut self,
         key: &str,
@@ -217,83 +387,49 @@ impl McapSink {
         log_time_ns: u64,
         publish_time_ns: u64,
     ) -> Result<Option<MessageKind>, RecordingError> {
-        let kind = peek_header(payload).ok().map(|h| h.kind);
-        match kind {
-            Some(k) => self.write_raw(
-                key,
-                Some((k.schema_name(), SCHEMA_ENCODING, schema_text(k).as_bytes())),
-                MESSAGE_ENCODING,
-                log_time_ns,
-                publish_time_ns,
-                payload,
-            )?,
-            None => self.write_raw(
-                key,
-                None,
-                RAW_ENCODING,
-                log_time_ns,
-                publish_time_ns,
-                payload,
-            )?,
-        }
-        if self.viz && matches!(kind, Some(MessageKind::Frame | MessageKind::Decision)) {
-            self.write_viz(key, payload, log_time_ns, publish_time_ns)?;
+        let kind = self.write_keyed(key, payload, log_time_ns, publish_time_ns)?;
+        if self.options.viewable && kind.is_some() {
+            for v in self.viewables.copies_of_payload(key, payload, log_time_ns) {
+                let name = v.schema.name();
+                self.write_raw(
+                    &v.topic,
+                    Some((&name, v.schema.encoding(), v.schema.data())),
+                    v.schema.message_encoding(),
+                    log_time_ns,
+                    publish_time_ns,
+                    &v.data,
+                )?;
+            }
         }
         Ok(kind)
     }
 
-    fn write_viz(
+    /// Writes a metadata record (a later record of the same name replaces an earlier one for
+    /// readers).
+    pub fn write_metadata(
         &mut self,
-        key: &str,
-        payload: &[u8],
-        log_time_ns: u64,
-        publish_time_ns: u64,
+        name: &str,
+        metadata: BTreeMap<String, String>,
     ) -> Result<(), RecordingError> {
-        // A message its key disowns gets no viewable copy (it is still recorded raw).
-        let Ok((parsed, message)) = decode_keyed(key, payload) else {
+        self.writer
+            .write_metadata(&mcap::records::Metadata {
+                name: name.into(),
+                metadata,
+            })
+            .map_err(|e| self.mcap_err(e))?;
+        self.unflushed = true;
+        Ok(())
+    }
+
+    /// Closes the open chunk and hands everything written so far to the operating system, so
+    /// that a writer killed afterwards loses none of it (`urs record --recover` reads it back).
+    /// Nothing happens when nothing was written since the last flush.
+    pub fn flush(&mut self) -> Result<(), RecordingError> {
+        if !self.unflushed {
             return Ok(());
-        };
-        let cell = parsed.cell();
-        let json = match message {
-            Inbound::Frame(f) => {
-                let stamp = f.capture_ns;
-                let doc = serde_json::json!({
-                    "timestamp": {"sec": stamp / 1_000_000_000, "nsec": stamp % 1_000_000_000},
-                    "frame_id": format!("{}/object-{}/view-{}", f.session, f.object, f.view),
-                    "data": base64::engine::general_purpose::STANDARD.encode(&f.data),
-                    "format": f.encoding.as_str(),
-                });
-                Some((
-                    viz_camera_topic(cell),
-                    "foxglove.CompressedImage",
-                    COMPRESSED_IMAGE_SCHEMA,
-                    doc,
-                ))
-            }
-            Inbound::Decision(d) => serde_json::to_value(&d).ok().map(|doc| {
-                (
-                    viz_decision_topic(cell),
-                    "urs.DecisionJson",
-                    DECISION_JSON_SCHEMA,
-                    doc,
-                )
-            }),
-            _ => None,
-        };
-        if let Some((topic, name, schema, doc)) = json {
-            let bytes = serde_json::to_vec(&doc).map_err(|source| RecordingError::Json {
-                path: self.path.clone(),
-                source,
-            })?;
-            self.write_raw(
-                &topic,
-                Some((name, "jsonschema", schema.as_bytes())),
-                "json",
-                log_time_ns,
-                publish_time_ns,
-                &bytes,
-            )?;
         }
+        self.writer.flush().map_err(|e| self.mcap_err(e))?;
+        self.unflushed = false;
         Ok(())
     }
 

@@ -2,9 +2,12 @@
 
 use std::collections::BTreeMap;
 
+use std::collections::BTreeSet;
+use std::path::Path;
+
 use serde::Serialize;
 use urs_protocol::{Inbound, Key};
-use urs_recording::Recording;
+use urs_recording::{Dropped, RecordedMessage, Recording, RecordingError};
 
 /// One group of channels (all frames, all features, ...) or one viewable channel.
 #[derive(Debug, Clone, Default, Serialize)]
@@ -48,6 +51,25 @@ pub struct SessionInfo {
     pub picks_rejected: usize,
     /// Session errors.
     pub errors: Vec<String>,
+    /// Whether the arm reported the session complete.
+    pub completed: bool,
+    /// How the session ends in the recording: `executed`, `failed`, `decided, not executed`,
+    /// `not decided`.
+    pub end: String,
+}
+
+impl SessionInfo {
+    fn end(&self) -> &'static str {
+        if !self.errors.is_empty() {
+            "failed"
+        } else if self.completed {
+            "executed"
+        } else if self.method.is_some() {
+            "decided, not executed"
+        } else {
+            "not decided"
+        }
+    }
 }
 
 /// The whole `urs info` report.
@@ -61,8 +83,12 @@ pub struct Info {
     pub duration_s: f64,
     /// Messages.
     pub messages: usize,
-    /// Channels.
+    /// MCAP channels.
     pub channels: usize,
+    /// Messages the recorder dropped while writing the file, by reason (`urs.dropped`).
+    pub dropped: Dropped,
+    /// Sessions that never reached an end (executed or failed): `<session>: <what it reached>`.
+    pub unfinished: Vec<String>,
     /// Channel groups.
     pub groups: Vec<ChannelGroup>,
     /// Metadata records.
@@ -103,36 +129,34 @@ fn pattern_of(topic: &str) -> String {
     }
 }
 
-/// Summarises a recording.
-pub fn info(rec: &Recording) -> Info {
-    let first = rec
-        .messages
-        .iter()
-        .map(|m| m.log_time_ns)
-        .min()
-        .unwrap_or(0);
-    let last = rec
-        .messages
-        .iter()
-        .map(|m| m.log_time_ns)
-        .max()
-        .unwrap_or(0);
-    let duration_s = (last.saturating_sub(first)) as f64 / 1e9;
-    let mut groups: BTreeMap<
-        (String, String, String),
-        (ChannelGroup, std::collections::BTreeSet<String>),
-    > = BTreeMap::new();
-    let mut sessions: BTreeMap<String, SessionInfo> = BTreeMap::new();
-    let mut configs: Vec<NodeInfo> = Vec::new();
-    for m in &rec.messages {
+/// Builds an [`Info`] message by message (bounded memory: per group and per session, never per
+/// message).
+#[derive(Default)]
+pub struct InfoBuilder {
+    first: Option<u64>,
+    last: u64,
+    messages: usize,
+    groups: BTreeMap<(String, String, String), (ChannelGroup, BTreeSet<String>)>,
+    sessions: BTreeMap<String, SessionInfo>,
+    configs: Vec<NodeInfo>,
+}
+
+impl InfoBuilder {
+    /// Adds one message.
+    pub fn add(&mut self, m: &RecordedMessage) {
+        self.messages += 1;
+        self.first = Some(self.first.map_or(m.log_time_ns, |f| f.min(m.log_time_ns)));
+        self.last = self.last.max(m.log_time_ns);
         let schema = m.schema.clone().unwrap_or_default();
-        let entry = groups
-            .entry((pattern_of(&m.topic), schema.clone(), m.encoding.clone()))
+        let pattern = pattern_of(&m.topic);
+        let entry = self
+            .groups
+            .entry((pattern.clone(), schema.clone(), m.encoding.clone()))
             .or_insert_with(|| {
                 (
                     ChannelGroup {
-                        pattern: pattern_of(&m.topic),
-                        schema: schema.clone(),
+                        pattern,
+                        schema,
                         encoding: m.encoding.clone(),
                         ..ChannelGroup::default()
                     },
@@ -141,14 +165,17 @@ pub fn info(rec: &Recording) -> Info {
             });
         entry.0.messages += 1;
         entry.0.bytes += m.data.len() as u64;
-        entry.1.insert(m.topic.clone());
-        // Raw channels only (the viewable copies repeat them), each through `decode_keyed`.
+        if !entry.1.contains(&m.channel) {
+            entry.1.insert(m.channel.clone());
+        }
+        // urs messages only (the viewable copies repeat them), each through `decode_keyed`.
         if !m.is_urs() {
-            continue;
+            return;
         }
         let Ok((_, message)) = m.decode() else {
-            continue;
+            return;
         };
+        let sessions = &mut self.sessions;
         match message {
             Inbound::Manifest(man) => {
                 let s = sessions.entry(man.session.clone()).or_default();
@@ -170,6 +197,7 @@ pub fn info(rec: &Recording) -> Info {
                 match a.state {
                     urs_protocol::ArmState::Done => s.picks_done += 1,
                     urs_protocol::ArmState::Rejected => s.picks_rejected += 1,
+                    urs_protocol::ArmState::SessionComplete => s.completed = true,
                     _ => {}
                 }
             }
@@ -179,7 +207,7 @@ pub fn info(rec: &Recording) -> Info {
                 s.errors
                     .push(format!("{}: {:?}: {}", e.stage, e.code, e.reason));
             }
-            Inbound::NodeConfig(c) => configs.push(NodeInfo {
+            Inbound::NodeConfig(c) => self.configs.push(NodeInfo {
                 cell: c.cell,
                 role: c.role,
                 id: c.id,
@@ -189,29 +217,86 @@ pub fn info(rec: &Recording) -> Info {
             _ => {}
         }
     }
-    let channels = groups.values().map(|(_, t)| t.len()).sum();
-    Info {
-        path: rec.path.display().to_string(),
-        size_bytes: rec.size_bytes,
-        duration_s,
-        messages: rec.messages.len(),
-        channels,
-        groups: groups
+
+    /// The report, with the file's path, size and metadata records.
+    pub fn finish(
+        self,
+        path: &Path,
+        size_bytes: u64,
+        metadata: BTreeMap<String, BTreeMap<String, String>>,
+    ) -> Info {
+        let first = self.first.unwrap_or(0);
+        let duration_s = (self.last.saturating_sub(first)) as f64 / 1e9;
+        let channels = self
+            .groups
+            .values()
+            .flat_map(|(_, t)| t.iter())
+            .collect::<BTreeSet<_>>()
+            .len();
+        let dropped = metadata
+            .get(Dropped::RECORD)
+            .map(Dropped::from_metadata)
+            .unwrap_or_default();
+        let sessions: Vec<SessionInfo> = self
+            .sessions
             .into_values()
-            .map(|(mut g, topics)| {
-                g.channels = topics.len();
-                g.rate_hz = if duration_s > 0.0 {
-                    g.messages as f64 / duration_s
-                } else {
-                    0.0
-                };
-                g
+            .map(|mut s| {
+                s.end = s.end().to_string();
+                s
             })
-            .collect(),
-        metadata: rec.metadata.clone(),
-        sessions: sessions.into_values().collect(),
-        configs,
+            .collect();
+        let unfinished = sessions
+            .iter()
+            .filter(|s| s.end != "executed" && s.end != "failed")
+            .map(|s| format!("{}: {}", s.session, s.end))
+            .collect();
+        Info {
+            path: path.display().to_string(),
+            size_bytes,
+            duration_s,
+            messages: self.messages,
+            channels,
+            dropped,
+            unfinished,
+            groups: self
+                .groups
+                .into_values()
+                .map(|(mut g, topics)| {
+                    g.channels = topics.len();
+                    g.rate_hz = if duration_s > 0.0 {
+                        g.messages as f64 / duration_s
+                    } else {
+                        0.0
+                    };
+                    g
+                })
+                .collect(),
+            metadata,
+            sessions,
+            configs: self.configs,
+        }
     }
+}
+
+/// Summarises a recording in memory.
+pub fn info(rec: &Recording) -> Info {
+    let mut b = InfoBuilder::default();
+    for m in &rec.messages {
+        b.add(m);
+    }
+    b.finish(&rec.path, rec.size_bytes, rec.metadata.clone())
+}
+
+/// Summarises a recording file, streaming it (memory holds one chunk, the groups and the
+/// sessions, whatever the file's size).
+pub fn info_file(path: &Path) -> Result<Info, RecordingError> {
+    let mut reader = Recording::stream(path)?;
+    let mut b = InfoBuilder::default();
+    for m in reader.by_ref() {
+        b.add(&m?);
+    }
+    let size = reader.size_bytes();
+    Ok(b.finish(path, size, reader.take_metadata()))
 }
 
 /// Prints the report for a person.
@@ -224,6 +309,14 @@ pub fn print(info: &Info) {
     println!(
         "duration: {:.3} s, {} messages on {} channels",
         info.duration_s, info.messages, info.channels
+    );
+    let d = &info.dropped;
+    println!(
+        "dropped:  {} messages (queue full {}, oversized {}, write error {})",
+        d.total(),
+        d.queue_full,
+        d.oversized,
+        d.write_error
     );
     for (name, meta) in &info.metadata {
         let fields: Vec<String> = meta.iter().map(|(k, v)| format!("{k}={v}")).collect();
@@ -249,7 +342,7 @@ pub fn print(info: &Info) {
     println!();
     for s in &info.sessions {
         println!(
-            "session {} (cell {}): {} objects, {} views, {} bins; {}; picks done {}, rejected {}",
+            "session {} (cell {}): {} objects, {} views, {} bins; {}; picks done {}, rejected {}; {}",
             s.session,
             s.cell,
             s.objects,
@@ -259,7 +352,8 @@ pub fn print(info: &Info) {
                 .as_deref()
                 .map_or("not decided".to_string(), |m| format!("decided by {m}")),
             s.picks_done,
-            s.picks_rejected
+            s.picks_rejected,
+            s.end
         );
         if !s.bins_by_object.is_empty() {
             let bins: Vec<String> = s.bins_by_object.iter().map(u32::to_string).collect();
@@ -267,6 +361,13 @@ pub fn print(info: &Info) {
         }
         for e in &s.errors {
             println!("  error: {e}");
+        }
+    }
+    if !info.unfinished.is_empty() {
+        println!();
+        println!("sessions that never reached an end (executed or failed):");
+        for u in &info.unfinished {
+            println!("  {u}");
         }
     }
 }

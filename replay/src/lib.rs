@@ -11,8 +11,8 @@ mod stream;
 mod verdict;
 pub mod verify;
 
-pub use info::{info, Info};
-pub use replay::{replay, BadRate, Rate, ReplayOptions, ReplayReport};
+pub use info::{info, info_file, Info, InfoBuilder};
+pub use replay::{replay, replay_file, BadRate, Rate, ReplayError, ReplayOptions, ReplayReport};
 pub use verify::{
     embedding_for, joinable, recorded_feature_space, verify, verify_joined, ConfigUsed,
     EmbeddingUsed, Outcome, SessionVerdict, Verdict, VerifyError, VerifyOptions,

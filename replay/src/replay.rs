@@ -3,10 +3,12 @@
 use std::time::{Duration, Instant};
 
 use serde::Serialize;
+use std::path::Path;
 use urs_bus::zenoh::key_expr::KeyExpr;
 use urs_bus::zenoh::Session;
 use urs_bus::{publish_bytes, BusError};
-use urs_recording::Recording;
+
+use urs_recording::{RecordedMessage, Recording};
 
 /// Replay speed.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -95,81 +97,173 @@ fn key_exprs(list: &[String]) -> Result<Vec<KeyExpr<'static>>, BusError> {
         .collect()
 }
 
-/// Replays the urs messages of a recording (the viewable JSON copies are not republished).
-pub async fn replay(
-    session: &Session,
-    rec: &Recording,
-    args: &ReplayOptions,
-) -> Result<ReplayReport, BusError> {
-    let include = key_exprs(&args.keys)?;
-    let exclude = key_exprs(&args.exclude)?;
-    let remap = match &args.remap_cell {
-        Some(r) => {
-            let (from, to) = r
-                .split_once('=')
-                .ok_or_else(|| BusError::Config(format!("--remap-cell {r:?}: use old=new")))?;
-            urs_protocol::keys::validate_id("cell", to)
-                .map_err(|e| BusError::Config(e.to_string()))?;
-            Some((format!("urs/{from}/"), format!("urs/{to}/")))
-        }
-        None => None,
-    };
-    let messages: Vec<_> = rec
-        .urs_messages()
-        .filter(|m| {
-            let Ok(k) = KeyExpr::try_from(m.topic.as_str()) else {
-                return false;
-            };
-            (include.is_empty() || include.iter().any(|i| i.intersects(&k)))
-                && !exclude.iter().any(|x| x.intersects(&k))
+/// Why a replay of a file stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    /// The bus failed (or an option is wrong).
+    #[error(transparent)]
+    Bus(#[from] BusError),
+    /// The recording cannot be read.
+    #[error(transparent)]
+    Recording(#[from] urs_recording::RecordingError),
+}
+
+struct Filter {
+    include: Vec<KeyExpr<'static>>,
+    exclude: Vec<KeyExpr<'static>>,
+    remap: Option<(String, String)>,
+}
+
+impl Filter {
+    fn new(args: &ReplayOptions) -> Result<Self, BusError> {
+        let include = key_exprs(&args.keys)?;
+        let exclude = key_exprs(&args.exclude)?;
+        let remap = match &args.remap_cell {
+            Some(r) => {
+                let (from, to) = r
+                    .split_once('=')
+                    .ok_or_else(|| BusError::Config(format!("--remap-cell {r:?}: use old=new")))?;
+                urs_protocol::keys::validate_id("cell", to)
+                    .map_err(|e| BusError::Config(e.to_string()))?;
+                Some((format!("urs/{from}/"), format!("urs/{to}/")))
+            }
+            None => None,
+        };
+        Ok(Self {
+            include,
+            exclude,
+            remap,
         })
-        .collect();
-    let t0 = messages.first().map_or(0, |m| m.log_time_ns);
-    let start_ns = t0 + (args.start_s * 1e9) as u64;
-    let end_ns = args.duration_s.map(|d| start_ns + (d * 1e9) as u64);
-    let mut report = ReplayReport::default();
-    let began = Instant::now();
-    loop {
-        let pass = Instant::now();
-        for m in messages
-            .iter()
-            .filter(|m| m.log_time_ns >= start_ns && end_ns.is_none_or(|e| m.log_time_ns <= e))
-        {
-            if let Rate::Factor(f) = args.rate {
-                let due = Duration::from_nanos(((m.log_time_ns - start_ns) as f64 / f) as u64);
-                if let Some(wait) = due.checked_sub(pass.elapsed()) {
-                    tokio::time::sleep(wait).await;
-                }
-            }
-            if args.step {
-                eprintln!(
-                    "next: {} ({} bytes) — Enter to publish",
-                    m.topic,
-                    m.data.len()
-                );
-                let mut line = String::new();
-                std::io::stdin()
-                    .read_line(&mut line)
-                    .map_err(|e| BusError::Config(format!("step mode needs a terminal: {e}")))?;
-            }
-            let key = match &remap {
-                Some((from, to)) if m.topic.starts_with(from.as_str()) => {
-                    format!("{to}{}", &m.topic[from.len()..])
-                }
-                _ => m.topic.clone(),
-            };
-            publish_bytes(session, &key, m.data.clone()).await?;
-            report.messages += 1;
-            report.bytes += m.data.len() as u64;
-        }
-        if !args.repeat {
-            break;
-        }
     }
+
+    fn keeps(&self, m: &RecordedMessage) -> bool {
+        if !m.is_urs() {
+            return false;
+        }
+        let Ok(k) = KeyExpr::try_from(m.topic.as_str()) else {
+            return false;
+        };
+        (self.include.is_empty() || self.include.iter().any(|i| i.intersects(&k)))
+            && !self.exclude.iter().any(|x| x.intersects(&k))
+    }
+}
+
+/// One pass over the messages: (the first kept message's log time, the report so far).
+async fn pass<E>(
+    session: &Session,
+    messages: impl Iterator<Item = Result<RecordedMessage, E>>,
+    filter: &Filter,
+    args: &ReplayOptions,
+    report: &mut ReplayReport,
+) -> Result<(), ReplayError>
+where
+    ReplayError: From<E>,
+{
+    let started = Instant::now();
+    let mut window: Option<(u64, Option<u64>)> = None;
+    for m in messages {
+        let m = m?;
+        if !filter.keeps(&m) {
+            continue;
+        }
+        // Times count from the first urs message kept (file order is log-time order).
+        let (start_ns, end_ns) = *window.get_or_insert_with(|| {
+            let start = m.log_time_ns + (args.start_s * 1e9) as u64;
+            (start, args.duration_s.map(|d| start + (d * 1e9) as u64))
+        });
+        if m.log_time_ns < start_ns || end_ns.is_some_and(|e| m.log_time_ns > e) {
+            continue;
+        }
+        if let Rate::Factor(f) = args.rate {
+            let due = Duration::from_nanos(((m.log_time_ns - start_ns) as f64 / f) as u64);
+            if let Some(wait) = due.checked_sub(started.elapsed()) {
+                tokio::time::sleep(wait).await;
+            }
+        }
+        if args.step {
+            eprintln!(
+                "next: {} ({} bytes) — Enter to publish",
+                m.topic,
+                m.data.len()
+            );
+            let mut line = String::new();
+            std::io::stdin()
+                .read_line(&mut line)
+                .map_err(|e| BusError::Config(format!("step mode needs a terminal: {e}")))?;
+        }
+        let key = match &filter.remap {
+            Some((from, to)) if m.topic.starts_with(from.as_str()) => {
+                format!("{to}{}", &m.topic[from.len()..])
+            }
+            _ => m.topic.clone(),
+        };
+        let bytes = m.data.len() as u64;
+        publish_bytes(session, &key, m.data).await?;
+        report.messages += 1;
+        report.bytes += bytes;
+    }
+    Ok(())
+}
+
+fn rates(report: &mut ReplayReport, began: Instant) {
     report.elapsed_s = began.elapsed().as_secs_f64();
     if report.elapsed_s > 0.0 {
         report.messages_per_s = report.messages as f64 / report.elapsed_s;
         report.mb_per_s = report.bytes as f64 / 1e6 / report.elapsed_s;
     }
+}
+
+/// Replays the urs messages of a recording in memory (the viewable copies are not
+/// republished), on the keys they were recorded on.
+pub async fn replay(
+    session: &Session,
+    rec: &Recording,
+    args: &ReplayOptions,
+) -> Result<ReplayReport, BusError> {
+    let filter = Filter::new(args)?;
+    let mut report = ReplayReport::default();
+    let began = Instant::now();
+    loop {
+        let messages = rec
+            .messages
+            .iter()
+            .cloned()
+            .map(Ok::<_, std::convert::Infallible>);
+        match pass(session, messages, &filter, args, &mut report).await {
+            Ok(()) => {}
+            Err(ReplayError::Bus(e)) => return Err(e),
+            Err(ReplayError::Recording(e)) => return Err(BusError::Config(e.to_string())),
+        }
+        if !args.repeat {
+            break;
+        }
+    }
+    rates(&mut report, began);
+    Ok(report)
+}
+
+impl From<std::convert::Infallible> for ReplayError {
+    fn from(e: std::convert::Infallible) -> Self {
+        match e {}
+    }
+}
+
+/// Replays a recording file, streaming it (bounded memory: one chunk at a time).
+pub async fn replay_file(
+    session: &Session,
+    path: &Path,
+    args: &ReplayOptions,
+) -> Result<ReplayReport, ReplayError> {
+    let filter = Filter::new(args)?;
+    let mut report = ReplayReport::default();
+    let began = Instant::now();
+    loop {
+        let messages = Recording::stream(path)?;
+        pass(session, messages, &filter, args, &mut report).await?;
+        if !args.repeat {
+            break;
+        }
+    }
+    rates(&mut report, began);
     Ok(report)
 }

@@ -14,9 +14,29 @@ pub struct RecorderArgs {
     /// Key expression to record.
     #[arg(long, default_value = "urs/**")]
     pub keys: String,
-    /// Output file.
+    /// Output file (refused if it exists, unless --overwrite).
     #[arg(long, short = 'o', default_value = "urs.mcap")]
     pub output: PathBuf,
+    /// Output folder instead: files `<cell>-<nnnnnn>-<start time>.mcap`, numbered on from those
+    /// already there (what a service restarted after a crash needs).
+    #[arg(long)]
+    pub output_dir: Option<PathBuf>,
+    /// Replace an existing --output file.
+    #[arg(long)]
+    pub overwrite: bool,
+    /// Stop (exit non-zero) before the recorder's files take more than this many bytes, the
+    /// folder's earlier files included.
+    #[arg(long)]
+    pub max_total_bytes: Option<u64>,
+    /// Close the open chunk at least this often (ms): what a recorder killed with -9 can lose.
+    #[arg(long, default_value_t = 200)]
+    pub flush_ms: u64,
+    /// Messages larger than this many bytes are dropped (and counted as oversized).
+    #[arg(long, default_value_t = 32 * 1024 * 1024)]
+    pub max_message_bytes: usize,
+    /// zstd-compress chunks (frames are JPEG: off by default).
+    #[arg(long)]
+    pub compress: bool,
     /// Samples queued for the writer before new ones are dropped (and counted).
     #[arg(long, default_value_t = 8192)]
     pub queue: usize,
@@ -29,7 +49,7 @@ pub struct RecorderArgs {
     /// Start a new file once the current one spans this many seconds.
     #[arg(long)]
     pub split_duration_s: Option<u64>,
-    /// Do not write the viewable JSON copies (Foxglove images, JSON decisions).
+    /// Do not write the viewable copies (Foxglove images, scene, JSON).
     #[arg(long)]
     pub no_viz: bool,
 }
@@ -47,6 +67,12 @@ impl RecorderArgs {
             cell: self.cell,
             keys: self.keys,
             output: self.output,
+            output_dir: self.output_dir,
+            overwrite: self.overwrite,
+            max_total_bytes: self.max_total_bytes,
+            flush_ms: self.flush_ms,
+            max_message_bytes: self.max_message_bytes,
+            compress: self.compress,
             queue: self.queue,
             exclude: self.exclude,
             split_size_mb: self.split_size_mb,
