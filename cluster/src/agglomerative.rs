@@ -1,4 +1,5 @@
 use kodama::{Dendrogram, LinkageState};
+use rayon::prelude::*;
 
 use crate::{ClusterError, Linkage, Location};
 
@@ -45,14 +46,24 @@ pub(crate) fn euclidean(a: &[f32], b: &[f32]) -> f64 {
 }
 
 /// Condensed Euclidean distance matrix of `vectors`, pairs in condensed order.
+///
+/// Rows are spread over rayon's threads; each distance is [`euclidean`]'s, so the bits do not
+/// depend on the thread count.
 pub(crate) fn pairwise(vectors: &[&[f32]]) -> Vec<f64> {
     let n = vectors.len();
-    let mut out = Vec::with_capacity(n * n.saturating_sub(1) / 2);
-    for (i, a) in vectors.iter().enumerate() {
-        for b in &vectors[i + 1..] {
-            out.push(euclidean(a, b));
-        }
+    let mut out = vec![0.0f64; n * n.saturating_sub(1) / 2];
+    let mut rows = Vec::with_capacity(n);
+    let mut rest = out.as_mut_slice();
+    for i in 0..n.saturating_sub(1) {
+        let (row, tail) = rest.split_at_mut(n - 1 - i);
+        rows.push((i, row));
+        rest = tail;
     }
+    rows.into_par_iter().with_min_len(16).for_each(|(i, row)| {
+        for (o, b) in row.iter_mut().zip(&vectors[i + 1..]) {
+            *o = euclidean(vectors[i], b);
+        }
+    });
     out
 }
 

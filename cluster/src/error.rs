@@ -107,4 +107,13 @@ pub enum ClusterError {
     /// The computation was cancelled by its caller (see [`crate::mvec_cancellable`]).
     #[error("cancelled")]
     Cancelled,
+    /// A bin of [`crate::assign_to_bins`] is out of range, given twice, holds no items or has
+    /// another dimension than the features.
+    #[error("invalid bin anchor {bin}: bins are 0..{k}, each at most once, with at least one item of the features' dimension")]
+    InvalidAnchor {
+        /// The anchor's bin.
+        bin: usize,
+        /// Number of bins.
+        k: usize,
+    },
 }

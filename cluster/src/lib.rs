@@ -15,6 +15,8 @@
 //! replayed recordings decide exactly as the live run did.
 
 mod agglomerative;
+mod constrained;
+mod distance;
 mod error;
 mod labels;
 mod linkage;
@@ -24,8 +26,12 @@ mod mvec;
 pub mod fixtures;
 
 pub use agglomerative::{agglomerative, agglomerative_precomputed, condensed_index};
+pub use constrained::{
+    assign_to_bins, Anchor, BinAssignment, ConstrainedConfig, DEFAULT_NEW_KIND_DISTANCE,
+};
+pub use distance::{agglomerative_blocked, pairwise_distances};
 pub use error::{ClusterError, Location};
 pub use labels::canonical_labels;
 pub use linkage::Linkage;
 pub use metrics::{adjusted_rand_index, nmi, purity};
-pub use mvec::{mvec, mvec_cancellable, MvecConfig, MvecResult};
+pub use mvec::{mvec, mvec_cancellable, MvecConfig, MvecResult, BLOCKED_FROM_VIEWS};

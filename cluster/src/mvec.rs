@@ -8,6 +8,12 @@ use serde::{Deserialize, Serialize};
 use crate::agglomerative::{check_k, check_vectors, condensed_index, pairwise, Engine};
 use crate::{ClusterError, Linkage, Location};
 
+/// From this many views in all, the views' distances are [`crate::pairwise_distances`]'s blocked
+/// matrix product rather than the exact per-pair sum (at 1000 objects x 4 views: ~1 s instead of
+/// ~5 s on one core). Below it, which covers every session of up to 255 objects x 4 views, the
+/// arithmetic is the per-pair sum, bit for bit as before.
+pub const BLOCKED_FROM_VIEWS: usize = 1024;
+
 /// Settings of multi-view ensemble clustering.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(default)]
@@ -53,7 +59,8 @@ pub struct MvecResult {
 /// `i`; every vector must have the same dimension.
 ///
 /// The Euclidean distances between all views of all objects are computed once
-/// (see [`crate::agglomerative`] for the exact arithmetic). Then, with
+/// (see [`crate::agglomerative`] for the exact arithmetic; from [`BLOCKED_FROM_VIEWS`] views
+/// on, [`crate::pairwise_distances`]'s). Then, with
 /// `rng = ChaCha8Rng::seed_from_u64(cfg.seed)`, the views are drawn in exactly
 /// this order, one draw per object even when it has a single view:
 ///
@@ -114,7 +121,11 @@ pub fn mvec_cancellable(
 
     let all_views: Vec<&[f32]> = objects.iter().flatten().copied().collect();
     let total_views = all_views.len();
-    let view_distances = pairwise(&all_views);
+    let view_distances = if total_views >= BLOCKED_FROM_VIEWS {
+        crate::pairwise_distances(&all_views)?
+    } else {
+        pairwise(&all_views)
+    };
     let mut first_view = Vec::with_capacity(n);
     let mut start = 0;
     for views in objects {

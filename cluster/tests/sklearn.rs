@@ -6,8 +6,8 @@ use std::path::PathBuf;
 
 use serde::Deserialize;
 use urs_cluster::{
-    adjusted_rand_index, agglomerative, agglomerative_precomputed, canonical_labels, nmi, purity,
-    Linkage,
+    adjusted_rand_index, agglomerative, agglomerative_blocked, agglomerative_precomputed,
+    canonical_labels, nmi, purity, Linkage,
 };
 
 #[derive(Deserialize)]
@@ -141,6 +141,40 @@ fn agglomerative_matches_sklearn() {
         }
     }
     tally.finish("agglomerative", 100);
+}
+
+/// The blocked matrix-product distances give the exact path's labels on every committed
+/// fixture, tie-heavy ones included (and so scikit-learn's).
+#[test]
+fn blocked_agglomerative_matches_sklearn() {
+    let file: FeatureFile = load("agglomerative.json");
+    let mut tally = Tally::default();
+    for ds in &file.datasets {
+        let rows: Vec<Vec<f32>> = ds
+            .features_f32_bits
+            .iter()
+            .map(|r| r.iter().map(|&b| f32::from_bits(b)).collect())
+            .collect();
+        let features: Vec<&[f32]> = rows.iter().map(Vec::as_slice).collect();
+        for case in &ds.cases {
+            let got = agglomerative_blocked(&features, case.k, case.linkage).unwrap();
+            assert_eq!(
+                got,
+                agglomerative(&features, case.k, case.linkage).unwrap(),
+                "{} k={} {}: blocked and exact paths disagree",
+                ds.name,
+                case.k,
+                case.linkage
+            );
+            tally.labels(
+                format!("{} k={} {} (blocked)", ds.name, case.k, case.linkage),
+                ds.ties,
+                got,
+                &case.labels,
+            );
+        }
+    }
+    tally.finish("agglomerative_blocked", 100);
 }
 
 #[test]

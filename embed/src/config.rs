@@ -7,7 +7,8 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use crate::{
-    find_onnxruntime, ort_environment, BackendKind, EmbedError, Embedder, Recipe, ResolvedModel,
+    find_onnxruntime, find_onnxruntime_gpu, ort_environment, BackendKind, EmbedError, Embedder,
+    Recipe, ResolvedModel,
 };
 
 /// Which model and recipe turn images into features.
@@ -25,6 +26,56 @@ pub struct EmbedConfig {
     pub l2: bool,
     /// ONNX Runtime intra-op threads (default 1).
     pub threads: usize,
+    /// Where the network runs (default the CPU). Not part of the feature space: a GPU computes
+    /// the same features to rounding.
+    pub device: Device,
+}
+
+/// Where a worker runs the network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Device {
+    /// ONNX Runtime's CPU execution provider.
+    #[default]
+    Cpu,
+    /// ONNX Runtime's CUDA execution provider (the `onnxruntime-gpu` wheel and NVIDIA's CUDA and
+    /// cuDNN wheels, installed by `URS_GPU=1 tools/setup.sh`). Without a usable GPU the embedder
+    /// fails to load with [`EmbedError::DeviceUnavailable`], never falls back to the CPU.
+    Cuda,
+}
+
+impl Device {
+    /// Every device, in the order the command line lists them.
+    pub const ALL: [Device; 2] = [Device::Cpu, Device::Cuda];
+
+    /// The lowercase name used by serde and the command line.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Device::Cpu => "cpu",
+            Device::Cuda => "cuda",
+        }
+    }
+}
+
+impl std::fmt::Display for Device {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// A device name that is not one of [`Device::ALL`].
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown device {0:?} (expected cpu or cuda)")]
+pub struct UnknownDevice(pub String);
+
+impl std::str::FromStr for Device {
+    type Err = UnknownDevice;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Device::ALL
+            .into_iter()
+            .find(|d| d.as_str() == s)
+            .ok_or_else(|| UnknownDevice(s.to_string()))
+    }
 }
 
 impl Default for EmbedConfig {
@@ -35,6 +86,7 @@ impl Default for EmbedConfig {
             sqrt: Recipe::DEFAULT.sqrt,
             l2: Recipe::DEFAULT.l2,
             threads: 1,
+            device: Device::Cpu,
         }
     }
 }
@@ -73,8 +125,9 @@ impl EmbedConfig {
 
 impl Embedder {
     /// Loads the embedder `config` names: the manifest `<model_dir>/<model>.json` (its ONNX
-    /// file's sha256 checked), ONNX Runtime from `ort_lib` (default: [`find_onnxruntime`]), the
-    /// thread count and the recipe. The same call a worker makes, so `urs verify` given a
+    /// file's sha256 checked), ONNX Runtime from `ort_lib` (default: [`find_onnxruntime`], or
+    /// for [`Device::Cuda`] [`find_onnxruntime_gpu`]), the device, the thread count and the
+    /// recipe. The same call a worker makes, so `urs verify` given a
     /// worker's recorded [`EmbedConfig`] runs exactly the embedder that worker ran.
     pub fn from_config(
         config: &EmbedConfig,
@@ -82,9 +135,15 @@ impl Embedder {
         ort_lib: Option<&Path>,
     ) -> Result<Self, EmbedError> {
         let model = ResolvedModel::find(model_dir, &config.model)?;
-        let lib = find_onnxruntime(ort_lib)?;
+        let lib = match config.device {
+            Device::Cpu => find_onnxruntime(ort_lib)?,
+            Device::Cuda => find_onnxruntime_gpu(ort_lib)?,
+        };
         let env = ort_environment(&lib)?;
-        Ok(Embedder::new(&env, model, config.threads)?.with_recipe(config.recipe()))
+        Ok(
+            Embedder::on_device(&env, model, config.threads, config.device)?
+                .with_recipe(config.recipe()),
+        )
     }
 }
 

@@ -5,6 +5,8 @@ use std::sync::{Arc, OnceLock};
 
 use ort::environment::Environment;
 use ort::session::Session;
+
+use crate::Device;
 use ort::value::TensorRef;
 use urs_protocol::{ImageEncoding, Roi};
 
@@ -178,18 +180,53 @@ impl std::fmt::Debug for Embedder {
 }
 
 impl Embedder {
-    /// Loads a model with `threads` intra-op threads.
+    /// Loads a model with `threads` intra-op threads, on the CPU.
     pub fn new(
         env: &Environment,
         model: ResolvedModel,
         threads: usize,
     ) -> Result<Self, EmbedError> {
-        let session = Session::builder(env)
+        Self::on_device(env, model, threads, Device::Cpu)
+    }
+
+    /// Loads a model with `threads` intra-op threads on `device`. [`Device::Cuda`] registers
+    /// ONNX Runtime's CUDA execution provider and fails (never falls back to the CPU) when the
+    /// loaded ONNX Runtime has none ([`EmbedError::DeviceUnavailable`]) or it cannot start
+    /// ([`EmbedError::DeviceFailed`]).
+    pub fn on_device(
+        env: &Environment,
+        model: ResolvedModel,
+        threads: usize,
+        device: Device,
+    ) -> Result<Self, EmbedError> {
+        let mut builder = Session::builder(env)
             .map_err(EmbedError::SessionOptions)?
             .with_intra_threads(threads.max(1))
             .map_err(|e| EmbedError::SessionOptions(e.into()))?
             .with_inter_threads(1)
-            .map_err(|e| EmbedError::SessionOptions(e.into()))?
+            .map_err(|e| EmbedError::SessionOptions(e.into()))?;
+        if device == Device::Cuda {
+            use ort::ep::ExecutionProvider;
+            let cuda = ort::ep::CUDA::default();
+            let compiled_in = ort::ep::CUDA::is_available().unwrap_or(false);
+            if !compiled_in {
+                return Err(EmbedError::DeviceUnavailable {
+                    device,
+                    reason: "the ONNX Runtime library loaded has no CUDA execution provider \
+                             (it is the CPU build; install the GPU one with URS_GPU=1 \
+                             tools/setup.sh and pass --ort-lib or ORT_DYLIB_PATH, or let the \
+                             worker find it under .venv-gpu)"
+                        .into(),
+                });
+            }
+            cuda.register(&mut builder)
+                .map_err(|source| EmbedError::DeviceFailed {
+                    device,
+                    provider: "CUDAExecutionProvider",
+                    source,
+                })?;
+        }
+        let session = builder
             .commit_from_file(&model.onnx_path)
             .map_err(|source| EmbedError::ModelLoad {
                 path: model.onnx_path.clone(),

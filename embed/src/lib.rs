@@ -24,10 +24,11 @@ use std::sync::Arc;
 use urs_protocol::Roi;
 
 pub use backend::{Backend, BackendKind, Synthetic};
-pub use config::{EmbedConfig, WorkerEmbedding};
+pub use config::{Device, EmbedConfig, UnknownDevice, WorkerEmbedding};
 pub use embedder::{ort_environment, EmbedInput, Embedder, Recipe};
 pub use model::{
-    default_model_dir, find_onnxruntime, onnxruntime_in_venv, sha256_file, ModelSpec, ResolvedModel,
+    default_model_dir, find_onnxruntime, find_onnxruntime_gpu, onnxruntime_in_venv, sha256_file,
+    ModelSpec, ResolvedModel, GPU_RUNTIME_DIR,
 };
 pub use preprocess::{flip_horizontal, Crop, Preprocessor};
 
@@ -167,4 +168,25 @@ pub enum EmbedError {
     /// A worker's published configuration does not hold its embedding.
     #[error("worker configuration: {0}")]
     ConfigJson(#[source] serde_json::Error),
+    /// The device asked for cannot run the network here (no GPU build of ONNX Runtime, no GPU);
+    /// the worker does not start rather than run somewhere else.
+    #[error("device {device}: {reason}")]
+    DeviceUnavailable {
+        /// The device asked for.
+        device: Device,
+        /// What is missing and how to get it.
+        reason: String,
+    },
+    /// ONNX Runtime refused to start the device's execution provider (no GPU, no driver, CUDA
+    /// or cuDNN libraries missing).
+    #[error("device {device}: ONNX Runtime could not start its {provider}: {source} (is there a GPU, its driver, and the CUDA/cuDNN wheels of URS_GPU=1 tools/setup.sh?)")]
+    DeviceFailed {
+        /// The device asked for.
+        device: Device,
+        /// The execution provider.
+        provider: &'static str,
+        /// Why.
+        #[source]
+        source: ort::Error,
+    },
 }

@@ -114,6 +114,48 @@ pub fn find_onnxruntime(explicit: Option<&Path>) -> Result<PathBuf, EmbedError> 
     onnxruntime_in_venv(Path::new(".venv")).ok_or(EmbedError::OrtNotFound)
 }
 
+/// Where `URS_GPU=1 tools/setup.sh` installs the `onnxruntime-gpu` wheel and NVIDIA's CUDA and
+/// cuDNN wheels (`pip install --target`): apart from `.venv`, whose `onnxruntime` is the CPU
+/// build (the two wheels install the same Python package).
+pub const GPU_RUNTIME_DIR: &str = ".venv-gpu";
+
+/// The ONNX Runtime library for [`crate::Device::Cuda`]: `explicit`, else `$ORT_DYLIB_PATH`,
+/// else the `onnxruntime-gpu` wheel's under [`GPU_RUNTIME_DIR`]; without one,
+/// [`EmbedError::DeviceUnavailable`] saying how to install it.
+pub fn find_onnxruntime_gpu(explicit: Option<&Path>) -> Result<PathBuf, EmbedError> {
+    if let Some(p) = explicit {
+        return Ok(p.to_path_buf());
+    }
+    if let Some(p) = std::env::var_os("ORT_DYLIB_PATH") {
+        return Ok(PathBuf::from(p));
+    }
+    onnxruntime_in_dir(&Path::new(GPU_RUNTIME_DIR).join("onnxruntime/capi")).ok_or_else(|| {
+        EmbedError::DeviceUnavailable {
+            device: crate::Device::Cuda,
+            reason: format!(
+                "no GPU build of ONNX Runtime: {GPU_RUNTIME_DIR}/onnxruntime/capi has no \
+                 libonnxruntime.so (install it with URS_GPU=1 tools/setup.sh, or name one with \
+                 --ort-lib / ORT_DYLIB_PATH)"
+            ),
+        }
+    })
+}
+
+fn onnxruntime_in_dir(capi: &Path) -> Option<PathBuf> {
+    let mut candidates: Vec<PathBuf> = std::fs::read_dir(capi)
+        .ok()?
+        .flatten()
+        .map(|f| f.path())
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("libonnxruntime.so"))
+        })
+        .collect();
+    candidates.sort();
+    candidates.pop()
+}
+
 /// The newest `libonnxruntime.so*` of the `onnxruntime` wheel installed in a virtual environment.
 pub fn onnxruntime_in_venv(venv: &Path) -> Option<PathBuf> {
     let mut candidates: Vec<PathBuf> = std::fs::read_dir(venv.join("lib"))

@@ -6,8 +6,8 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use urs_cluster::{
-    adjusted_rand_index, agglomerative_precomputed, condensed_index, mvec, nmi, purity, Linkage,
-    MvecConfig, MvecResult,
+    adjusted_rand_index, agglomerative_precomputed, condensed_index, mvec, nmi, pairwise_distances,
+    purity, Linkage, MvecConfig, MvecResult,
 };
 
 use crate::kmeans::kmeans;
@@ -85,15 +85,6 @@ fn mean_std(v: &[f64]) -> (f64, f64) {
     (mean, var.sqrt())
 }
 
-/// Euclidean distance in f64.
-fn dist(a: &[f32], b: &[f32]) -> f64 {
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (f64::from(*x) - f64::from(*y)).powi(2))
-        .sum::<f64>()
-        .sqrt()
-}
-
 /// Clusters one vector per object into `k` clusters.
 pub fn cluster_once(
     vectors: &[&[f32]],
@@ -103,14 +94,15 @@ pub fn cluster_once(
 ) -> Result<Vec<usize>, EvalError> {
     match clusterer {
         Clusterer::Agglomerative { linkage } => {
-            let n = vectors.len();
-            let mut condensed = Vec::with_capacity(n * n.saturating_sub(1) / 2);
-            for i in 0..n {
-                for j in i + 1..n {
-                    condensed.push(dist(vectors[i], vectors[j]));
-                }
-            }
-            Ok(agglomerative_precomputed(&condensed, n, k, linkage)?)
+            // Distances as a blocked matrix product (urs_cluster::pairwise_distances): a
+            // 7200 x 1280 set's in about a second rather than half a minute.
+            let condensed = pairwise_distances(vectors)?;
+            Ok(agglomerative_precomputed(
+                &condensed,
+                vectors.len(),
+                k,
+                linkage,
+            )?)
         }
         Clusterer::KMeans { n_init } => Ok(kmeans(vectors, k, n_init, seed)?.labels),
     }
@@ -161,13 +153,7 @@ pub fn single_view_study(
         start += views.len();
     }
     let matrix: Vec<f64> = match clusterer {
-        Clusterer::Agglomerative { .. } => (0..all.len())
-            .into_par_iter()
-            .flat_map_iter(|i| {
-                let all = &all;
-                (i + 1..all.len()).map(move |j| dist(all[i], all[j]))
-            })
-            .collect(),
+        Clusterer::Agglomerative { .. } => pairwise_distances(&all)?,
         Clusterer::KMeans { .. } => Vec::new(),
     };
     let scores: Vec<(f64, f64)> = (0..problems)
