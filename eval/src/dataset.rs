@@ -146,7 +146,7 @@ fn load_classes(root: &Path, dirs: &[PathBuf]) -> Result<ClassDataset, EvalError
             .filter(|p| {
                 p.is_file()
                     && p.extension().and_then(|e| e.to_str()).is_some_and(|e| {
-                        matches!(e.to_ascii_lowercase().as_str(), "jpg" | "jpeg" | "png")
+                        urs_vision::IMAGE_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str())
                     })
             })
             .collect();

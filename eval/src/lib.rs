@@ -17,6 +17,7 @@ pub mod protocol;
 pub mod report;
 pub mod results;
 pub mod run;
+pub mod stream;
 
 pub use results::*;
 pub use run::{resolve_model, run};
@@ -141,6 +142,22 @@ pub struct EvalArgs {
     /// Write report.md, report.json and PNG plots into this folder.
     #[arg(long)]
     pub report: Option<PathBuf>,
+    /// Also sort the dataset as a stream of sessions into the same bins, with the bin memory on
+    /// and off (see [`stream`]).
+    #[arg(long)]
+    pub stream: bool,
+    /// Objects per session of `--stream`.
+    #[arg(long, default_value_t = 7)]
+    pub session_objects: usize,
+    /// Items remembered per bin in `--stream`.
+    #[arg(long, default_value_t = urs_decide::memory::DEFAULT_MEMORY_SIZE)]
+    pub bin_memory_size: u32,
+    /// New-kind threshold (Ward height) of `--stream`.
+    #[arg(long, default_value_t = urs_cluster::DEFAULT_NEW_KIND_DISTANCE)]
+    pub new_kind_distance: f64,
+    /// How `--stream` decides a session with the memory.
+    #[arg(long, value_enum, default_value_t = stream::StreamMethod::Constrained)]
+    pub stream_method: stream::StreamMethod,
 }
 
 /// `--crop`: one of [`Crop::ALL`], listed in the help.

@@ -203,35 +203,33 @@ fn markdown_classes(r: &ClassReport) -> String {
     out
 }
 
-/// Registers DejaVu Sans (Debian's fonts-dejavu-core) for plot text; false when it is absent.
-fn register_font() -> bool {
+/// Registers DejaVu Sans for plot text (embedded from the `dejavu` crate: no system font needed).
+fn register_font() -> Result<(), EvalError> {
     static DONE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *DONE.get_or_init(|| {
-        let candidates = [
-            "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
-            "/usr/share/fonts/TTF/DejaVuSans.ttf",
-            "/usr/share/fonts/dejavu/DejaVuSans.ttf",
-        ];
-        for c in candidates {
-            if let Ok(bytes) = std::fs::read(c) {
-                // plotters keeps fonts for the life of the process.
-                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-                if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok() {
-                    return true;
-                }
-            }
-        }
-        false
-    })
+    let ok = *DONE.get_or_init(|| {
+        plotters::style::register_font("sans-serif", FontStyle::Normal, dejavu::sans::regular())
+            .is_ok()
+    });
+    if ok {
+        Ok(())
+    } else {
+        Err(EvalError::Plot(
+            "the embedded DejaVu Sans font does not register".into(),
+        ))
+    }
 }
 
 fn plot_err<E: std::fmt::Display>(e: E) -> EvalError {
     EvalError::Plot(e.to_string())
 }
 
-/// Grouped bars: NMI per condition for each method, ours beside the paper's.
+/// Width of the NMI plot's legend panel, right of the bars (so that it covers none), pixels.
+const LEGEND_W: u32 = 210;
+
+/// Grouped bars: NMI per condition for each method, ours beside the paper's. Axis labels on
+/// both axes, each condition's name under its group, the legend in a panel of its own.
 pub fn plot_nmi(r: &ToolReport, path: &Path) -> Result<(), EvalError> {
-    let text = register_font();
+    register_font()?;
     let names: Vec<&String> = r.conditions.keys().collect();
     let mut series: Vec<(&str, RGBColor, Vec<f64>)> = vec![
         (
@@ -277,92 +275,89 @@ pub fn plot_nmi(r: &ToolReport, path: &Path) -> Result<(), EvalError> {
                 .collect(),
         ));
     }
-    let root = BitMapBackend::new(path, (900, 500)).into_drawing_area();
+    let root = BitMapBackend::new(path, (900 + LEGEND_W, 520)).into_drawing_area();
     root.fill(&WHITE).map_err(plot_err)?;
+    let (plot, legend) = root.split_horizontally(900);
     let groups = names.len() as f64;
     let width = series.len() as f64 + 1.0;
-    if text {
-        let mut chart = ChartBuilder::on(&root)
-            .caption("NMI per condition", ("sans-serif", 22))
-            .margin(12)
-            .x_label_area_size(30)
-            .y_label_area_size(45)
-            .build_cartesian_2d(0.0..groups * width, 0.0..1.05)
-            .map_err(plot_err)?;
+    let mut chart = ChartBuilder::on(&plot)
+        .caption("NMI per condition", ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(50)
+        .y_label_area_size(55)
+        .build_cartesian_2d(0.0..groups * width, 0.0..1.05)
+        .map_err(plot_err)?;
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(0)
+        .x_desc("lighting condition (dataset folder)")
+        .y_desc("NMI against the true classes")
+        .axis_desc_style(("sans-serif", 15))
+        .draw()
+        .map_err(plot_err)?;
+    for (s, (_, colour, values)) in series.iter().enumerate() {
         chart
-            .configure_mesh()
-            .disable_x_mesh()
-            .x_label_formatter(&|_| String::new())
-            .y_desc("NMI")
-            .draw()
-            .map_err(plot_err)?;
-        // Condition names above their group of bars: the axis labels of a continuous x range
-        // would not line up with the groups.
-        chart
-            .draw_series(names.iter().enumerate().map(|(g, n)| {
-                Text::new(
-                    n.to_string(),
-                    (g as f64 * width + 0.5, 1.03),
-                    ("sans-serif", 14),
-                )
+            .draw_series(values.iter().enumerate().map(|(g, v)| {
+                let x0 = g as f64 * width + 0.5 + s as f64;
+                Rectangle::new([(x0, 0.0), (x0 + 0.9, *v)], colour.filled())
             }))
             .map_err(plot_err)?;
-        for (s, (name, colour, values)) in series.iter().enumerate() {
-            let colour = *colour;
-            chart
-                .draw_series(values.iter().enumerate().map(|(g, v)| {
-                    let x0 = g as f64 * width + 0.5 + s as f64;
-                    Rectangle::new([(x0, 0.0), (x0 + 0.9, *v)], colour.filled())
-                }))
-                .map_err(plot_err)?
-                .label(*name)
-                .legend(move |(x, y)| {
-                    Rectangle::new([(x, y - 5), (x + 10, y + 5)], colour.filled())
-                });
-        }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::LowerRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()
+    }
+    // Each condition's name under its group of bars, in the x label area.
+    let centre = |g: usize| g as f64 * width + 0.5 + (series.len() as f64 - 0.1) / 2.0;
+    let label_style = TextStyle::from(("sans-serif", 14).into_font()).pos(
+        plotters::style::text_anchor::Pos::new(
+            plotters::style::text_anchor::HPos::Center,
+            plotters::style::text_anchor::VPos::Top,
+        ),
+    );
+    for (g, n) in names.iter().enumerate() {
+        let (x, y) = chart.backend_coord(&(centre(g), 0.0));
+        plot.draw(&Text::new(n.to_string(), (x, y + 6), label_style.clone()))
             .map_err(plot_err)?;
-    } else {
-        // No font on this machine: the same bars without any text.
-        let mut chart = ChartBuilder::on(&root)
-            .margin(12)
-            .build_cartesian_2d(0.0..groups * width, 0.0..1.05)
+    }
+    // The legend, beside the plot.
+    for (s, (name, colour, _)) in series.iter().enumerate() {
+        let y = 60 + 26 * s as i32;
+        legend
+            .draw(&Rectangle::new([(8, y), (24, y + 14)], colour.filled()))
             .map_err(plot_err)?;
-        for (s, (_, colour, values)) in series.iter().enumerate() {
-            chart
-                .draw_series(values.iter().enumerate().map(|(g, v)| {
-                    let x0 = g as f64 * width + 0.5 + s as f64;
-                    Rectangle::new([(x0, 0.0), (x0 + 0.9, *v)], colour.filled())
-                }))
-                .map_err(plot_err)?;
-        }
+        legend
+            .draw(&Text::new(name.to_string(), (32, y), ("sans-serif", 14)))
+            .map_err(plot_err)?;
     }
     root.present().map_err(plot_err)?;
     Ok(())
 }
 
-/// The co-association matrix of one MVEC run, objects ordered by consensus bin (then true class).
+/// The colour of a co-association `ca` in `[0, 1]`: white (never together) to dark red
+/// (always together).
+pub fn coassociation_colour(ca: f64) -> RGBColor {
+    let ca = ca.clamp(0.0, 1.0);
+    let shade = |full: f64| (255.0 - ca * (255.0 - full)).round() as u8;
+    RGBColor(shade(150.0), shade(0.0), shade(20.0))
+}
+
+/// Width of the heatmap's colour scale panel, right of the matrix, pixels.
+const SCALE_W: u32 = 150;
+
+/// The co-association matrix of one MVEC run, objects ordered by consensus bin (then true class),
+/// with axis labels and a colour scale (the fraction of partitions that put two objects together).
 pub fn plot_heatmap(h: &Heatmap, path: &Path) -> Result<(), EvalError> {
-    let text = register_font();
+    register_font()?;
     let n = h.run.labels.len();
     let mut order: Vec<usize> = (0..n).collect();
     order.sort_by_key(|&i| (h.run.labels[i], h.truth[i], i));
     let cell = 20u32;
-    let pad = if text { 40 } else { 4 };
+    let pad = 48u32;
     let side = cell * n as u32;
-    let root = BitMapBackend::new(path, (side + 2 * pad, side + 2 * pad)).into_drawing_area();
+    let (w, ht) = (side + 2 * pad + SCALE_W, (side + 2 * pad).max(260));
+    let root = BitMapBackend::new(path, (w, ht)).into_drawing_area();
     root.fill(&WHITE).map_err(plot_err)?;
     for (row, &p) in order.iter().enumerate() {
         for (col, &q) in order.iter().enumerate() {
-            let ca = h.run.coassociation[p * n + q];
-            // White (never together) to dark red (always together).
-            let shade = |full: f64| (255.0 - ca * (255.0 - full)).round() as u8;
-            let colour = RGBColor(shade(150.0), shade(0.0), shade(20.0));
+            let colour = coassociation_colour(h.run.coassociation[p * n + q]);
             let (x, y) = (
                 (pad + col as u32 * cell) as i32,
                 (pad + row as u32 * cell) as i32,
@@ -391,17 +386,68 @@ pub fn plot_heatmap(h: &Heatmap, path: &Path) -> Result<(), EvalError> {
             .map_err(plot_err)?;
         }
     }
-    if text {
-        root.draw(&Text::new(
-            format!(
-                "{}: MVEC co-association, objects ordered by bin (lines)",
-                h.condition
-            ),
-            (pad as i32, 12),
-            ("sans-serif", 16),
+    root.draw(&Text::new(
+        format!(
+            "{}: MVEC co-association, objects ordered by bin (lines)",
+            h.condition
+        ),
+        (pad as i32, 14),
+        ("sans-serif", 16),
+    ))
+    .map_err(plot_err)?;
+    let axis = "objects, ordered by consensus bin";
+    root.draw(&Text::new(
+        axis,
+        (pad as i32, (pad + side + 10) as i32),
+        ("sans-serif", 13),
+    ))
+    .map_err(plot_err)?;
+    root.draw(&Text::new(
+        axis,
+        (14, (pad + side) as i32),
+        ("sans-serif", 13)
+            .into_font()
+            .transform(FontTransform::Rotate270),
+    ))
+    .map_err(plot_err)?;
+    // The colour scale: 1 at the top, 0 at the bottom.
+    let (x0, top) = ((pad + side + 30) as i32, pad as i32);
+    let bar_h = 200i32;
+    for k in 0..bar_h {
+        let ca = 1.0 - f64::from(k) / f64::from(bar_h - 1);
+        root.draw(&Rectangle::new(
+            [(x0, top + k), (x0 + 18, top + k + 1)],
+            coassociation_colour(ca).filled(),
         ))
         .map_err(plot_err)?;
     }
+    root.draw(&Rectangle::new(
+        [(x0, top), (x0 + 18, top + bar_h)],
+        BLACK.stroke_width(1),
+    ))
+    .map_err(plot_err)?;
+    for (v, label) in [(1.0, "1"), (0.5, "0.5"), (0.0, "0")] {
+        let y = top + ((1.0 - v) * f64::from(bar_h - 1)).round() as i32;
+        root.draw(&PathElement::new(
+            vec![(x0 + 18, y), (x0 + 23, y)],
+            BLACK.stroke_width(1),
+        ))
+        .map_err(plot_err)?;
+        root.draw(&Text::new(label, (x0 + 26, y - 7), ("sans-serif", 13)))
+            .map_err(plot_err)?;
+    }
+    root.draw(&Text::new(
+        "fraction of partitions",
+        (x0 - 6, top + bar_h + 10),
+        ("sans-serif", 12),
+    ))
+    .map_err(plot_err)?;
+    root.draw(&Text::new(
+        "that put two together",
+        (x0 - 6, top + bar_h + 26),
+        ("sans-serif", 12),
+    ))
+    .map_err(plot_err)?;
     root.present().map_err(plot_err)?;
     Ok(())
 }
@@ -426,4 +472,53 @@ pub fn write(dir: &Path, report: &Report, heat: Option<&Heatmap>) -> Result<(), 
     }
     std::fs::write(dir.join("report.md"), md).map_err(io)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_heatmap_has_a_colour_scale_and_text() {
+        // Two bins of three objects: together within a bin, apart across.
+        let labels = vec![0, 0, 0, 1, 1, 1];
+        let n = labels.len();
+        let coassociation = (0..n * n)
+            .map(|i| f64::from(u8::from(labels[i / n] == labels[i % n])))
+            .collect();
+        let h = Heatmap {
+            condition: "conditions2".into(),
+            run: urs_cluster::MvecResult {
+                labels: labels.clone(),
+                coassociation,
+                confidence: vec![1.0; n],
+            },
+            truth: labels,
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("coassociation.png");
+        plot_heatmap(&h, &path).unwrap();
+        let img = image::open(&path).unwrap().to_rgb8();
+        let side = 20 * n as u32;
+        assert_eq!(img.width(), side + 2 * 48 + SCALE_W);
+        // The scale: dark red at its top (1), white at its bottom (0), left of its labels.
+        let x = side + 2 * 48 - 48 + 30 + 9;
+        let top = coassociation_colour(1.0 - 2.0 / 199.0);
+        let bottom = coassociation_colour(2.0 / 199.0);
+        assert!(top.1 < 10 && bottom.1 > 245);
+        assert_eq!(img.get_pixel(x, 48 + 2).0, [top.0, top.1, top.2]);
+        assert_eq!(img.get_pixel(x, 48 + 197).0, [bottom.0, bottom.1, bottom.2]);
+        // Text was drawn beside the scale (its tick labels) and under the matrix (the axis).
+        let dark_in = |x0: u32, x1: u32, y0: u32, y1: u32| {
+            (x0..x1)
+                .flat_map(|x| (y0..y1).map(move |y| (x, y)))
+                .filter(|&(x, y)| img.get_pixel(x, y).0[1] < 100 && img.get_pixel(x, y).0[0] < 100)
+                .count()
+        };
+        assert!(dark_in(x + 17, x + 50, 40, 60) > 5, "no tick label at 1");
+        assert!(
+            dark_in(48, 48 + side, 48 + side + 8, 48 + side + 28) > 20,
+            "no axis label"
+        );
+    }
 }

@@ -73,6 +73,9 @@ pub struct ConditionReport {
     /// One clustering of the fused views.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub fused: Option<Scores>,
+    /// The stream study (`--stream`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stream: Option<crate::stream::StreamStats>,
 }
 
 /// One level of the brightness study.
@@ -141,6 +144,9 @@ pub struct ClassReport {
     /// The same with KMeans.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub kmeans: Option<Scores>,
+    /// The stream study (`--stream`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stream: Option<crate::stream::StreamStats>,
     /// Wall time, ms.
     pub timings_ms: BTreeMap<String, u64>,
 }

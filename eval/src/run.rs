@@ -177,6 +177,37 @@ fn study(
     Ok((single, mvec, first, kmeans))
 }
 
+/// The stream study of `--stream` (objects' views flat, `counts` views per object).
+fn stream_of(
+    args: &EvalArgs,
+    flat: &[Vec<f32>],
+    counts: &[usize],
+    truth: &[usize],
+    k: usize,
+) -> Result<Option<crate::stream::StreamStats>, EvalError> {
+    if !args.stream {
+        return Ok(None);
+    }
+    let mut objects: Vec<Vec<&[f32]>> = Vec::with_capacity(counts.len());
+    let mut start = 0;
+    for &c in counts {
+        objects.push(flat[start..start + c].iter().map(Vec::as_slice).collect());
+        start += c;
+    }
+    let cfg = crate::stream::StreamConfig {
+        session_objects: args.session_objects,
+        memory_size: args.bin_memory_size,
+        new_kind_distance: args.new_kind_distance,
+        partitions: args.partitions,
+        seeds: args.seeds,
+        seed: args.seed,
+        method: args.stream_method,
+        linkage: args.linkage,
+        consensus_linkage: args.consensus_linkage,
+    };
+    Ok(Some(crate::stream::stream_study(&objects, truth, k, &cfg)?))
+}
+
 fn run_tool(
     args: &EvalArgs,
     data: &ToolDataset,
@@ -240,6 +271,7 @@ fn run_tool(
                 mvec,
                 single_view_kmeans: kmeans,
                 fused,
+                stream: stream_of(args, &flat, &counts, &cond.labels, k)?,
             },
         );
     }
@@ -359,6 +391,7 @@ fn run_classes(
         purity: scores.purity,
         ari: scores.ari,
         kmeans,
+        stream: stream_of(args, &flat, &vec![1; flat.len()], &data.labels, k)?,
         timings_ms: timings,
     })
 }
