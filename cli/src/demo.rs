@@ -126,6 +126,9 @@ pub struct DemoReport {
     pub recording: PathBuf,
     /// Messages in the recording.
     pub recorded_messages: u64,
+    /// The contact sheet (PNG next to the recording: one row per bin, each object's first view
+    /// with its true class and confidence); `None` when it could not be written (said on stderr).
+    pub contact_sheet: Option<PathBuf>,
     /// Whole demo, milliseconds.
     pub wall_ms: u64,
     /// Stage timings.
@@ -373,6 +376,7 @@ pub async fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     } else {
         seen.compute_us.iter().sum::<u64>() / seen.compute_us.len() as u64
     };
+    let contact_sheet = write_contact_sheet(&summary.path, &sid, &rows, &objects, nmi);
     let report = DemoReport {
         session: sid,
         objects: manifest.objects.len(),
@@ -384,6 +388,7 @@ pub async fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
         picks_executed: seen.done.len(),
         recording: summary.path.clone(),
         recorded_messages: summary.messages,
+        contact_sheet,
         wall_ms: ms(wall.elapsed()),
         timings: Timings {
             load_sample_ms,
@@ -463,6 +468,62 @@ pub fn print_report(r: &DemoReport) {
         r.recording.display(),
         r.recorded_messages
     );
+    if let Some(sheet) = &r.contact_sheet {
+        println!(
+            "contact sheet: {} (one row per bin: each object's first view, its true class and confidence)",
+            sheet.display()
+        );
+    }
+}
+
+/// Where the contact sheet of `recording` goes: beside it, `.png` for `.mcap`.
+pub fn contact_sheet_path(recording: &std::path::Path) -> PathBuf {
+    recording.with_extension("png")
+}
+
+/// Draws the contact sheet beside the recording ([`crate::contact_sheet`]); a failure is said on
+/// stderr and leaves the demo's result as it is.
+fn write_contact_sheet(
+    recording: &std::path::Path,
+    session: &str,
+    rows: &[ObjectRow],
+    objects: &[urs_vision::SourceObject],
+    nmi: Option<f64>,
+) -> Option<PathBuf> {
+    let path = contact_sheet_path(recording);
+    let entries: Vec<crate::contact_sheet::Entry> = rows
+        .iter()
+        .map(|r| crate::contact_sheet::Entry {
+            bin: r.bin,
+            object: r.object,
+            class: r.class.clone(),
+            confidence: r.confidence,
+        })
+        .collect();
+    // Each object's first view, decoded; one that does not decode is a grey square.
+    let thumbs: Vec<Option<image::RgbImage>> = rows
+        .iter()
+        .map(|r| {
+            let view = objects.get(r.object as usize)?.views.first()?;
+            urs_vision::decode_rgb(&view.data, view.encoding)
+                .map_err(|e| tracing::warn!("contact sheet: {}: {e}", view.path.display()))
+                .ok()
+        })
+        .collect();
+    let bins: BTreeSet<u32> = rows.iter().map(|r| r.bin).collect();
+    let title = format!(
+        "urs demo {session}: {} objects in {} bins{}",
+        rows.len(),
+        bins.len(),
+        nmi.map_or(String::new(), |n| format!(", NMI {n:.3}"))
+    );
+    match crate::contact_sheet::write(&path, &title, &entries, &thumbs) {
+        Ok(()) => Some(path),
+        Err(e) => {
+            eprintln!("contact sheet not written: {e:#}");
+            None
+        }
+    }
 }
 
 fn is_progress_counter(name: &str) -> bool {

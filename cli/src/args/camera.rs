@@ -79,7 +79,8 @@ pub struct CameraArgs {
     pub plan: Plan,
     /// The camera of the overhead and arm-mounted plans: a settings file (`.json`, see
     /// `deploy/camera.example.json`) or a device (an Aravis id or IP address, `/dev/videoN`, an
-    /// image file or a folder of images).
+    /// image file or a folder of images). GigE Vision and V4L2 need a `urs` built with
+    /// `--features gige` / `--features v4l2` (without: an error at start that says so).
     #[arg(long)]
     pub camera: Option<String>,
     /// The viewpoints of the arm-mounted plan (JSON, see `viewpoints::ViewpointPlan`).
@@ -172,7 +173,8 @@ pub struct CameraArgs {
     /// before anything is published.
     #[arg(long, default_value_t = 1024)]
     pub max_buffer_mb: u64,
-    /// Print the connected cameras (GigE Vision, V4L2), one per line, and exit.
+    /// Print the connected cameras of the drivers built in (GigE Vision, V4L2: cargo features
+    /// `gige`, `v4l2`), one per line, and exit.
     #[arg(long)]
     pub list_cameras: bool,
 }
