@@ -217,7 +217,9 @@ mod tests {
     }
 
     fn recording_of(dir: &Path, messages: &[(u64, (String, Vec<u8>))]) -> Recording {
-        let path = dir.join("r.mcap");
+        // A new file per call: the sink refuses to overwrite one.
+        let n = std::fs::read_dir(dir).map(|d| d.count()).unwrap_or(0);
+        let path = dir.join(format!("r{n}.mcap"));
         let mut sink = McapSink::create(&path, BTreeMap::new()).unwrap();
         for (t, (key, bytes)) in messages {
             sink.write(key, bytes, *t, *t).unwrap();
