@@ -1066,17 +1066,19 @@ pub fn subset_of_sample(
     Ok(objects)
 }
 
-/// Reads a recording (MCAP): every urs message decoded with its key.
+/// Reads a recording (MCAP, either channel layout, through `urs_recording`'s streaming reader):
+/// every urs message decoded with its key.
 pub fn read_recording(path: &Path) -> anyhow::Result<RecordingView> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     let mut view = RecordingView::default();
-    for m in mcap::MessageStream::new(&bytes)? {
+    let reader = urs_recording::Recording::stream(path)
+        .with_context(|| format!("reading {}", path.display()))?;
+    for m in reader {
         let m = m.with_context(|| format!("{}", path.display()))?;
-        if m.channel.message_encoding != urs_protocol::MESSAGE_ENCODING {
+        if !m.is_urs() {
             continue;
         }
         view.messages += 1;
-        let Ok((_, msg)) = urs_protocol::decode_keyed(&m.channel.topic, &m.data) else {
+        let Ok((_, msg)) = m.decode() else {
             continue;
         };
         match msg {

@@ -113,15 +113,15 @@ async fn run_sample(session: &str, views: Option<usize>) -> Option<Outcome> {
     })
 }
 
-/// Reads every message of a recording: (topic, payload, is a raw urs message), in log-time order.
+/// Reads every message of a recording (urs_recording's streaming reader, which strips the
+/// channel-per-kind envelope): (key, payload, is a urs message), in log-time order.
 fn read_recording(path: &std::path::Path) -> Vec<(String, Vec<u8>, bool)> {
-    let bytes = std::fs::read(path).unwrap();
-    mcap::MessageStream::new(&bytes)
+    urs_recording::Recording::stream(path)
         .unwrap()
         .map(|m| {
             let m = m.unwrap();
-            let raw = m.channel.message_encoding == urs_protocol::MESSAGE_ENCODING;
-            (m.channel.topic.clone(), m.data.into_owned(), raw)
+            let raw = m.is_urs();
+            (m.topic, m.data, raw)
         })
         .collect()
 }
@@ -158,6 +158,7 @@ async fn multi_view_sample_is_sorted_recorded_and_redecidable() {
                     | "sessions_completed"
                     | "messages_recorded"
                     | "state_queries"
+                    | "remote_queries"
             );
             assert!(fine || *v == 0, "{node}.{name} = {v}");
         }
