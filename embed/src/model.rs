@@ -141,6 +141,14 @@ pub fn find_onnxruntime_gpu(explicit: Option<&Path>) -> Result<PathBuf, EmbedErr
     })
 }
 
+/// Whether a file name is ONNX Runtime's shared library: `libonnxruntime.so*` (Linux) or
+/// `libonnxruntime*.dylib` (macOS), as the PyPI wheels ship it.
+fn is_onnxruntime_lib(name: &str) -> bool {
+    name.starts_with("libonnxruntime.so")
+        || (name.starts_with("libonnxruntime.") && name.ends_with(".dylib"))
+}
+
+/// The newest ONNX Runtime library in a wheel's `onnxruntime/capi` folder.
 fn onnxruntime_in_dir(capi: &Path) -> Option<PathBuf> {
     let mut candidates: Vec<PathBuf> = std::fs::read_dir(capi)
         .ok()?
@@ -149,27 +157,36 @@ fn onnxruntime_in_dir(capi: &Path) -> Option<PathBuf> {
         .filter(|p| {
             p.file_name()
                 .and_then(|n| n.to_str())
-                .is_some_and(|n| n.starts_with("libonnxruntime.so"))
+                .is_some_and(is_onnxruntime_lib)
         })
         .collect();
     candidates.sort();
     candidates.pop()
 }
 
-/// The newest `libonnxruntime.so*` of the `onnxruntime` wheel installed in a virtual environment.
+/// The newest ONNX Runtime library (`libonnxruntime.so*`, or `libonnxruntime*.dylib` on macOS)
+/// of the `onnxruntime` wheel installed in a virtual environment.
 pub fn onnxruntime_in_venv(venv: &Path) -> Option<PathBuf> {
     let mut candidates: Vec<PathBuf> = std::fs::read_dir(venv.join("lib"))
         .ok()?
         .flatten()
-        .map(|e| e.path().join("site-packages/onnxruntime/capi"))
-        .filter_map(|capi| std::fs::read_dir(capi).ok())
-        .flat_map(|files| files.flatten().map(|f| f.path()))
-        .filter(|p| {
-            p.file_name()
-                .and_then(|n| n.to_str())
-                .is_some_and(|n| n.starts_with("libonnxruntime.so"))
-        })
+        .filter_map(|e| onnxruntime_in_dir(&e.path().join("site-packages/onnxruntime/capi")))
         .collect();
     candidates.sort();
     candidates.pop()
+}
+
+#[cfg(test)]
+mod library_name_tests {
+    use super::is_onnxruntime_lib;
+
+    #[test]
+    fn the_wheels_library_is_found_on_linux_and_macos() {
+        assert!(is_onnxruntime_lib("libonnxruntime.so.1.23.2"));
+        assert!(is_onnxruntime_lib("libonnxruntime.so"));
+        assert!(is_onnxruntime_lib("libonnxruntime.1.23.2.dylib"));
+        assert!(!is_onnxruntime_lib("libonnxruntime_providers_shared.so"));
+        assert!(!is_onnxruntime_lib("onnxruntime_pybind11_state.so"));
+        assert!(!is_onnxruntime_lib("libonnxruntime_providers_shared.dylib"));
+    }
 }
