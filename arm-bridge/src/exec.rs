@@ -1,5 +1,6 @@
 //! Executing one decision: every command not yet journalled, in order, each planned from where
-//! the arm really is; an emergency stop interrupts it at once.
+//! the arm really is; an emergency stop interrupts it at once; an error published for the session
+//! meanwhile stops it before its next command (never mid-motion), failed in the journal.
 
 use tracing::{info, warn};
 use urs_arm::{plan, ArmError, Step};
@@ -9,8 +10,8 @@ use urs_protocol::{
 
 use crate::drivers::Arm;
 use crate::estop::engaged;
-use crate::node::Bridge;
-use crate::{counters, BridgeError};
+use crate::node::{error_reason, fails_execution, Bridge};
+use crate::{counters, BridgeError, FAILED_SESSIONS};
 
 /// How one command ended.
 enum Outcome {
@@ -99,6 +100,14 @@ impl Bridge {
             info!(session = sid, "decision already executed; ignored");
             return Ok(());
         }
+        if let Some(reason) = self.journal.get().failed(sid) {
+            self.counters.incr(counters::DUPLICATE);
+            info!(
+                session = sid,
+                "decision of a session failed before its end ({reason}); ignored"
+            );
+            return Ok(());
+        }
         if let Some(reason) = self.stop_reason() {
             self.counters.incr(counters::REFUSED_STOPPED);
             let reason = format!(
@@ -147,6 +156,13 @@ impl Bridge {
             if self.journal.get().is_done(sid, cmd.seq) {
                 continue;
             }
+            // An error published for the session while the last command moved: stop here, at
+            // rest between two commands, before the next pick.
+            if let Some(why) = self.failed_meanwhile(sid, manifest.created_ns) {
+                self.abandon(sid, &why, Some(cmd), Some(commands.len()))
+                    .await?;
+                return Ok(());
+            }
             // Where the arm really is (after a restart, a halt or a failure it is not where the
             // last plan ended).
             let current = match self.arm.read_joints().await {
@@ -168,8 +184,9 @@ impl Bridge {
                     );
                     self.publish_status(cmd, ArmState::Rejected, e.to_string())
                         .await;
-                    // A refused command is final: journalled so a restart does not try it again.
-                    self.record_done(sid, cmd.seq).await?;
+                    // A refused command is final: journalled (with its reason) so a restart
+                    // neither tries it again nor forgets it.
+                    self.record_rejected(sid, cmd.seq, e.to_string()).await?;
                     continue;
                 }
             };
@@ -224,7 +241,7 @@ impl Bridge {
                     self.counters.incr(counters::REJECTED);
                     self.publish_status(&cmd, ArmState::Rejected, e.to_string())
                         .await;
-                    self.record_done(sid, cmd.seq).await?;
+                    self.record_rejected(sid, cmd.seq, e.to_string()).await?;
                 }
                 Outcome::Halted(reason) => {
                     if let Err(e) = self.arm.halt().await {
@@ -255,6 +272,7 @@ impl Bridge {
                 }
             }
         }
+        let rejected = self.journal.get().rejected_count(sid);
         self.journal
             .write({
                 let sid = sid.clone();
@@ -270,7 +288,11 @@ impl Bridge {
             object,
             state: ArmState::SessionComplete,
             sim_time_ms: self.arm.time_ms(),
-            detail: format!("{} commands", commands.len()),
+            detail: if rejected == 0 {
+                format!("{} commands", commands.len())
+            } else {
+                format!("{} commands, {rejected} rejected", commands.len())
+            },
             joints: self.arm.joints(),
         };
         self.report_status(&status).await;
@@ -305,5 +327,81 @@ impl Bridge {
     async fn record_done(&mut self, sid: &str, seq: u32) -> Result<(), BridgeError> {
         let sid = sid.to_string();
         self.journal.write(move |j| j.record_done(&sid, seq)).await
+    }
+
+    async fn record_rejected(
+        &mut self,
+        sid: &str,
+        seq: u32,
+        reason: String,
+    ) -> Result<(), BridgeError> {
+        let sid = sid.to_string();
+        self.journal
+            .write(move |j| j.record_rejected(&sid, seq, &reason))
+            .await
+    }
+
+    /// Drains the session errors heard since the loop last read them (kept in `heard` for it)
+    /// and returns the reason of one that stops session `sid` (manifest created at
+    /// `created_ns`), if any ([`fails_execution`]).
+    pub(crate) fn failed_meanwhile(&mut self, sid: &str, created_ns: u64) -> Option<String> {
+        while let Ok(Some(s)) = self.errors.try_recv() {
+            if let Some(urs_protocol::Inbound::SessionError(e)) = self.inbound(&s) {
+                if self.heard.len() < FAILED_SESSIONS {
+                    self.heard.push(e);
+                }
+            }
+        }
+        self.heard
+            .iter()
+            .find(|e| e.session == sid && fails_execution(e, created_ns))
+            .map(error_reason)
+    }
+
+    /// Gives up a session the journal holds accepted, because an error was published for it:
+    /// the arm is halted where it rests (between two commands: `next` is the command not
+    /// started, of `total`), the session is journalled failed with the reason (synced, before
+    /// anything is reported: a restart does not resume it), then reported `failed` in its status
+    /// (published and answered by the status queryable from then on). Commands done stay done.
+    pub(crate) async fn abandon(
+        &mut self,
+        sid: &str,
+        why: &str,
+        next: Option<&ArmCommand>,
+        total: Option<usize>,
+    ) -> Result<(), BridgeError> {
+        if let Err(e) = self.arm.halt().await {
+            warn!(arm = self.config.arm, "halting the arm failed: {e}");
+        }
+        let j = self.journal.get();
+        let (done, rejected) = (j.done_count(sid), j.rejected_count(sid));
+        let finished = match total {
+            Some(n) => format!("{done} of {n} commands finished ({rejected} rejected)"),
+            None => format!("{done} commands finished ({rejected} rejected)"),
+        };
+        let at = next.map_or(String::new(), |c| {
+            format!(" before command {} (object {})", c.seq, c.object)
+        });
+        let detail = urs_protocol::limits::clip_text(format!(
+            "session failed: {why}; stopped{at}, {finished}, the rest not executed"
+        ));
+        let d = detail.clone();
+        let s = sid.to_string();
+        self.journal.write(move |j| j.record_failed(&s, &d)).await?;
+        self.counters.incr(counters::ABANDONED);
+        warn!(session = sid, "{detail}");
+        let status = ArmStatus {
+            session: sid.to_string(),
+            arm: self.config.arm.clone(),
+            seq: next.map_or(0, |c| c.seq),
+            object: next.map_or(0, |c| c.object),
+            state: ArmState::Failed,
+            sim_time_ms: self.arm.time_ms(),
+            detail,
+            joints: self.arm.joints(),
+        };
+        self.book.record_failed(&status);
+        self.publish(&self.status_key, &status).await;
+        Ok(())
     }
 }

@@ -63,10 +63,21 @@
 //! was refused; the session stands and is executed). The last 4096 failed ids are remembered,
 //! with those served with an error to a recovery query; a decision for one of them is refused
 //! (counted `decisions_refused_failed`, logged, nothing published) unless the journal holds the
-//! session as accepted: a session the bridge already works on when its error comes is finished,
-//! exactly once (resumed after a restart or a reset like any accepted session), rather than
-//! stopped half-way with objects in an unknown state. (Stopping at the next command boundary
-//! would need an "abandoned" record in the journal, so that a restart does not resume it.)
+//! session as accepted.
+//!
+//! A session the journal holds accepted when its error comes is stopped at the next command
+//! boundary, never mid-motion: while it executes, the bridge drains the cell's session errors
+//! before every command, so the command moving when the error comes ends (placed, journalled),
+//! the arm is halted where it rests (between two commands, as after an emergency stop), and the
+//! session is journalled `failed` with the reason (synced before anything is reported, so a
+//! restart never resumes it and a decision for it again moves nothing), then reported `failed`
+//! (see below; counted `sessions_failed_mid_execution`). A session held accepted but not moving
+//! (waiting for a reset, or interrupted) is failed the same way when its error is heard. The
+//! commands done before stay done, exactly once; the rest are never commanded. Errors published
+//! by an arm-bridge itself (stage `arm-bridge`: a halt or a failed command it reports, after
+//! which it resumes the session at a reset or a restart) do not stop a session. An error served
+//! to a recovery query, not heard live, does not stop one either (a recovery reply names its
+//! session only).
 //!
 //! # The session's end, on query
 //!
@@ -76,9 +87,16 @@
 //! `urs/<cell>/arm/<arm>/status`, the session's latest:
 //! - `state: session_complete`: every command of the session is finished and journalled. This
 //!   is the status published at the end (`detail: "<n> commands"`), followed by
-//!   `, <k> rejected` when `k` of its commands were rejected (placed nothing); after a restart,
-//!   from the journal: `seq` 0, `object` 0, `detail: "complete (journal)"` (whether commands were
-//!   rejected is not journalled). Final.
+//!   `, <k> rejected` when `k` of its commands were rejected (placed nothing; the count is the
+//!   journal's, so it covers rejections before a restart); after a restart, from the journal:
+//!   `seq` 0, `object` 0, `detail: "complete (journal)"`, followed by `, <k> rejected` likewise.
+//!   Final.
+//! - `state: failed` with `detail` starting `session failed: <stage> (<code>): <reason>; stopped
+//!   before command <seq> (object <object>), <d> of <n> commands finished (<k> rejected), the rest
+//!   not executed` (`seq`/`object`: the command not started; `stopped, <d> commands finished ...`
+//!   with `seq` 0 for a session that was not moving): a session error came while the session was
+//!   accepted (see above). Journalled: after a restart the same detail, `seq` 0,
+//!   `object` 0. Final: camera-edge failed the session on the same error.
 //! - `state: rejected`, `seq` 0, `object` 0, `detail: "refused: <reason>"`: the decision was
 //!   refused as a whole and nothing moved (it does not fit its manifest, the arm was
 //!   emergency-stopped, its manifest never came); the same reason went out as a
@@ -86,13 +104,14 @@
 //!   restart such a session is unknown (no reply).
 //! - otherwise the latest status the bridge published about the session, in progress or
 //!   interrupted: `started`, `picked`, `done` (command `seq` of object `object`); `rejected`
-//!   (command `seq` refused, e.g. out of reach; the session goes on with the next one); `failed`
+//!   (command `seq` refused, e.g. out of reach; journalled with its reason, never retried after a
+//!   restart; the session goes on with the next one); `failed`
 //!   (command `seq` failed during motion; the session resumes at it after a restart or a reset of
 //!   the emergency stop); `emergency_stop` / `reset` (the stop engaged or was reset during the
 //!   session; it resumes after the reset).
 //! - after a restart, before it is resumed, a session the journal holds accepted and unfinished:
 //!   `started` (or `emergency_stop` when the bridge came up stopped), `seq` 0,
-//!   `detail: "accepted before a restart; <n> commands done"`.
+//!   `detail: "accepted before a restart; <n> commands done (<k> rejected)"`.
 //! - no reply at all: the session is unknown to this bridge (never decided for this arm, or
 //!   forgotten: statuses of the last [`status::STATUS_SESSIONS`] sessions and the journal's
 //!   complete ids are kept), or the selector has no valid `session` parameter.
@@ -197,6 +216,9 @@ pub mod counters {
     /// Different manifests under the id of a known session (the first is kept; the session is
     /// failed unless the journal already holds it).
     pub const MANIFEST_CONFLICTS: &str = "manifests_conflicting";
+    /// Sessions given up before their end because an error was published for them while the
+    /// journal held them accepted (stopped between two commands, journalled failed).
+    pub const ABANDONED: &str = "sessions_failed_mid_execution";
     /// Manifests forgotten to stay within the manifest memory's count and byte caps.
     pub const MANIFESTS_SHED: &str = "manifests_shed";
 }

@@ -40,7 +40,17 @@ pub(crate) struct Bridge {
     pub(crate) status_key: Key,
     /// What the status queryable answers.
     pub(crate) book: StatusBook,
+    /// The live session errors of the cell (`urs/<cell>/session/*/error`): read by the loop, and
+    /// drained between two commands of a session, so that an error for it stops it there.
+    pub(crate) errors: ErrorSubscriber,
+    /// Session errors drained during an execution, for the loop to take in afterwards.
+    pub(crate) heard: Vec<urs_protocol::SessionError>,
 }
+
+/// A subscriber on the cell's session error keys.
+pub(crate) type ErrorSubscriber = urs_bus::zenoh::pubsub::Subscriber<
+    urs_bus::zenoh::handlers::FifoChannelHandler<urs_bus::zenoh::sample::Sample>,
+>;
 
 impl Bridge {
     /// Publishes under the common retry policy; a message given up is counted and logged by the
@@ -120,13 +130,7 @@ pub async fn run(
     mut shutdown: Shutdown,
 ) -> Result<(), BridgeError> {
     let zerr = |op: &'static str, key: String| {
-        move |e: urs_bus::zenoh::Error| {
-            BridgeError::Bus(BusError::Zenoh {
-                op,
-                key,
-                reason: e.to_string(),
-            })
-        }
+        move |e: urs_bus::zenoh::Error| BridgeError::Bus(BusError::Zenoh { op, key, source: e })
     };
     // The bins file is read once, here, and travels in the configuration the node publishes.
     let config = tokio::task::spawn_blocking(move || config.resolve())
@@ -165,6 +169,10 @@ pub async fn run(
     let book = StatusBook::new(&arm_id);
     for id in journal.get().complete_ids() {
         book.mark_complete(id);
+        book.set_rejected(id, journal.get().rejected_count(id) as u32);
+    }
+    for (id, reason) in journal.get().failed_ids() {
+        book.mark_failed(id, reason);
     }
     for (_, d) in journal.get().unfinished() {
         book.record(&ArmStatus {
@@ -179,8 +187,9 @@ pub async fn run(
             },
             sim_time_ms: arm.time_ms(),
             detail: format!(
-                "accepted before a restart; {} commands done",
-                journal.get().done_count(&d.session)
+                "accepted before a restart; {} commands done ({} rejected)",
+                journal.get().done_count(&d.session),
+                journal.get().rejected_count(&d.session)
             ),
             joints: arm.joints(),
         });
@@ -245,6 +254,8 @@ pub async fn run(
         stopped: journalled_stop.is_some(),
         last_session: String::from(IDLE),
         book: book.clone(),
+        errors,
+        heard: Vec::new(),
     };
     if let Some(reason) = journalled_stop {
         bridge.come_up_stopped(&reason).await;
@@ -268,6 +279,12 @@ pub async fn run(
         .resume_unfinished(&mut known, "resuming a session accepted before a restart")
         .await?;
     loop {
+        // Errors drained while a session executed: taken in as if heard here.
+        for e in std::mem::take(&mut bridge.heard) {
+            bridge
+                .on_session_error(&e, &mut failed, &mut awaiting)
+                .await?;
+        }
         let mut ready: Vec<Decision> = Vec::new();
         tokio::select! {
             _ = shutdown.wait() => break,
@@ -298,10 +315,10 @@ pub async fn run(
                     bridge.take_decision(d, &known, &mut waiting, &asker, clock.monotonic(), &mut ready);
                 }
             }
-            s = errors.recv_async() => {
+            s = bridge.errors.recv_async() => {
                 let Ok(s) = s else { break };
                 if let Some(urs_protocol::Inbound::SessionError(e)) = bridge.inbound(&s) {
-                    bridge.on_session_error(&e, &mut failed, &mut awaiting);
+                    bridge.on_session_error(&e, &mut failed, &mut awaiting).await?;
                 }
             }
             b = recovered.recv() => {
@@ -315,7 +332,7 @@ pub async fn run(
             }
             _ = tick.tick() => {
                 for sid in awaiting.due(clock.monotonic(), ASK_PER_TICK) {
-                    if bridge.journal.get().is_complete(&sid) || bridge.journal.get().is_accepted(&sid) {
+                    if bridge.journal.get().is_finished(&sid) || bridge.journal.get().is_accepted(&sid) {
                         awaiting.remove(&sid);
                         continue;
                     }
@@ -354,20 +371,33 @@ pub async fn run(
 impl Bridge {
     /// A session error heard live: unless it is a reuse refusal (the session it names stands),
     /// the session is failed for this bridge, and a decision for it that comes later (or waits
-    /// for its manifest) is not executed. A session already accepted for execution is finished
-    /// (see [`Bridge::refuses_failed`]).
-    pub(crate) fn on_session_error(
-        &self,
+    /// for its manifest) is not executed. A session the journal holds accepted and unfinished
+    /// (held by the emergency stop, or interrupted) is failed in the journal at once and never
+    /// resumed ([`Bridge::abandon`]), unless the error is this bridge's own (see
+    /// [`fails_execution`]); one executing is stopped before its next command (see `exec`).
+    pub(crate) async fn on_session_error(
+        &mut self,
         e: &urs_protocol::SessionError,
         failed: &mut FailedSessions,
         awaiting: &mut Awaiting,
-    ) {
+    ) -> Result<(), BridgeError> {
         if e.refused_reuse().is_some() {
             info!(
                 session = e.session,
                 "a later manifest under this session id was refused; the session stands"
             );
-            return;
+            return Ok(());
+        }
+        let held = self
+            .journal
+            .get()
+            .accepted(&e.session)
+            .map(|(m, _)| m.created_ns);
+        if let Some(created_ns) = held {
+            if fails_execution(e, created_ns) {
+                self.abandon(&e.session, &error_reason(e), None, None)
+                    .await?;
+            }
         }
         if failed.insert(&e.session) {
             self.counters.incr(counters::SESSION_ERRORS);
@@ -380,6 +410,7 @@ impl Bridge {
                 e.reason
             );
         }
+        Ok(())
     }
 
     /// Whether a ready decision is refused because its session failed: only when the journal
@@ -388,7 +419,7 @@ impl Bridge {
     /// once); stopping it half-way would leave objects unsorted that no re-run can tell apart.
     pub(crate) fn refuses_failed(&self, sid: &str, failed: &FailedSessions) -> bool {
         let j = self.journal.get();
-        if !failed.contains(sid) || j.is_accepted(sid) || j.is_complete(sid) {
+        if !failed.contains(sid) || j.is_accepted(sid) || j.is_finished(sid) {
             return false;
         }
         self.counters.incr(counters::REFUSED_FAILED);
@@ -416,7 +447,7 @@ impl Bridge {
         let sid = m.session.clone();
         let held = {
             let j = self.journal.get();
-            j.is_complete(&sid) || j.is_accepted(&sid)
+            j.is_finished(&sid) || j.is_accepted(&sid)
         };
         let (learned, shed) = known.insert(m);
         if !shed.is_empty() {
@@ -532,7 +563,7 @@ impl Bridge {
             awaiting.remove(sid);
         }
         for m in b.manifests {
-            if self.journal.get().is_complete(&m.session) {
+            if self.journal.get().is_finished(&m.session) {
                 continue;
             }
             conflicts.extend(self.learn_manifest(m, known, awaiting, failed, now));
@@ -541,7 +572,7 @@ impl Bridge {
         for d in b.decisions {
             awaiting.remove(&d.session);
             let j = self.journal.get();
-            if j.is_complete(&d.session) || j.is_accepted(&d.session) {
+            if j.is_finished(&d.session) || j.is_accepted(&d.session) {
                 continue;
             }
             if b.errors.contains(&d.session) {
@@ -592,6 +623,20 @@ impl Bridge {
     ) -> Option<urs_protocol::Inbound> {
         inbound(&self.counters, s)
     }
+}
+
+/// Whether a session error stops the execution of a session the journal holds accepted, whose
+/// manifest was created at `created_ns`: every error that fails the session
+/// ([`urs_protocol::SessionError::fails`]) except the arm-bridge's own (stage `arm-bridge`: a
+/// halt or a failed command it reports itself, after which the session resumes at a reset or a
+/// restart).
+pub(crate) fn fails_execution(e: &urs_protocol::SessionError, created_ns: u64) -> bool {
+    e.stage != "arm-bridge" && e.fails(Some(created_ns))
+}
+
+/// The reason a session error gives, as the journal and the status say it.
+pub(crate) fn error_reason(e: &urs_protocol::SessionError) -> String {
+    format!("{} ({:?}): {}", e.stage, e.code, e.reason)
 }
 
 /// Decodes a sample through [`decode_keyed`]: a body that names another cell, session or arm than

@@ -35,6 +35,11 @@ struct Inner {
     order: VecDeque<String>,
     complete: BTreeSet<String>,
     complete_order: VecDeque<String>,
+    /// Commands rejected per complete session, as the journal says (only those with any).
+    complete_rejected: BTreeMap<String, u32>,
+    /// Sessions failed before their end, with the detail of their `failed` status.
+    failed: BTreeMap<String, String>,
+    failed_order: VecDeque<String>,
 }
 
 impl StatusBook {
@@ -50,6 +55,9 @@ impl StatusBook {
                 order: VecDeque::new(),
                 complete: BTreeSet::new(),
                 complete_order: VecDeque::new(),
+                complete_rejected: BTreeMap::new(),
+                failed: BTreeMap::new(),
+                failed_order: VecDeque::new(),
             })),
         }
     }
@@ -66,7 +74,9 @@ impl StatusBook {
         inner.sim_time_ms = status.sim_time_ms;
         if status.state == ArmState::SessionComplete {
             inner.mark_complete(&status.session);
-        } else if inner.complete.contains(&status.session) {
+        } else if inner.complete.contains(&status.session)
+            || inner.failed.contains_key(&status.session)
+        {
             // An emergency stop after the end names the session it followed: the end stays.
             return;
         }
@@ -118,6 +128,44 @@ impl StatusBook {
         self.lock().mark_complete(session);
     }
 
+    /// Records how many commands of a complete session the journal holds as rejected (named in
+    /// the answer made up from the journal).
+    pub fn set_rejected(&self, session: &str, rejected: u32) {
+        let mut inner = self.lock();
+        if rejected > 0 && inner.complete.contains(session) {
+            inner
+                .complete_rejected
+                .insert(session.to_string(), rejected);
+        }
+    }
+
+    /// Records the `failed` status of a session given up before its end: final, answered from
+    /// then on (a later status naming the session changes nothing).
+    pub fn record_failed(&self, status: &ArmStatus) {
+        let mut inner = self.lock();
+        inner.joints = status.joints;
+        inner.sim_time_ms = status.sim_time_ms;
+        inner.mark_failed(&status.session, &status.detail);
+        if inner
+            .latest
+            .insert(status.session.clone(), status.clone())
+            .is_none()
+        {
+            inner.order.push_back(status.session.clone());
+        }
+        while inner.order.len() > STATUS_SESSIONS {
+            if let Some(old) = inner.order.pop_front() {
+                inner.latest.remove(&old);
+                inner.rejected.remove(&old);
+            }
+        }
+    }
+
+    /// Records a session the journal holds as failed, with the reason it journalled.
+    pub fn mark_failed(&self, session: &str, reason: &str) {
+        self.lock().mark_failed(session, reason);
+    }
+
     /// Whether a status is recorded for a session.
     pub fn knows(&self, session: &str) -> bool {
         self.lock().latest.contains_key(session)
@@ -125,16 +173,38 @@ impl StatusBook {
 
     /// The answer for a session: `SessionComplete` once the journal holds it as complete (the
     /// completion status itself when it is still recorded, its detail followed by
-    /// `, <k> rejected` when commands of it were rejected; else one with seq 0, object 0, the
-    /// arm's last joints and detail `complete (journal)`), else the latest status recorded, else
-    /// nothing.
+    /// `, <k> rejected` when commands of it were rejected and it does not say so already; else
+    /// one with seq 0, object 0, the arm's last joints and detail `complete (journal)`, followed
+    /// by `, <k> rejected` likewise); `Failed` once the journal holds it as failed (the status
+    /// recorded with [`StatusBook::record_failed`], else one with seq 0, object 0 and the
+    /// journalled reason as detail, `session failed: ...`); else the latest status recorded,
+    /// else nothing.
     pub fn answer(&self, session: &str) -> Option<ArmStatus> {
         let inner = self.lock();
         let latest = inner.latest.get(session);
+        if let Some(detail) = inner.failed.get(session) {
+            if let Some(s) = latest.filter(|s| s.state == ArmState::Failed && &s.detail == detail) {
+                return Some(s.clone());
+            }
+            return Some(ArmStatus {
+                session: session.to_string(),
+                arm: inner.arm.clone(),
+                seq: 0,
+                object: 0,
+                state: ArmState::Failed,
+                sim_time_ms: inner.sim_time_ms,
+                detail: detail.clone(),
+                joints: inner.joints,
+            });
+        }
         if inner.complete.contains(session) {
             if let Some(s) = latest.filter(|s| s.state == ArmState::SessionComplete) {
                 let mut s = s.clone();
-                if let Some(k) = inner.rejected.get(session) {
+                if let Some(k) = inner
+                    .rejected
+                    .get(session)
+                    .filter(|_| !s.detail.ends_with(" rejected"))
+                {
                     s.detail =
                         urs_protocol::limits::clip_text(format!("{}, {k} rejected", s.detail));
                 }
@@ -147,7 +217,10 @@ impl StatusBook {
                 object: 0,
                 state: ArmState::SessionComplete,
                 sim_time_ms: inner.sim_time_ms,
-                detail: "complete (journal)".into(),
+                detail: match inner.complete_rejected.get(session) {
+                    Some(k) => format!("complete (journal), {k} rejected"),
+                    None => "complete (journal)".into(),
+                },
                 joints: inner.joints,
             });
         }
@@ -163,6 +236,22 @@ impl Inner {
         while self.complete_order.len() > COMPLETE_SESSIONS {
             if let Some(old) = self.complete_order.pop_front() {
                 self.complete.remove(&old);
+                self.complete_rejected.remove(&old);
+            }
+        }
+    }
+
+    fn mark_failed(&mut self, session: &str, detail: &str) {
+        if self
+            .failed
+            .insert(session.to_string(), detail.to_string())
+            .is_none()
+        {
+            self.failed_order.push_back(session.to_string());
+        }
+        while self.failed_order.len() > COMPLETE_SESSIONS {
+            if let Some(old) = self.failed_order.pop_front() {
+                self.failed.remove(&old);
             }
         }
     }
@@ -240,6 +329,38 @@ mod tests {
         // Not over a status already recorded.
         book.record_refusal(&status("s", ArmState::Started), "late");
         assert_eq!(book.answer("s").unwrap().state, ArmState::SessionComplete);
+    }
+
+    #[test]
+    fn a_failed_session_stays_failed_and_rejections_from_the_journal_are_named() {
+        let book = StatusBook::new("arm0");
+        book.record(&status("f", ArmState::Done));
+        let mut failed = status("f", ArmState::Failed);
+        failed.detail = "session failed: consensus (Timeout): late".into();
+        book.record_failed(&failed);
+        // Statuses naming it later (an emergency stop) do not change its end.
+        book.record(&status("f", ArmState::EmergencyStop));
+        book.record(&status("f", ArmState::SessionComplete));
+        let a = book.answer("f").unwrap();
+        assert_eq!(a.state, ArmState::Failed);
+        assert_eq!(a.detail, "session failed: consensus (Timeout): late");
+        // From the journal only (after a restart).
+        book.mark_failed("g", "session failed: camera-edge (Timeout): x");
+        let a = book.answer("g").unwrap();
+        assert_eq!((a.state, a.seq), (ArmState::Failed, 0));
+        assert_eq!(a.detail, "session failed: camera-edge (Timeout): x");
+        book.mark_complete("old");
+        book.set_rejected("old", 2);
+        assert_eq!(
+            book.answer("old").unwrap().detail,
+            "complete (journal), 2 rejected"
+        );
+        // A completion that says its rejections already is not told twice.
+        book.record(&status("r", ArmState::Rejected));
+        let mut done = status("r", ArmState::SessionComplete);
+        done.detail = "3 commands, 1 rejected".into();
+        book.record(&done);
+        assert_eq!(book.answer("r").unwrap().detail, "3 commands, 1 rejected");
     }
 
     #[test]

@@ -1083,3 +1083,217 @@ async fn the_bridge_publishes_its_configuration_with_the_bins_it_read() {
     std::fs::remove_file(&bins_file).unwrap();
     assert_eq!(published.bin_poses(2).unwrap(), bins);
 }
+
+async fn publish_error(session: &Session, sid: &str, stage: &str, reason: &str) {
+    put(
+        session,
+        Key::SessionError {
+            cell: CELL.into(),
+            session: sid.into(),
+        },
+        &SessionError {
+            session: sid.into(),
+            cell: CELL.into(),
+            stage: stage.into(),
+            code: urs_protocol::ErrorCode::Timeout,
+            reason: reason.into(),
+            missing: Vec::new(),
+        },
+    )
+    .await;
+}
+
+fn failed_status(seen: &Seen, sid: &str) -> Option<ArmStatus> {
+    seen.status
+        .iter()
+        .find(|s| s.session == sid && s.state == ArmState::Failed)
+        .cloned()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_error_mid_execution_stops_before_the_next_pick_and_is_never_resumed() {
+    let dir = tempfile::tempdir().unwrap();
+    let journal = dir.path().join("arm.journal");
+    let session = open_session().await;
+    let seen = watch_arm(&session).await;
+    let poses: Vec<Pose> = (0..6)
+        .map(|i| {
+            pose(
+                0.4 + 0.05 * f64::from(i % 3),
+                -0.2 + 0.1 * f64::from(i),
+                0.0,
+            )
+        })
+        .collect();
+    let a = ArmConfig {
+        time_scale: 0.1,
+        journal: Some(journal.clone()),
+        ..config()
+    };
+    let c = Counters::default();
+    let (t1, sd1) = urs_bus::shutdown_pair();
+    let first = tokio::spawn(urs_arm_bridge::run(
+        session.clone(),
+        a.clone(),
+        Box::new(sim_arm(&a).unwrap()),
+        wall(),
+        c.clone(),
+        sd1,
+    ));
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    start_session(&session, "mid", &poses, 2).await;
+    wait_for(&seen, "two picks", 30, |s| {
+        done_objects(s, "mid").len() == 2
+    })
+    .await;
+    // The bridge's own error (a halt it reports) does not stop it; another node's does.
+    publish_error(&session, "other", "arm-bridge", "unrelated").await;
+    publish_error(
+        &session,
+        "mid",
+        "camera-edge",
+        "the operator gave the batch up",
+    )
+    .await;
+    wait_for(&seen, "the session failed", 30, |s| {
+        failed_status(s, "mid").is_some()
+    })
+    .await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let (picked, failed) = {
+        let g = seen.lock().unwrap();
+        assert!(!complete(&g, "mid"), "the session was finished");
+        (done_objects(&g, "mid"), failed_status(&g, "mid").unwrap())
+    };
+    assert!((2..6).contains(&picked.len()), "{picked:?}");
+    assert!(
+        failed.detail.starts_with(
+            "session failed: camera-edge (Timeout): the operator gave the batch up; stopped before command"
+        ),
+        "{failed:?}"
+    );
+    assert!(
+        failed
+            .detail
+            .contains(&format!("{} of 6 commands finished", picked.len())),
+        "{failed:?}"
+    );
+    assert_eq!(c.get(counters::ABANDONED), 1);
+    assert_eq!(c.get(counters::EXECUTED), picked.len() as u64);
+    t1.trigger();
+    first.await.unwrap().unwrap();
+    // Journalled failed: a restart does not resume it, and a decision for it again moves nothing.
+    let j = urs_arm_bridge::Journal::open(&journal).unwrap();
+    assert!(j.unfinished().is_empty());
+    assert_eq!(j.failed("mid"), Some(failed.detail.as_str()));
+    drop(j);
+    let commands_before = seen.lock().unwrap().commands.len();
+    let c2 = Counters::default();
+    let (t2, sd2) = urs_bus::shutdown_pair();
+    let second = tokio::spawn(urs_arm_bridge::run(
+        session.clone(),
+        a.clone(),
+        Box::new(sim_arm(&a).unwrap()),
+        wall(),
+        c2.clone(),
+        sd2,
+    ));
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    start_session(&session, "mid", &poses, 2).await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    t2.trigger();
+    second.await.unwrap().unwrap();
+    assert_eq!(c2.get(counters::RESUMED), 0);
+    assert_eq!(c2.get(counters::EXECUTED), 0);
+    assert_eq!(seen.lock().unwrap().commands.len(), commands_before);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_rejected_command_is_journalled_neither_retried_nor_forgotten_after_a_restart() {
+    let dir = tempfile::tempdir().unwrap();
+    let journal = dir.path().join("arm.journal");
+    let session = open_session().await;
+    let seen = watch_arm(&session).await;
+    // Object 1 is out of reach.
+    let poses = [
+        pose(0.4, -0.2, 0.0),
+        pose(2.0, 0.0, 0.0),
+        pose(0.5, 0.1, 0.0),
+        pose(0.6, -0.3, 0.0),
+        pose(0.45, 0.3, 0.0),
+    ];
+    let a = ArmConfig {
+        time_scale: 0.1,
+        journal: Some(journal.clone()),
+        ..config()
+    };
+    let (_t1, sd1) = urs_bus::shutdown_pair();
+    let first = tokio::spawn(urs_arm_bridge::run(
+        session.clone(),
+        a.clone(),
+        Box::new(sim_arm(&a).unwrap()),
+        wall(),
+        Counters::default(),
+        sd1,
+    ));
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    start_session(&session, "rej", &poses, 2).await;
+    wait_for(&seen, "the rejection and a pick after it", 30, |s| {
+        s.status
+            .iter()
+            .any(|st| st.session == "rej" && st.state == ArmState::Rejected)
+            && done_objects(s, "rej").len() >= 2
+    })
+    .await;
+    first.abort();
+    let _ = first.await;
+    let j = urs_arm_bridge::Journal::open(&journal).unwrap();
+    let rejected: Vec<(u32, String)> = j
+        .rejected("rej")
+        .map(|(seq, r)| (seq, r.to_string()))
+        .collect();
+    assert_eq!(rejected.len(), 1, "{rejected:?}");
+    assert!(
+        rejected[0].1.contains("outside the workspace"),
+        "{rejected:?}"
+    );
+    drop(j);
+    let c = Counters::default();
+    let (t2, sd2) = urs_bus::shutdown_pair();
+    let second = tokio::spawn(urs_arm_bridge::run(
+        session.clone(),
+        a.clone(),
+        Box::new(sim_arm(&a).unwrap()),
+        wall(),
+        c.clone(),
+        sd2,
+    ));
+    wait_for(&seen, "completion", 60, |s| complete(s, "rej")).await;
+    t2.trigger();
+    second.await.unwrap().unwrap();
+    assert_eq!(
+        c.get(counters::REJECTED),
+        0,
+        "the rejected command was not retried"
+    );
+    let g = seen.lock().unwrap();
+    let end = g
+        .status
+        .iter()
+        .find(|s| s.session == "rej" && s.state == ArmState::SessionComplete)
+        .unwrap();
+    assert_eq!(end.detail, "5 commands, 1 rejected", "not forgotten");
+    assert_eq!(
+        g.commands.iter().filter(|c| c.object == 1).count(),
+        0,
+        "the unreachable object was never commanded"
+    );
+    drop(g);
+    // After the restart the journal still counts it.
+    assert_eq!(
+        urs_arm_bridge::Journal::open(&journal)
+            .unwrap()
+            .rejected_count("rej"),
+        1
+    );
+}

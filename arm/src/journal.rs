@@ -1,14 +1,23 @@
-//! The journal: one JSON line per accepted decision (with its manifest), per finished command, per
-//! finished session and per change of the emergency stop, flushed and synced before the bridge
-//! moves on (or acknowledges a stop), so a restarted bridge resumes a half-done session by itself,
-//! never repeats a pick, and comes up stopped when it went down stopped.
+//! The journal: one JSON line per accepted decision (with its manifest), per finished command
+//! (placed, or rejected with its reason), per finished session (executed, or failed with its
+//! reason) and per change of the emergency stop, flushed and synced before the bridge moves on
+//! (or acknowledges a stop), so a restarted bridge resumes a half-done session by itself, never
+//! repeats a pick nor retries a rejected one, never resumes a failed session, and comes up stopped
+//! when it went down stopped.
 //!
 //! The file is compacted (rewritten to a temporary file, synced, renamed over the journal) when it is
 //! opened with more lines than its state needs, and after every [`Limits::compact_after_lines`] lines:
 //! what stays is every unfinished session (its decision, manifest and finished commands) and the ids of
-//! the last [`Limits::keep_complete`] finished sessions, so that neither the file nor the memory grows
+//! the last [`Limits::keep_complete`] complete sessions (with their counts of rejected commands) and
+//! failed sessions (with their reasons), so that neither the file nor the memory grows
 //! with the number of sessions a bridge has run; an engaged emergency stop stays too (a reset needs
 //! no line). Journals written before the emergency stop was journalled read as "not stopped".
+//!
+//! Compatibility: every line is an internally tagged JSON object (`"event": ...`); variants and
+//! fields are only ever added, with defaults, so a journal written by an older bridge reads as
+//! it did (`rejected` and `failed` lines came later; a `complete` line without `rejected` means
+//! none was). A journal written by this version is not readable by an older one once it holds a
+//! `rejected` or `failed` line.
 
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::fs::{File, OpenOptions};
@@ -88,6 +97,9 @@ enum Entry {
     },
     Complete {
         session: String,
+        /// Commands of it rejected (placed nothing); absent (0) in older journals.
+        #[serde(default, skip_serializing_if = "is_zero")]
+        rejected: u32,
     },
     /// The emergency stop engaged (with its reason) or reset.
     Estop {
@@ -95,6 +107,23 @@ enum Entry {
         #[serde(default)]
         reason: String,
     },
+    /// Command `seq` of a session was refused (planner, reach check, driver): final, never
+    /// retried, and counted in the session's end.
+    Rejected {
+        session: String,
+        seq: u32,
+        reason: String,
+    },
+    /// A session was given up before its end (an error was published for it mid-execution):
+    /// never resumed; the commands done before it stay done.
+    Failed {
+        session: String,
+        reason: String,
+    },
+}
+
+fn is_zero(n: &u32) -> bool {
+    *n == 0
 }
 
 /// One journal line: the entry as JSON, then a newline.
@@ -107,8 +136,8 @@ fn line_of(entry: &Entry) -> Result<String, serde_json::Error> {
 /// How much of its history a journal keeps.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Limits {
-    /// Ids of finished sessions remembered (a decision repeated for one of them moves nothing); the
-    /// oldest are forgotten first. The bridge's cache of manifests is smaller, so a decision for a
+    /// Ids of finished sessions remembered, as many complete ones and as many failed ones (a
+    /// decision repeated for one of them moves nothing); the oldest are forgotten first. The bridge's cache of manifests is smaller, so a decision for a
     /// forgotten session is refused as unknown anyway.
     pub keep_complete: usize,
     /// Lines appended before the file is compacted.
@@ -130,9 +159,17 @@ pub struct Journal {
     file: Option<(PathBuf, File)>,
     accepted: BTreeMap<String, (SessionManifest, Decision)>,
     done: BTreeMap<String, BTreeSet<u32>>,
+    /// Commands rejected, with their reason, per session not finished.
+    rejected: BTreeMap<String, BTreeMap<u32, String>>,
     complete: BTreeSet<String>,
     /// `complete` in the order the sessions finished, oldest first.
     complete_order: VecDeque<String>,
+    /// Commands rejected per complete session (only those with any).
+    complete_rejected: BTreeMap<String, u32>,
+    /// Sessions failed before their end, with the reason.
+    failed: BTreeMap<String, String>,
+    /// `failed` in the order the sessions failed, oldest first.
+    failed_order: VecDeque<String>,
     /// The emergency stop's reason while it is engaged.
     estop: Option<String>,
     limits: Limits,
@@ -155,8 +192,12 @@ impl Journal {
             file: None,
             accepted: BTreeMap::new(),
             done: BTreeMap::new(),
+            rejected: BTreeMap::new(),
             complete: BTreeSet::new(),
             complete_order: VecDeque::new(),
+            complete_rejected: BTreeMap::new(),
+            failed: BTreeMap::new(),
+            failed_order: VecDeque::new(),
             estop: None,
             limits,
             lines: 0,
@@ -229,9 +270,11 @@ impl Journal {
     /// Lines a compacted file of the current state has.
     fn live_lines(&self) -> usize {
         self.complete_order.len()
+            + self.failed_order.len()
             + usize::from(self.estop.is_some())
             + self.accepted.len()
             + self.done.values().map(BTreeSet::len).sum::<usize>()
+            + self.rejected.values().map(BTreeMap::len).sum::<usize>()
     }
 
     /// Compactions done since the journal was opened.
@@ -264,6 +307,13 @@ impl Journal {
         for session in &self.complete_order {
             push(&Entry::Complete {
                 session: session.clone(),
+                rejected: self.complete_rejected.get(session).copied().unwrap_or(0),
+            })?;
+        }
+        for session in &self.failed_order {
+            push(&Entry::Failed {
+                session: session.clone(),
+                reason: self.failed.get(session).cloned().unwrap_or_default(),
             })?;
         }
         for (session, (manifest, decision)) in &self.accepted {
@@ -278,6 +328,15 @@ impl Journal {
                 push(&Entry::Done {
                     session: session.clone(),
                     seq,
+                })?;
+            }
+        }
+        for (session, seqs) in &self.rejected {
+            for (&seq, reason) in seqs {
+                push(&Entry::Rejected {
+                    session: session.clone(),
+                    seq,
+                    reason: reason.clone(),
                 })?;
             }
         }
@@ -320,16 +379,45 @@ impl Journal {
             Entry::Done { session, seq } => {
                 self.done.entry(session).or_default().insert(seq);
             }
-            Entry::Complete { session } => {
+            Entry::Complete { session, rejected } => {
                 // A complete session needs no per-command record: memory stays flat over sessions.
                 self.accepted.remove(&session);
                 self.done.remove(&session);
+                self.rejected.remove(&session);
+                if rejected > 0 {
+                    self.complete_rejected.insert(session.clone(), rejected);
+                }
                 if self.complete.insert(session.clone()) {
                     self.complete_order.push_back(session);
                 }
                 while self.complete_order.len() > self.limits.keep_complete.max(1) {
                     if let Some(old) = self.complete_order.pop_front() {
                         self.complete.remove(&old);
+                        self.complete_rejected.remove(&old);
+                    }
+                }
+            }
+            Entry::Rejected {
+                session,
+                seq,
+                reason,
+            } => {
+                self.rejected
+                    .entry(session)
+                    .or_default()
+                    .insert(seq, reason);
+            }
+            Entry::Failed { session, reason } => {
+                // Like a complete session: no per-command record stays, and it is never resumed.
+                self.accepted.remove(&session);
+                self.done.remove(&session);
+                self.rejected.remove(&session);
+                if self.failed.insert(session.clone(), reason).is_none() {
+                    self.failed_order.push_back(session);
+                }
+                while self.failed_order.len() > self.limits.keep_complete.max(1) {
+                    if let Some(old) = self.failed_order.pop_front() {
+                        self.failed.remove(&old);
                     }
                 }
             }
@@ -364,7 +452,7 @@ impl Journal {
         manifest: &SessionManifest,
         decision: &Decision,
     ) -> Result<(), JournalError> {
-        if self.accepted.contains_key(&decision.session) {
+        if self.accepted.contains_key(&decision.session) || self.is_finished(&decision.session) {
             return Ok(());
         }
         self.write(Entry::Accepted {
@@ -377,6 +465,11 @@ impl Journal {
     /// Whether a session was accepted and is not finished.
     pub fn is_accepted(&self, session: &str) -> bool {
         self.accepted.contains_key(session)
+    }
+
+    /// The manifest and decision of a session accepted and not finished.
+    pub fn accepted(&self, session: &str) -> Option<(&SessionManifest, &Decision)> {
+        self.accepted.get(session).map(|(m, d)| (m, d))
     }
 
     /// Sessions accepted and not finished (a previous run stopped in the middle), by session id.
@@ -392,21 +485,104 @@ impl Journal {
         })
     }
 
-    /// Records that a whole session is finished.
-    pub fn record_complete(&mut self, session: &str) -> Result<(), JournalError> {
-        self.write(Entry::Complete {
+    /// Records that command `seq` of a session was refused (by the planner, the reach check or
+    /// the driver), with the reason: finished, never retried, and counted as rejected when the
+    /// session completes.
+    pub fn record_rejected(
+        &mut self,
+        session: &str,
+        seq: u32,
+        reason: &str,
+    ) -> Result<(), JournalError> {
+        self.write(Entry::Rejected {
             session: session.to_string(),
+            seq,
+            reason: reason.to_string(),
         })
     }
 
-    /// Whether command `seq` of a session is finished.
-    pub fn is_done(&self, session: &str, seq: u32) -> bool {
-        self.done.get(session).is_some_and(|s| s.contains(&seq))
+    /// Records that a whole session is finished (with the number of its commands rejected, from
+    /// the journal).
+    pub fn record_complete(&mut self, session: &str) -> Result<(), JournalError> {
+        let rejected = self.rejected_count(session) as u32;
+        self.write(Entry::Complete {
+            session: session.to_string(),
+            rejected,
+        })
     }
 
-    /// Finished commands of a session.
+    /// Records that a session was given up before its end, with the reason: it is no longer
+    /// accepted (a restart does not resume it) and a decision for it moves nothing. Nothing is
+    /// written for a session already finished (complete or failed).
+    pub fn record_failed(&mut self, session: &str, reason: &str) -> Result<(), JournalError> {
+        if self.is_finished(session) {
+            return Ok(());
+        }
+        self.write(Entry::Failed {
+            session: session.to_string(),
+            reason: reason.to_string(),
+        })
+    }
+
+    /// Whether command `seq` of a session is finished (placed or rejected).
+    pub fn is_done(&self, session: &str, seq: u32) -> bool {
+        self.done.get(session).is_some_and(|s| s.contains(&seq))
+            || self
+                .rejected
+                .get(session)
+                .is_some_and(|s| s.contains_key(&seq))
+    }
+
+    /// Finished commands of a session not finished itself (placed or rejected).
     pub fn done_count(&self, session: &str) -> usize {
-        self.done.get(session).map_or(0, BTreeSet::len)
+        let done = self.done.get(session);
+        let rejected = self.rejected.get(session);
+        let both = match (done, rejected) {
+            (Some(d), Some(r)) => r.keys().filter(|seq| d.contains(seq)).count(),
+            _ => 0,
+        };
+        done.map_or(0, BTreeSet::len) + rejected.map_or(0, BTreeMap::len) - both
+    }
+
+    /// The commands of a session rejected, with their reasons, by `seq` (while the session is
+    /// not finished).
+    pub fn rejected(&self, session: &str) -> impl Iterator<Item = (u32, &str)> {
+        self.rejected
+            .get(session)
+            .into_iter()
+            .flat_map(|m| m.iter().map(|(&seq, r)| (seq, r.as_str())))
+    }
+
+    /// Commands of a session rejected: of a session in progress, or of a complete one (as
+    /// journalled when it completed).
+    pub fn rejected_count(&self, session: &str) -> usize {
+        match self.rejected.get(session) {
+            Some(m) => m.len(),
+            None => self
+                .complete_rejected
+                .get(session)
+                .map_or(0, |&k| k as usize),
+        }
+    }
+
+    /// Why a session failed before its end, when the journal says it did.
+    pub fn failed(&self, session: &str) -> Option<&str> {
+        self.failed.get(session).map(String::as_str)
+    }
+
+    /// Whether a session is finished: complete, or failed.
+    pub fn is_finished(&self, session: &str) -> bool {
+        self.is_complete(session) || self.failed.contains_key(session)
+    }
+
+    /// The failed sessions remembered (the last [`Limits::keep_complete`]), oldest first, with
+    /// their reasons.
+    pub fn failed_ids(&self) -> impl Iterator<Item = (&str, &str)> {
+        self.failed_order.iter().filter_map(|s| {
+            self.failed
+                .get(s)
+                .map(|reason| (s.as_str(), reason.as_str()))
+        })
     }
 
     /// Whether a whole session is finished.
@@ -624,5 +800,149 @@ mod tests {
         // And a stop line without a reason reads as engaged with an empty one.
         std::fs::write(&path, "{\"event\":\"estop\",\"engaged\":true}\n").unwrap();
         assert_eq!(Journal::open(&path).unwrap().estop(), Some(""));
+    }
+
+    fn open_session(j: &mut Journal, sid: &str) -> (SessionManifest, Decision) {
+        let clustering = urs_protocol::ClusteringSpec::default();
+        let manifest = SessionManifest {
+            session: sid.into(),
+            cell: "c".into(),
+            created_ns: 1,
+            source: "test".into(),
+            bins: 1,
+            seed: 7,
+            clustering,
+            objects: Vec::new(),
+        };
+        let decision = Decision {
+            session: sid.into(),
+            cell: "c".into(),
+            method: urs_protocol::Method::SingleView,
+            clustering,
+            bins: 1,
+            seed: 7,
+            model_sha256: "m".into(),
+            features_used: 0,
+            assignments: Vec::new(),
+        };
+        j.record_accepted(&manifest, &decision).unwrap();
+        (manifest, decision)
+    }
+
+    #[test]
+    fn rejected_commands_are_final_and_remembered_across_reopen_and_compaction() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("arm.journal");
+        let limits = Limits {
+            keep_complete: 4,
+            compact_after_lines: 6,
+        };
+        {
+            let mut j = Journal::open_with(&path, limits).unwrap();
+            open_session(&mut j, "s");
+            j.record_done("s", 0).unwrap();
+            j.record_rejected("s", 1, "outside the workspace").unwrap();
+            j.record_done("s", 2).unwrap();
+            // Crash.
+        }
+        let mut j = Journal::open_with(&path, limits).unwrap();
+        assert!(j.is_accepted("s"));
+        assert!(j.is_done("s", 1), "a rejected command is not retried");
+        assert_eq!(j.done_count("s"), 3);
+        assert_eq!(
+            j.rejected("s").collect::<Vec<_>>(),
+            [(1, "outside the workspace")]
+        );
+        j.record_rejected("s", 3, "joint limit").unwrap();
+        j.record_complete("s").unwrap();
+        assert_eq!(j.rejected_count("s"), 2);
+        // Compacted several times over by later sessions: the count of the complete one stays.
+        for i in 0..3 {
+            let t = format!("t{i}");
+            j.record_done(&t, 0).unwrap();
+            j.record_complete(&t).unwrap();
+        }
+        assert!(j.compactions() >= 1);
+        drop(j);
+        let j = Journal::open_with(&path, limits).unwrap();
+        assert!(j.is_complete("s"));
+        assert_eq!(j.rejected_count("s"), 2);
+        assert_eq!(j.rejected_count("t0"), 0);
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert!(
+            text.contains("{\"event\":\"complete\",\"session\":\"t0\"}"),
+            "no rejected field when none was: {text}"
+        );
+    }
+
+    #[test]
+    fn a_failed_session_is_never_resumed_and_keeps_its_reason() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("arm.journal");
+        let limits = Limits {
+            keep_complete: 2,
+            compact_after_lines: 5,
+        };
+        let (m, d) = {
+            let mut j = Journal::open_with(&path, limits).unwrap();
+            let (m, d) = open_session(&mut j, "f");
+            j.record_done("f", 0).unwrap();
+            j.record_failed("f", "camera-edge: deadline").unwrap();
+            assert!(!j.is_accepted("f") && j.unfinished().is_empty());
+            assert!(j.is_finished("f") && !j.is_complete("f"));
+            (m, d)
+        };
+        let mut j = Journal::open_with(&path, limits).unwrap();
+        assert!(j.unfinished().is_empty(), "a restart does not resume it");
+        assert_eq!(j.failed("f"), Some("camera-edge: deadline"));
+        // Accepting it again (a recovered decision) is a no-op, and so is failing it again.
+        j.record_accepted(&m, &d).unwrap();
+        j.record_failed("f", "again").unwrap();
+        assert!(!j.is_accepted("f"));
+        assert_eq!(j.failed("f"), Some("camera-edge: deadline"));
+        // A complete session is not failed afterwards.
+        j.record_complete("c").unwrap();
+        j.record_failed("c", "late").unwrap();
+        assert_eq!(j.failed("c"), None);
+        // Compaction keeps it; the oldest are forgotten beyond the limit.
+        for i in 0..5 {
+            j.record_failed(&format!("g{i}"), "x").unwrap();
+        }
+        assert!(j.compactions() >= 1);
+        drop(j);
+        let j = Journal::open_with(&path, limits).unwrap();
+        assert_eq!(
+            j.failed_ids().collect::<Vec<_>>(),
+            [("g3", "x"), ("g4", "x")]
+        );
+        assert!(j.failed("f").is_none());
+    }
+
+    #[test]
+    fn todays_journal_lines_still_load() {
+        // Written by the bridge before rejections and failures were journalled: a rejected
+        // command then was a `done` line.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("arm.journal");
+        let mut j = Journal::open(&path).unwrap();
+        let (m, d) = open_session(&mut j, "a");
+        drop(j);
+        let accepted = line_of(&Entry::Accepted {
+            session: "a".into(),
+            manifest: Box::new(m),
+            decision: Box::new(d),
+        })
+        .unwrap();
+        std::fs::write(
+            &path,
+            format!(
+                "{{\"event\":\"estop\",\"engaged\":false,\"reason\":\"\"}}\n{accepted}{{\"event\":\"done\",\"session\":\"a\",\"seq\":0}}\n{{\"event\":\"done\",\"session\":\"b\",\"seq\":0}}\n{{\"event\":\"complete\",\"session\":\"b\"}}\n"
+            ),
+        )
+        .unwrap();
+        let j = Journal::open(&path).unwrap();
+        assert!(j.is_accepted("a") && j.is_done("a", 0) && j.done_count("a") == 1);
+        assert!(j.is_complete("b") && j.rejected_count("b") == 0);
+        assert_eq!((j.estop(), j.failed("a")), (None, None));
     }
 }

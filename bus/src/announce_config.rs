@@ -70,11 +70,7 @@ pub async fn announce_config<C: Serialize>(
             let _ = zenoh::Wait::wait(query.reply(&key, bytes));
         })
         .await
-        .map_err(|e| BusError::Zenoh {
-            op: "declare queryable",
-            key: key.clone(),
-            reason: e.to_string(),
-        })?;
+        .map_err(BusError::zenoh("declare queryable", key.clone()))?;
     publish_bytes_with_retry(session, &key, bytes, counters, RetryPolicy::default()).await?;
     Ok(ConfigAnnouncement {
         config: node,

@@ -1,4 +1,5 @@
-//! The Zenoh options every node takes, and the Zenoh configuration they describe.
+//! The Zenoh options every node takes, and the Zenoh configuration they describe. Plain serde
+//! structs: the command-line flags (`--connect`, ...) are the `urs` binary's (`urs::args::bus`).
 
 use std::path::PathBuf;
 
@@ -7,17 +8,7 @@ use zenoh::Session;
 use crate::BusError;
 
 /// Zenoh session mode.
-#[derive(
-    Debug,
-    Clone,
-    Copy,
-    PartialEq,
-    Eq,
-    Default,
-    clap::ValueEnum,
-    serde::Serialize,
-    serde::Deserialize,
-)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Mode {
     /// Peer-to-peer: connects to the endpoints given and to peers it learns of.
@@ -29,32 +20,25 @@ pub enum Mode {
     Router,
 }
 
-/// The Zenoh options every urs binary takes (`--connect`, `--listen`, ...).
-#[derive(Debug, Clone, PartialEq, clap::Args, serde::Serialize, serde::Deserialize)]
+/// The Zenoh options of every urs node (`--connect`, `--listen`, ... on the command line).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default)]
 pub struct BusConfig {
     /// Zenoh mode (default: peer, or the mode of --zenoh-config).
-    #[arg(long, value_enum)]
     pub mode: Option<Mode>,
     /// Endpoints to connect to (e.g. tcp/10.0.0.2:7447); repeatable.
-    #[arg(long = "connect", value_name = "ENDPOINT")]
     pub connect: Vec<String>,
     /// Endpoints to listen on (e.g. tcp/0.0.0.0:7447); repeatable.
-    #[arg(long = "listen", value_name = "ENDPOINT")]
     pub listen: Vec<String>,
     /// Find peers by UDP multicast scouting (off by default: factory networks often block it).
-    #[arg(long)]
     pub multicast_scouting: bool,
     /// A Zenoh JSON5 configuration file; the flags above override it.
-    #[arg(long = "zenoh-config", value_name = "FILE")]
     pub config_file: Option<PathBuf>,
     /// Link lease, milliseconds: a peer silent this long is declared gone (its liveliness tokens
     /// vanish, so camera-edge re-dispatches a dead worker's frames). Zenoh's own default is 10 s.
-    #[arg(long, default_value_t = DEFAULT_LEASE_MS)]
     pub lease_ms: u64,
     /// How long opening the session waits for the `--connect` endpoints, milliseconds; -1 waits
     /// until they answer (a node started before its router waits for it, retrying every second).
-    #[arg(long, default_value_t = -1, allow_negative_numbers = true)]
     pub connect_timeout_ms: i64,
 }
 
@@ -96,14 +80,22 @@ impl BusConfig {
     /// The Zenoh configuration these options describe.
     pub fn to_zenoh(&self) -> Result<zenoh::Config, BusError> {
         let mut config = match &self.config_file {
-            Some(path) => zenoh::Config::from_file(path)
-                .map_err(|e| BusError::Config(format!("{}: {e}", path.display())))?,
+            Some(path) => {
+                zenoh::Config::from_file(path).map_err(|source| BusError::ConfigFile {
+                    path: path.clone(),
+                    source,
+                })?
+            }
             None => zenoh::Config::default(),
         };
         let set = |config: &mut zenoh::Config, key: &str, value: String| {
             config
                 .insert_json5(key, &value)
-                .map_err(|e| BusError::Config(format!("{key} = {value}: {e}")))
+                .map_err(|source| BusError::ConfigSetting {
+                    key: key.to_string(),
+                    value,
+                    source,
+                })
         };
         // A configuration file's own mode stands unless --mode says otherwise.
         let mode = match (self.mode, &self.config_file) {
@@ -120,18 +112,10 @@ impl BusConfig {
             set(&mut config, "mode", format!("{name:?}"))?;
         }
         if !self.connect.is_empty() {
-            set(
-                &mut config,
-                "connect/endpoints",
-                json_list(&self.connect).map_err(BusError::Config)?,
-            )?;
+            set(&mut config, "connect/endpoints", json_list(&self.connect))?;
         }
         if !self.listen.is_empty() {
-            set(
-                &mut config,
-                "listen/endpoints",
-                json_list(&self.listen).map_err(BusError::Config)?,
-            )?;
+            set(&mut config, "listen/endpoints", json_list(&self.listen))?;
         }
         if !self.connect.is_empty() {
             let t = self.connect_timeout_ms.max(-1);
@@ -176,23 +160,9 @@ impl BusConfig {
     }
 }
 
-fn json_list(items: &[String]) -> Result<String, String> {
-    serde_json::to_string(items).map_err(|e| e.to_string())
-}
-
-/// Parses a node's options from command-line words, so that code building a node's options gets
-/// exactly the binary's defaults.
-pub fn parse_args<T: clap::Args>(argv: &[&str]) -> Result<T, clap::Error> {
-    use clap::{FromArgMatches, Parser};
-    #[derive(Parser)]
-    struct Wrap<U: clap::Args> {
-        #[command(flatten)]
-        inner: U,
-    }
-    let mut full = vec!["urs"];
-    full.extend_from_slice(argv);
-    let matches = <Wrap<T> as clap::CommandFactory>::command().try_get_matches_from(full)?;
-    Ok(Wrap::<T>::from_arg_matches(&matches)?.inner)
+/// A JSON list of strings (a `serde_json::Value` always prints).
+fn json_list(items: &[String]) -> String {
+    serde_json::Value::from(items.to_vec()).to_string()
 }
 
 /// Opens a Zenoh session. Needs a multi-thread tokio runtime.
@@ -200,7 +170,7 @@ pub async fn open(config: &BusConfig) -> Result<Session, BusError> {
     let zconfig = config.to_zenoh()?;
     zenoh::open(zconfig)
         .await
-        .map_err(|e| BusError::Open(e.to_string()))
+        .map_err(|source| BusError::Open { source })
 }
 
 /// Picks a free TCP port on loopback for a hub (the OS may in theory hand it out again before
@@ -248,6 +218,13 @@ mod tests {
             connect: vec!["not an endpoint".into()],
             ..BusConfig::default()
         };
-        assert!(matches!(cfg.to_zenoh(), Err(BusError::Config(_))));
+        let err = cfg.to_zenoh().unwrap_err();
+        assert!(
+            matches!(&err, BusError::ConfigSetting { key, .. } if key == "connect/endpoints"),
+            "{err:?}"
+        );
+        // Zenoh's own error is kept as the source.
+        let source = std::error::Error::source(&err).expect("zenoh's error as the source");
+        assert!(err.to_string().ends_with(&source.to_string()), "{err}");
     }
 }

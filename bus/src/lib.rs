@@ -13,7 +13,7 @@ pub mod query;
 pub mod signal;
 
 pub use announce_config::{announce_config, node_config, ConfigAnnouncement};
-pub use config::{free_loopback_port, open, parse_args, BusConfig, Mode, DEFAULT_LEASE_MS};
+pub use config::{free_loopback_port, open, BusConfig, Mode, DEFAULT_LEASE_MS};
 pub use error::BusError;
 pub use log::{init_tracing, init_tracing_with};
 pub use presence::{announce, roles, wait_for_roles};

@@ -37,11 +37,7 @@ pub async fn announce(
         .liveliness()
         .declare_token(&key)
         .await
-        .map_err(|e| BusError::Zenoh {
-            op: "liveliness token",
-            key,
-            reason: e.to_string(),
-        })
+        .map_err(BusError::zenoh("liveliness token", key))
 }
 
 /// Waits until every role in `roles` has at least one presence token in the cell.
@@ -52,10 +48,10 @@ pub async fn wait_for_roles(
     timeout: Duration,
 ) -> Result<(), BusError> {
     let key = urs_protocol::keys::select::nodes(cell);
-    let zerr = |e: zenoh::Error| BusError::Zenoh {
+    let zerr = |source: zenoh::Error| BusError::Zenoh {
         op: "liveliness subscribe",
         key: key.clone(),
-        reason: e.to_string(),
+        source,
     };
     let sub = session
         .liveliness()
@@ -77,14 +73,11 @@ pub async fn wait_for_roles(
             Ok(Ok(s)) => s,
             Ok(Err(e)) => return Err(zerr(e)),
             Err(_) => {
-                return Err(BusError::Zenoh {
-                    op: "wait for nodes",
+                return Err(BusError::NodesMissing {
                     key: key.clone(),
-                    reason: format!(
-                        "no {} in cell {cell} after {} ms",
-                        missing(&seen).join(", "),
-                        timeout.as_millis()
-                    ),
+                    cell: cell.to_string(),
+                    missing: missing(&seen),
+                    waited_ms: timeout.as_millis(),
                 })
             }
         };

@@ -28,10 +28,10 @@ pub async fn publish_bytes(session: &Session, key: &str, bytes: Vec<u8>) -> Resu
         .congestion_control(CongestionControl::Block)
         .priority(Priority::Data)
         .await
-        .map_err(|e| BusError::Zenoh {
+        .map_err(|source| BusError::Zenoh {
             op: "put",
             key: key.to_string(),
-            reason: e.to_string(),
+            source,
         })
 }
 

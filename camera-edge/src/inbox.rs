@@ -112,17 +112,6 @@ fn channel<T>(
     )
 }
 
-fn zenoh_error(op: &'static str, key: &str) -> impl FnOnce(urs_bus::zenoh::Error) -> EdgeError {
-    let key = key.to_string();
-    move |e| {
-        EdgeError::Bus(BusError::Zenoh {
-            op,
-            key,
-            reason: e.to_string(),
-        })
-    }
-}
-
 fn msg_of(sample: &Sample) -> Msg {
     Msg {
         key: sample.key_expr().as_str().to_string(),
@@ -167,7 +156,7 @@ pub async fn subscribe(
                     .history(true)
                     .callback(callback)
                     .await
-                    .map_err(zenoh_error("liveliness subscribe", key))?,
+                    .map_err(BusError::zenoh("liveliness subscribe", key.as_str()))?,
             ));
         } else {
             sources.push(Box::new(
@@ -175,7 +164,7 @@ pub async fn subscribe(
                     .declare_subscriber(key)
                     .callback(callback)
                     .await
-                    .map_err(zenoh_error("subscribe", key))?,
+                    .map_err(BusError::zenoh("subscribe", key.as_str()))?,
             ));
         }
     }
@@ -202,7 +191,7 @@ pub async fn queryable(
             feed.offer(query, size);
         })
         .await
-        .map_err(zenoh_error("queryable", key))?;
+        .map_err(BusError::zenoh("queryable", key))?;
     Ok(Inbox {
         rx,
         bytes,

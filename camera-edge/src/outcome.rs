@@ -15,7 +15,10 @@ use urs_protocol::{decode_keyed, ErrorCode, Inbound, Key, MessageKind, SessionEr
 
 use crate::config::CameraConfig;
 use crate::counters;
+use crate::inbox::{self, Inbox, Msg};
 use crate::lifecycle::{Lifecycle, Outcome};
+use crate::session::OUTCOME_BOUNDS;
+use crate::EdgeError;
 
 /// The stage camera-edge's session errors name.
 pub const STAGE: &str = "camera-edge";
@@ -125,6 +128,46 @@ pub(crate) fn on_message(lifecycle: &mut Lifecycle, message: &Inbound) {
             }
         }
     }
+}
+
+/// The inboxes of a session's outcome channels: its decision, its errors, and the cell's arm
+/// statuses.
+pub(crate) struct Outcomes {
+    /// The session's decision.
+    pub decisions: Inbox<Msg>,
+    /// The session's errors.
+    pub errors: Inbox<Msg>,
+    /// The arm statuses of the cell.
+    pub arm: Inbox<Msg>,
+}
+
+/// Subscribes to a session's outcome channels, each into an inbox of [`OUTCOME_BOUNDS`] that
+/// takes only small messages (in this order: decisions, errors, arm statuses).
+pub(crate) async fn subscribe_outcomes(
+    session: &Session,
+    cell: &str,
+    sid: &str,
+    counters: &Counters,
+) -> Result<Outcomes, EdgeError> {
+    let [decision_key, error_key] = select::session_outcome(cell, sid);
+    let small = |_: &str, len: usize| len <= urs_protocol::limits::MAX_SMALL_MESSAGE_BYTES;
+    let one = |name: &'static str, key: String| async move {
+        inbox::subscribe(
+            session,
+            name,
+            &[key],
+            false,
+            OUTCOME_BOUNDS,
+            counters,
+            small,
+        )
+        .await
+    };
+    Ok(Outcomes {
+        decisions: one("decisions", decision_key).await?,
+        errors: one("errors", error_key).await?,
+        arm: one("arm status", select::arm_status(cell)).await?,
+    })
 }
 
 /// Applies one (key, payload) of the session's outcome channels to its lifecycle.

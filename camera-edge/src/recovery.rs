@@ -7,14 +7,14 @@ use tracing::{error, info, warn};
 use urs_bus::zenoh::Session;
 use urs_bus::Counters;
 use urs_core::SharedClock;
-use urs_protocol::keys::select;
 use urs_protocol::ErrorCode;
 
 use crate::config::CameraConfig;
 use crate::counters;
-use crate::inbox::{self, Bounds};
 use crate::lifecycle::{End, Failure, Lifecycle, Outcome};
-use crate::outcome::{on_message, on_outcome, publish_error, Asker, Waits, TICK};
+use crate::outcome::{
+    on_message, on_outcome, publish_error, subscribe_outcomes, Asker, Outcomes, Waits, TICK,
+};
 use crate::record::{OpenRecord, StateDir};
 use crate::EdgeError;
 
@@ -23,12 +23,6 @@ pub const RESTARTED: &str = "camera-edge restarted mid-session; run the batch ag
 
 /// How many times a restarted camera-edge asks for an open session's end before it fails it.
 const RECOVERY_ASKS: u32 = 3;
-
-/// The bounds of the inbox of a settling session's outcome messages.
-const OUTCOME_BOUNDS: Bounds = Bounds {
-    items: 256,
-    bytes: 16 << 20,
-};
 
 /// A session a dead camera-edge left open, and what its restart made of it.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -160,38 +154,11 @@ async fn settle(
     counters: &Counters,
     clock: &SharedClock,
 ) -> Result<End, EdgeError> {
-    let [decision_key, error_key] = select::session_outcome(cell, sid);
-    let small = |_: &str, len: usize| len <= urs_protocol::limits::MAX_SMALL_MESSAGE_BYTES;
-    let mut decisions = inbox::subscribe(
-        session,
-        "decisions",
-        &[decision_key],
-        false,
-        OUTCOME_BOUNDS,
-        counters,
-        small,
-    )
-    .await?;
-    let mut errors = inbox::subscribe(
-        session,
-        "errors",
-        &[error_key],
-        false,
-        OUTCOME_BOUNDS,
-        counters,
-        small,
-    )
-    .await?;
-    let mut arm = inbox::subscribe(
-        session,
-        "arm status",
-        &[select::arm_status(cell)],
-        false,
-        OUTCOME_BOUNDS,
-        counters,
-        small,
-    )
-    .await?;
+    let Outcomes {
+        mut decisions,
+        mut errors,
+        mut arm,
+    } = subscribe_outcomes(session, cell, sid, counters).await?;
     let mut asker = Asker::new(session, cell, sid, waits.query_interval, counters);
     let mut lifecycle = Lifecycle::announced(sid);
     let mut tick = tokio::time::interval(TICK);

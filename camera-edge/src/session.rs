@@ -34,7 +34,9 @@ use crate::counters;
 use crate::dispatch::{Ack, DispatchLimits, Dispatcher};
 use crate::inbox::{self, Bounds, Inbox, Msg};
 use crate::lifecycle::{Failure, Lifecycle, Outcome, Phase};
-use crate::outcome::{on_message, on_outcome, publish_error, Asker, Waits, TICK};
+use crate::outcome::{
+    on_message, on_outcome, publish_error, subscribe_outcomes, Asker, Outcomes, Waits, TICK,
+};
 use crate::prepare::PreparedSession;
 use crate::record::{OpenSession, StateDir};
 use crate::recovery::{close_record, Recovered, SettledRecords};
@@ -155,13 +157,11 @@ async fn subscribe(
     counters: &Counters,
 ) -> Result<Subscriptions, EdgeError> {
     let [features_key, rejected_key] = select::session_results(cell, sid);
-    let [decision_key, error_key] = select::session_outcome(cell, sid);
     let manifest_key = Key::Manifest {
         cell: cell.to_string(),
         session: sid.to_string(),
     }
     .to_string();
-    let small = |_: &str, len: usize| len <= limits::MAX_SMALL_MESSAGE_BYTES;
     // An answer for a view the session lacks is dropped before it is queued.
     let views = Arc::new(views);
     let known = move |key: &str, len: usize| {
@@ -183,46 +183,25 @@ async fn subscribe(
         known,
     )
     .await?;
+    let state = inbox::queryable(
+        session,
+        "state queries",
+        &select::session_state(cell, sid),
+        QUERY_BOUNDS,
+        counters,
+    )
+    .await?;
+    let Outcomes {
+        decisions,
+        errors,
+        arm,
+    } = subscribe_outcomes(session, cell, sid, counters).await?;
     Ok(Subscriptions {
         results,
-        state: inbox::queryable(
-            session,
-            "state queries",
-            &select::session_state(cell, sid),
-            QUERY_BOUNDS,
-            counters,
-        )
-        .await?,
-        decisions: inbox::subscribe(
-            session,
-            "decisions",
-            &[decision_key],
-            false,
-            OUTCOME_BOUNDS,
-            counters,
-            small,
-        )
-        .await?,
-        errors: inbox::subscribe(
-            session,
-            "errors",
-            &[error_key],
-            false,
-            OUTCOME_BOUNDS,
-            counters,
-            small,
-        )
-        .await?,
-        arm: inbox::subscribe(
-            session,
-            "arm status",
-            &[select::arm_status(cell)],
-            false,
-            OUTCOME_BOUNDS,
-            counters,
-            small,
-        )
-        .await?,
+        state,
+        decisions,
+        errors,
+        arm,
         manifests: inbox::subscribe(
             session,
             "manifests",

@@ -56,9 +56,14 @@ pub enum ViewpointError {
         /// [`urs_protocol::limits::MAX_VIEWS`].
         max: u32,
     },
-    /// An object's pose is unusable.
-    #[error("{0}")]
-    ObjectPose(String),
+    /// An object's pose has a coordinate that is not a finite number.
+    #[error("object {index} has a non-finite coordinate: {pose:?}")]
+    ObjectPose {
+        /// The object's place in the plan's list.
+        index: usize,
+        /// Its pose.
+        pose: urs_protocol::Pose,
+    },
     /// A viewpoint has a value that is not a finite number.
     #[error("viewpoint {0} has a value that is not a finite number")]
     NotFinite(usize),
@@ -203,9 +208,13 @@ impl ViewpointPlan {
                 max: urs_protocol::limits::MAX_VIEWS,
             });
         }
-        for (i, o) in self.objects.iter().enumerate() {
-            o.check(&format!("object {i}"))
-                .map_err(ViewpointError::ObjectPose)?;
+        if let Some((index, pose)) = self
+            .objects
+            .iter()
+            .enumerate()
+            .find(|(_, o)| !o.is_finite())
+        {
+            return Err(ViewpointError::ObjectPose { index, pose: *pose });
         }
         for (i, v) in self.viewpoints.iter().enumerate() {
             if ![v.dx_m, v.dy_m, v.height_m, v.yaw_rad]

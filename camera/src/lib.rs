@@ -54,13 +54,14 @@ pub enum CameraError {
         /// What went wrong.
         reason: String,
     },
-    /// The settings file cannot be read or parsed.
-    #[error("camera settings {path}: {reason}")]
+    /// The settings file cannot be read or parsed, or its values make no sense.
+    #[error("camera settings {path}: {source}")]
     Config {
         /// The file.
         path: String,
-        /// What went wrong.
-        reason: String,
+        /// What went wrong: the read, the parse or the check.
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
     },
     /// No complete frame arrived in time.
     #[error("no complete frame within {timeout_ms} ms ({detail})")]
@@ -73,6 +74,9 @@ pub enum CameraError {
     /// The acquisition failed.
     #[error("capture: {0}")]
     Capture(String),
+    /// The driver's stream failed (a V4L2 ioctl).
+    #[error("capture: {0}")]
+    Stream(#[source] std::io::Error),
     /// A pixel format this build cannot convert.
     #[error("unsupported pixel format {0}")]
     UnsupportedFormat(String),
@@ -90,9 +94,12 @@ pub enum CameraError {
         /// Bytes the buffer has.
         actual: usize,
     },
-    /// A JPEG (MJPEG frame or a file) that is not valid, or encoding failed.
+    /// A JPEG (MJPEG frame or a file) that is not valid, or an image JPEG cannot hold.
     #[error("jpeg: {0}")]
     Jpeg(String),
+    /// The JPEG encoder failed.
+    #[error("jpeg: {0}")]
+    JpegEncode(#[source] jpeg_encoder::EncodingError),
     /// An image that does not decode.
     #[error(transparent)]
     Decode(#[from] DecodeError),

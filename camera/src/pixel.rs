@@ -325,7 +325,7 @@ pub fn encode_jpeg(img: &RgbImage, quality: u8) -> Result<Vec<u8>, CameraError> 
     let mut out = Vec::with_capacity(img.as_raw().len() / 8);
     jpeg_encoder::Encoder::new(&mut out, quality.clamp(1, 100))
         .encode(img.as_raw(), w16, h16, jpeg_encoder::ColorType::Rgb)
-        .map_err(|e| CameraError::Jpeg(e.to_string()))?;
+        .map_err(CameraError::JpegEncode)?;
     Ok(out)
 }
 

@@ -76,13 +76,13 @@ impl Default for CameraSettings {
 impl CameraSettings {
     /// Reads and checks a settings file.
     pub fn load(path: &Path) -> Result<Self, CameraError> {
-        let config = |reason: String| CameraError::Config {
+        let config = |source: Box<dyn std::error::Error + Send + Sync>| CameraError::Config {
             path: path.display().to_string(),
-            reason,
+            source,
         };
-        let text = std::fs::read_to_string(path).map_err(|e| config(e.to_string()))?;
-        let settings: Self = serde_json::from_str(&text).map_err(|e| config(e.to_string()))?;
-        settings.validate().map_err(|e| config(e.to_string()))?;
+        let text = std::fs::read_to_string(path).map_err(|e| config(e.into()))?;
+        let settings: Self = serde_json::from_str(&text).map_err(|e| config(e.into()))?;
+        settings.validate().map_err(|e| config(e.into()))?;
         Ok(settings)
     }
 

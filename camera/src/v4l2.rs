@@ -374,10 +374,7 @@ impl Camera for V4l2Camera {
         let mut bad = 0u64;
         loop {
             // `dequeue` blocks without a timeout: wait for a filled buffer first.
-            let ready = !self
-                .stream
-                .will_block()
-                .map_err(|e| CameraError::Capture(e.to_string()))?;
+            let ready = !self.stream.will_block().map_err(CameraError::Stream)?;
             if !ready {
                 if Instant::now() >= deadline {
                     return Err(CameraError::Timeout {
@@ -391,7 +388,7 @@ impl Camera for V4l2Camera {
             let (data, corrupt) = self
                 .stream
                 .dequeue(|buf| Ok((buf.to_vec(), buf.is_error())))
-                .map_err(|e| CameraError::Capture(e.to_string()))?;
+                .map_err(CameraError::Stream)?;
             let received_ns = now_ns();
             let pixels = if corrupt {
                 Err(CameraError::Capture("the driver flagged the buffer".into()))

@@ -21,7 +21,7 @@ use urs_recording::RecordingSummary;
 
 /// Parses a node's options from command-line words, so every default is the binary's own.
 pub fn args_from<T: clap::Args>(argv: &[&str]) -> anyhow::Result<T> {
-    Ok(urs_bus::parse_args(argv)?)
+    Ok(crate::args::parse_args(argv)?)
 }
 
 /// Model options shared by the workers of a local cell.

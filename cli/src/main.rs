@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 
 use clap::{CommandFactory, Parser, Subcommand};
+use urs::args::bus::BusArgs;
 use urs_bus::BusConfig;
 
 /// Unsupervised robotic sorting over Zenoh.
@@ -32,7 +33,7 @@ enum Command {
     /// `--recover FILE`, rewrites what can be read of a damaged recording into `--output`.
     Record {
         #[command(flatten)]
-        bus: BusConfig,
+        bus: BusArgs,
         #[command(flatten)]
         args: urs::args::recorder::RecorderArgs,
         /// A recording whose recorder died (e.g. kill -9): save its complete chunks to --output.
@@ -49,7 +50,7 @@ enum Command {
     /// arm commands and states, errors) until the session completes.
     Watch {
         #[command(flatten)]
-        bus: BusConfig,
+        bus: BusArgs,
         #[command(flatten)]
         args: urs::watch::WatchArgs,
     },
@@ -57,7 +58,7 @@ enum Command {
     /// pose, session progress): open `ws://<host>:8765` in Foxglove.
     View {
         #[command(flatten)]
-        bus: BusConfig,
+        bus: BusArgs,
         #[command(flatten)]
         args: urs::view::ViewArgs,
     },
@@ -84,7 +85,7 @@ enum Command {
         /// The recording.
         file: PathBuf,
         #[command(flatten)]
-        bus: BusConfig,
+        bus: BusArgs,
         #[command(flatten)]
         args: urs::args::replay::ReplayArgs,
     },
@@ -169,7 +170,7 @@ enum Node {
     /// 3 timed out, 1 could not run.
     CameraEdge {
         #[command(flatten)]
-        bus: BusConfig,
+        bus: BusArgs,
         #[command(flatten)]
         args: urs::args::camera::CameraArgs,
     },
@@ -178,7 +179,7 @@ enum Node {
     /// again, then rejected.
     InferenceWorker {
         #[command(flatten)]
-        bus: BusConfig,
+        bus: BusArgs,
         #[command(flatten)]
         args: urs::args::worker::WorkerArgs,
     },
@@ -186,7 +187,7 @@ enum Node {
     /// clustering or MVEC), serving the decision again to an arm-bridge that missed it.
     Consensus {
         #[command(flatten)]
-        bus: BusConfig,
+        bus: BusArgs,
         #[command(flatten)]
         args: urs::args::consensus::ConsensusArgs,
     },
@@ -196,21 +197,21 @@ enum Node {
     /// camera-edge's viewpoints.
     ArmBridge {
         #[command(flatten)]
-        bus: BusConfig,
+        bus: BusArgs,
         #[command(flatten)]
         args: urs::args::arm::ArmArgs,
     },
     /// Records every urs message to MCAP until Ctrl-C (what `urs record` runs).
     Recorder {
         #[command(flatten)]
-        bus: BusConfig,
+        bus: BusArgs,
         #[command(flatten)]
         args: urs::args::recorder::RecorderArgs,
     },
     /// A Zenoh router (what zenohd does) for a site: the other nodes connect to it.
     Router {
         #[command(flatten)]
-        bus: BusConfig,
+        bus: BusArgs,
     },
 }
 
@@ -239,7 +240,8 @@ async fn main() -> anyhow::Result<()> {
                 Node::CameraEdge { bus, args } => {
                     // Exit 0 only when the arm-bridge executed the session; 2 failed, 3 timed
                     // out (urs_camera_edge::exit_code); 1 when it could not run.
-                    let report = urs_camera_edge::serve(&bus, &args.into_config()?).await?;
+                    let report =
+                        urs_camera_edge::serve(&bus.into_config(), &args.into_config()?).await?;
                     println!("{}", serde_json::to_string(&report)?);
                     // The sessions it settled are reported now: their records can go.
                     report.close_settled();
@@ -260,27 +262,39 @@ async fn main() -> anyhow::Result<()> {
                 }
                 Node::InferenceWorker { bus, args } => {
                     urs_inference_worker::serve(
-                        &bus,
+                        &bus.into_config(),
                         args.into_config()?,
                         urs_bus::stop_on_signal(),
                     )
                     .await?
                 }
                 Node::Consensus { bus, args } => {
-                    urs_consensus::serve(&bus, args.into_config()?, urs_bus::stop_on_signal())
-                        .await?
+                    urs_consensus::serve(
+                        &bus.into_config(),
+                        args.into_config()?,
+                        urs_bus::stop_on_signal(),
+                    )
+                    .await?
                 }
                 Node::ArmBridge { bus, args } => {
-                    urs_arm_bridge::serve(&bus, args.into_config()?, urs_bus::stop_on_signal())
-                        .await?
+                    urs_arm_bridge::serve(
+                        &bus.into_config(),
+                        args.into_config()?,
+                        urs_bus::stop_on_signal(),
+                    )
+                    .await?
                 }
                 Node::Recorder { bus, args } => {
-                    let summary =
-                        urs_recorder::serve(&bus, args.into_config()?, urs_bus::stop_on_signal())
-                            .await?;
+                    let summary = urs_recorder::serve(
+                        &bus.into_config(),
+                        args.into_config()?,
+                        urs_bus::stop_on_signal(),
+                    )
+                    .await?;
                     println!("{}", serde_json::to_string(&summary)?);
                 }
                 Node::Router { bus } => {
+                    let bus = bus.into_config();
                     let bus = BusConfig {
                         mode: bus.mode.or(Some(urs_bus::Mode::Router)),
                         ..bus
@@ -303,12 +317,13 @@ async fn main() -> anyhow::Result<()> {
                 println!("{}", serde_json::to_string(&report)?);
                 return Ok(());
             }
-            let summary = urs_recorder::serve(&bus, config, urs_bus::stop_on_signal()).await?;
+            let summary =
+                urs_recorder::serve(&bus.into_config(), config, urs_bus::stop_on_signal()).await?;
             println!("{}", serde_json::to_string(&summary)?);
         }
         Command::Watch { bus, args } => {
             urs_bus::init_tracing_with("warn");
-            match urs::watch::run(&bus, &args).await? {
+            match urs::watch::run(&bus.into_config(), &args).await? {
                 urs::watch::Ending::Complete | urs::watch::Ending::Stopped => {}
                 urs::watch::Ending::Failed => std::process::exit(2),
                 urs::watch::Ending::TimedOut => {
@@ -319,7 +334,7 @@ async fn main() -> anyhow::Result<()> {
         }
         Command::View { bus, args } => {
             urs_bus::init_tracing_with("warn");
-            urs::view::run(&bus, &args).await?;
+            urs::view::run(&bus.into_config(), &args).await?;
         }
         Command::Bench {
             bench: Bench::Scale(args),
@@ -352,7 +367,7 @@ async fn main() -> anyhow::Result<()> {
             urs_bus::init_tracing();
             // Opened first, so that an unreadable file fails before the bus is joined.
             drop(urs_recording::Recording::stream(&file)?);
-            let session = urs_bus::open(&bus).await?;
+            let session = urs_bus::open(&bus.into_config()).await?;
             let report = urs_replay::replay_file(&session, &file, &args.into_options()).await?;
             println!("{}", serde_json::to_string(&report)?);
             session

@@ -6,15 +6,15 @@
 
 use std::time::{Duration, Instant};
 
+use crate::args::bus::BusArgs;
 use serde::Serialize;
-use urs_bus::BusConfig;
 
 /// Options of `urs bench transport`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct TransportArgs {
     /// Zenoh options of this end.
     #[command(flatten)]
-    pub bus: BusConfig,
+    pub bus: BusArgs,
     /// This end: the publisher or the subscriber.
     #[arg(long, value_enum)]
     pub role: Role,
@@ -66,7 +66,7 @@ const SUB_ROLE: &str = "bench-sub";
 /// Runs one end.
 pub async fn run(args: &TransportArgs) -> anyhow::Result<TransportReport> {
     anyhow::ensure!(args.size >= 8, "--size must be at least 8 bytes");
-    let session = urs_bus::open(&args.bus).await?;
+    let session = urs_bus::open(&args.bus.clone().into_config()).await?;
     let report = match args.role {
         Role::Sub => {
             let sub = session

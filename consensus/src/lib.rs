@@ -100,13 +100,6 @@ pub async fn run_with_clock(
     counters: Counters,
     mut shutdown: Shutdown,
 ) -> Result<(), ConsensusError> {
-    let zerr = |op: &'static str, key: String| {
-        move |e: urs_bus::zenoh::Error| BusError::Zenoh {
-            op,
-            key,
-            reason: e.to_string(),
-        }
-    };
     let cell = config.cell.clone();
     let id = format!("consensus-{}", std::process::id());
     let (mut record, restored) = match &config.state_dir {
@@ -122,7 +115,7 @@ pub async fn run_with_clock(
             session
                 .declare_subscriber(&key)
                 .await
-                .map_err(zerr("subscribe", key.clone()))
+                .map_err(BusError::zenoh("subscribe", key.clone()))
         }
     };
     let manifests = subscribe(select::manifests(&cell)).await?;
@@ -440,11 +433,7 @@ async fn serve_decided(
             }
         })
         .await
-        .map_err(|e| BusError::Zenoh {
-            op: "declare queryable",
-            key,
-            reason: e.to_string(),
-        })
+        .map_err(BusError::zenoh("declare queryable", key))
 }
 
 /// Opens a Zenoh session and runs consensus until `shutdown` (`urs node consensus`).

@@ -53,7 +53,10 @@ pub enum Dataset {
 }
 
 fn subdirs(dir: &Path) -> Result<Vec<PathBuf>, EvalError> {
-    let io = |e: std::io::Error| EvalError::Dataset(format!("{}: {e}", dir.display()));
+    let io = |source: std::io::Error| EvalError::DatasetIo {
+        path: dir.to_path_buf(),
+        source,
+    };
     let mut out: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(io)?
         .map(|e| e.map(|e| e.path()))
@@ -141,7 +144,10 @@ fn load_classes(root: &Path, dirs: &[PathBuf]) -> Result<ClassDataset, EvalError
     let mut labels = Vec::new();
     for dir in dirs {
         let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
-            .map_err(|e| EvalError::Dataset(format!("{}: {e}", dir.display())))?
+            .map_err(|source| EvalError::DatasetIo {
+                path: dir.to_path_buf(),
+                source,
+            })?
             .filter_map(|e| e.ok().map(|e| e.path()))
             .filter(|p| {
                 p.is_file()

@@ -242,11 +242,15 @@ impl Extractor {
         }
         bar.finish_and_clear();
 
-        std::fs::create_dir_all(&self.cache_dir)
-            .map_err(|e| EvalError::Io(format!("{}: {e}", self.cache_dir.display())))?;
+        std::fs::create_dir_all(&self.cache_dir).map_err(|source| EvalError::Io {
+            path: self.cache_dir.clone(),
+            source,
+        })?;
         let tmp = path.with_extension("tmp");
-        let mut file = std::fs::File::create(&tmp)
-            .map_err(|e| EvalError::Io(format!("{}: {e}", tmp.display())))?;
+        let mut file = std::fs::File::create(&tmp).map_err(|source| EvalError::Io {
+            path: tmp.clone(),
+            source,
+        })?;
         let mut bytes = Vec::with_capacity(out.len() * dim * 4);
         for v in &out {
             for x in v {
@@ -255,9 +259,14 @@ impl Extractor {
         }
         file.write_all(&bytes)
             .and_then(|()| file.sync_all())
-            .map_err(|e| EvalError::Io(format!("{}: {e}", tmp.display())))?;
-        std::fs::rename(&tmp, &path)
-            .map_err(|e| EvalError::Io(format!("{}: {e}", path.display())))?;
+            .map_err(|source| EvalError::Io {
+                path: tmp.clone(),
+                source,
+            })?;
+        std::fs::rename(&tmp, &path).map_err(|source| EvalError::Io {
+            path: path.clone(),
+            source,
+        })?;
         Ok(out)
     }
 }

@@ -43,9 +43,18 @@ pub const BRIGHTNESS_LEVELS: [(&str, f32); 5] = [
 /// Errors of the evaluation.
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {
-    /// The dataset cannot be read or has no usable layout.
+    /// The dataset has no usable layout, or an image of it cannot be used.
     #[error("dataset: {0}")]
     Dataset(String),
+    /// A folder of the dataset cannot be read.
+    #[error("dataset: {}: {source}", path.display())]
+    DatasetIo {
+        /// The folder.
+        path: PathBuf,
+        /// What reading it said.
+        #[source]
+        source: std::io::Error,
+    },
     /// Options that do not fit together or the data.
     #[error("config: {0}")]
     Config(String),
@@ -56,8 +65,17 @@ pub enum EvalError {
     #[error(transparent)]
     Cluster(#[from] ClusterError),
     /// Cache or report files.
-    #[error("io: {0}")]
-    Io(String),
+    #[error("io: {}: {source}", path.display())]
+    Io {
+        /// The file or folder.
+        path: PathBuf,
+        /// What the file system said.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The report does not serialise to JSON.
+    #[error("report json: {0}")]
+    ReportJson(#[from] serde_json::Error),
     /// A plot could not be drawn.
     #[error("plot: {0}")]
     Plot(String),

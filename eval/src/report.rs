@@ -454,9 +454,12 @@ pub fn plot_heatmap(h: &Heatmap, path: &Path) -> Result<(), EvalError> {
 
 /// Writes `report.md`, `report.json`, `nmi.png` and (tool layout) `coassociation.png` into `dir`.
 pub fn write(dir: &Path, report: &Report, heat: Option<&Heatmap>) -> Result<(), EvalError> {
-    let io = |e: std::io::Error| EvalError::Io(format!("{}: {e}", dir.display()));
+    let io = |source: std::io::Error| EvalError::Io {
+        path: dir.to_path_buf(),
+        source,
+    };
     std::fs::create_dir_all(dir).map_err(io)?;
-    let json = serde_json::to_string_pretty(report).map_err(|e| EvalError::Io(e.to_string()))?;
+    let json = serde_json::to_string_pretty(report)?;
     std::fs::write(dir.join("report.json"), json + "\n").map_err(io)?;
     let mut md = markdown(report);
     if let Report::Tool(r) = report {

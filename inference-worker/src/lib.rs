@@ -111,15 +111,6 @@ pub async fn run(
         &counters,
     )
     .await?;
-    let zerr = |op: &'static str, key: String| {
-        move |e: urs_bus::zenoh::Error| {
-            WorkerError::Bus(BusError::Zenoh {
-                op,
-                key,
-                reason: e.to_string(),
-            })
-        }
-    };
     let (frames, mut queue) =
         FrameQueue::new(config.queue_frames, config.queue_bytes, counters.clone());
     let (damaged, damaged_rx) = DamagedQueue::new(MAX_DAMAGED_QUEUED, counters.clone());
@@ -138,7 +129,7 @@ pub async fn run(
                 )
             })
             .await
-            .map_err(zerr("subscribe", frames_key.clone()))?
+            .map_err(BusError::zenoh("subscribe", frames_key.clone()))?
     };
     let out = Outbox {
         session: session.clone(),
@@ -164,7 +155,7 @@ pub async fn run(
         .liveliness()
         .declare_token(&token_key)
         .await
-        .map_err(zerr("liveliness token", token_key.clone()))?;
+        .map_err(BusError::zenoh("liveliness token", token_key.clone()))?;
     info!(worker, model = %model_id, "inference worker ready on {frames_key}");
 
     let mut backend = Some(backend);

@@ -117,7 +117,7 @@ pub trait Message: Serialize + DeserializeOwned {
     const KIND: MessageKind;
     /// Checks the rules a decoded value must follow (limits, consistency); called by [`decode`]
     /// and by [`encode`], so an invalid value is never sent either.
-    fn validate(&self) -> Result<(), String>;
+    fn validate(&self) -> Result<(), crate::Invalid>;
 }
 
 /// The parsed header of an encoded message.

@@ -7,6 +7,7 @@
 
 pub mod codec;
 pub mod inbound;
+pub mod invalid;
 pub mod keys;
 pub mod limits;
 pub mod messages;
@@ -16,6 +17,7 @@ pub use codec::{
     MESSAGE_ENCODING, SCHEMA_ENCODING,
 };
 pub use inbound::{decode_keyed, Inbound, InboundError};
+pub use invalid::Invalid;
 pub use keys::{Key, KeyError};
 pub use messages::*;
 
@@ -55,7 +57,11 @@ pub enum ProtocolError {
     TrailingBytes { kind: MessageKind, extra: usize },
     /// The message decoded but breaks a rule of its type (a limit, a consistency check).
     #[error("invalid {kind} message: {reason}")]
-    Invalid { kind: MessageKind, reason: String },
+    Invalid {
+        kind: MessageKind,
+        #[source]
+        reason: Invalid,
+    },
     /// Encoding failed (only for values that break the limits).
     #[error("cannot encode {kind} message: {reason}")]
     Encode { kind: MessageKind, reason: String },

@@ -10,6 +10,7 @@ use std::fmt;
 use serde::{Deserialize, Serialize};
 
 use crate::codec::{Message, MessageKind};
+use crate::invalid::Invalid;
 use crate::keys::validate_id;
 use crate::limits::*;
 
@@ -27,15 +28,19 @@ pub struct Pose {
 }
 
 impl Pose {
-    /// Checks that every coordinate is finite (`what` names the pose in the error).
-    pub fn check(&self, what: &str) -> Result<(), String> {
-        if [self.x_m, self.y_m, self.z_m, self.yaw_rad]
+    /// Whether every coordinate is finite.
+    pub fn is_finite(&self) -> bool {
+        [self.x_m, self.y_m, self.z_m, self.yaw_rad]
             .iter()
             .all(|v| v.is_finite())
-        {
+    }
+
+    /// Checks that every coordinate is finite (`what` names the pose in the error).
+    pub fn check(&self, what: &'static str) -> Result<(), Invalid> {
+        if self.is_finite() {
             Ok(())
         } else {
-            Err(format!("{what} has a non-finite coordinate: {self:?}"))
+            Err(Invalid::NonFinitePose { what, pose: *self })
         }
     }
 }
@@ -241,58 +246,60 @@ impl SessionManifest {
     }
 }
 
-fn check_text(what: &str, text: &str) -> Result<(), String> {
+fn check_text(what: &'static str, text: &str) -> Result<(), Invalid> {
     if text.len() > MAX_TEXT_LEN {
-        Err(format!(
-            "{what} is {} bytes (limit {MAX_TEXT_LEN})",
-            text.len()
-        ))
+        Err(Invalid::TextTooLong {
+            what,
+            len: text.len(),
+        })
     } else {
         Ok(())
     }
 }
 
-fn check_id(what: &'static str, id: &str) -> Result<(), String> {
-    validate_id(what, id).map_err(|e| e.to_string())
+fn check_id(what: &'static str, id: &str) -> Result<(), Invalid> {
+    Ok(validate_id(what, id)?)
 }
 
 impl Message for SessionManifest {
     const KIND: MessageKind = MessageKind::Manifest;
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), Invalid> {
         check_id("session", &self.session)?;
         check_id("cell", &self.cell)?;
         check_text("source", &self.source)?;
         if self.objects.is_empty() || self.objects.len() > MAX_OBJECTS {
-            return Err(format!(
-                "{} objects (1 to {MAX_OBJECTS} allowed)",
-                self.objects.len()
-            ));
+            return Err(Invalid::ObjectCount {
+                count: self.objects.len(),
+            });
         }
         if self.bins == 0 || self.bins > MAX_BINS || self.bins as usize > self.objects.len() {
-            return Err(format!(
-                "{} bins for {} objects (1 to min(objects, {MAX_BINS}) allowed)",
-                self.bins,
-                self.objects.len()
-            ));
+            return Err(Invalid::ManifestBins {
+                bins: self.bins,
+                objects: self.objects.len(),
+            });
         }
         if self.clustering.partitions == 0 || self.clustering.partitions > MAX_PARTITIONS {
-            return Err(format!(
-                "{} MVEC partitions (1 to {MAX_PARTITIONS} allowed)",
-                self.clustering.partitions
-            ));
+            return Err(Invalid::Partitions {
+                partitions: self.clustering.partitions,
+            });
         }
         let mut ids = BTreeSet::new();
         for o in &self.objects {
             if !ids.insert(o.id) {
-                return Err(format!("object {} listed twice", o.id));
+                return Err(Invalid::DuplicateObject { object: o.id });
             }
             if o.views == 0 || o.views > MAX_VIEWS {
-                return Err(format!(
-                    "object {} has {} views (1 to {MAX_VIEWS} allowed)",
-                    o.id, o.views
-                ));
+                return Err(Invalid::ViewCount {
+                    object: o.id,
+                    views: o.views,
+                });
             }
-            o.pose.check(&format!("pose of object {}", o.id))?;
+            if !o.pose.is_finite() {
+                return Err(Invalid::NonFiniteObjectPose {
+                    object: o.id,
+                    pose: o.pose,
+                });
+            }
             if let Some(label) = &o.label {
                 check_text("label", label)?;
             }
@@ -372,30 +379,30 @@ impl Roi {
 
 impl Message for Frame {
     const KIND: MessageKind = MessageKind::Frame;
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), Invalid> {
         check_id("session", &self.session)?;
         if self.data.is_empty() || self.data.len() > MAX_IMAGE_BYTES {
-            return Err(format!(
-                "image of {} bytes (1 to {MAX_IMAGE_BYTES} allowed)",
-                self.data.len()
-            ));
+            return Err(Invalid::ImageBytes {
+                len: self.data.len(),
+            });
         }
         if self.width == 0
             || self.height == 0
             || self.width > MAX_IMAGE_SIDE
             || self.height > MAX_IMAGE_SIDE
         {
-            return Err(format!(
-                "image size {}x{} (1 to {MAX_IMAGE_SIDE} per side allowed)",
-                self.width, self.height
-            ));
+            return Err(Invalid::ImageSize {
+                width: self.width,
+                height: self.height,
+            });
         }
         if let Some(r) = self.roi {
             if !r.fits(self.width, self.height) {
-                return Err(format!(
-                    "region {}x{} at ({}, {}) is empty or outside the {}x{} image",
-                    r.width, r.height, r.x, r.y, self.width, self.height
-                ));
+                return Err(Invalid::RoiOutside {
+                    roi: r,
+                    width: self.width,
+                    height: self.height,
+                });
             }
         }
         Ok(())
@@ -429,7 +436,7 @@ pub struct Features {
 
 impl Message for Features {
     const KIND: MessageKind = MessageKind::Features;
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), Invalid> {
         check_id("session", &self.session)?;
         // A model id, then the `+`-separated steps of the worker's recipe (`efficientnet_lite2+flip+sqrt+l2`).
         for part in self.model_id.splitn(8, '+') {
@@ -438,20 +445,19 @@ impl Message for Features {
         check_id("worker", &self.worker)?;
         check_text("model sha256", &self.model_sha256)?;
         if self.dim as usize != self.values.len() {
-            return Err(format!(
-                "dim says {} but {} values were sent",
-                self.dim,
-                self.values.len()
-            ));
+            return Err(Invalid::DimMismatch {
+                dim: self.dim,
+                values: self.values.len(),
+            });
         }
         if self.values.is_empty() || self.values.len() > MAX_FEATURE_DIM {
-            return Err(format!(
-                "dimension {} (1 to {MAX_FEATURE_DIM} allowed)",
-                self.values.len()
-            ));
+            return Err(Invalid::Dimension {
+                dim: self.values.len(),
+            });
         }
-        if let Some(i) = self.values.iter().position(|v| !v.is_finite()) {
-            return Err(format!("value {i} is not finite ({})", self.values[i]));
+        if let Some((index, &value)) = self.values.iter().enumerate().find(|(_, v)| !v.is_finite())
+        {
+            return Err(Invalid::NonFiniteValue { index, value });
         }
         Ok(())
     }
@@ -493,32 +499,35 @@ pub struct Decision {
 
 impl Message for Decision {
     const KIND: MessageKind = MessageKind::Decision;
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), Invalid> {
         check_id("session", &self.session)?;
         check_id("cell", &self.cell)?;
         check_text("model sha256", &self.model_sha256)?;
         if self.bins == 0 || self.bins > MAX_BINS {
-            return Err(format!("{} bins (1 to {MAX_BINS} allowed)", self.bins));
+            return Err(Invalid::DecisionBins { bins: self.bins });
         }
         if self.assignments.is_empty() || self.assignments.len() > MAX_OBJECTS {
-            return Err(format!("{} assignments", self.assignments.len()));
+            return Err(Invalid::AssignmentCount {
+                count: self.assignments.len(),
+            });
         }
         let mut seen = BTreeSet::new();
         for a in &self.assignments {
             if !seen.insert(a.object) {
-                return Err(format!("object {} assigned twice", a.object));
+                return Err(Invalid::DuplicateAssignment { object: a.object });
             }
             if a.bin >= self.bins {
-                return Err(format!(
-                    "object {} in bin {} but there are {} bins",
-                    a.object, a.bin, self.bins
-                ));
+                return Err(Invalid::BinOutOfRange {
+                    object: a.object,
+                    bin: a.bin,
+                    bins: self.bins,
+                });
             }
             if !(0.0..=1.0).contains(&a.confidence) {
-                return Err(format!(
-                    "object {} has confidence {} outside [0, 1]",
-                    a.object, a.confidence
-                ));
+                return Err(Invalid::Confidence {
+                    object: a.object,
+                    confidence: a.confidence,
+                });
             }
         }
         Ok(())
@@ -617,13 +626,15 @@ impl SessionError {
 
 impl Message for SessionError {
     const KIND: MessageKind = MessageKind::SessionError;
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), Invalid> {
         check_id("session", &self.session)?;
         check_id("cell", &self.cell)?;
         check_id("stage", &self.stage)?;
         check_text("reason", &self.reason)?;
         if self.missing.len() > MAX_OBJECTS * MAX_VIEWS as usize {
-            return Err(format!("{} missing views listed", self.missing.len()));
+            return Err(Invalid::MissingViews {
+                count: self.missing.len(),
+            });
         }
         Ok(())
     }
@@ -658,19 +669,20 @@ pub const MAX_COMMAND_WAYPOINTS: usize = 16;
 
 impl Message for ArmCommand {
     const KIND: MessageKind = MessageKind::ArmCommand;
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), Invalid> {
         check_id("session", &self.session)?;
         check_id("arm", &self.arm)?;
         self.pick.check("pick pose")?;
         self.place.check("place pose")?;
         if self.joints.len() > MAX_COMMAND_WAYPOINTS {
-            return Err(format!(
-                "{} joint targets, at most {MAX_COMMAND_WAYPOINTS}",
-                self.joints.len()
-            ));
+            return Err(Invalid::Waypoints {
+                count: self.joints.len(),
+            });
         }
         if self.joints.iter().flatten().any(|q| !q.is_finite()) {
-            return Err("a joint target is not finite".into());
+            return Err(Invalid::NonFiniteJoint {
+                what: "joint target",
+            });
         }
         Ok(())
     }
@@ -721,11 +733,13 @@ pub struct ArmStatus {
 
 impl Message for ArmStatus {
     const KIND: MessageKind = MessageKind::ArmStatus;
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), Invalid> {
         check_id("session", &self.session)?;
         check_id("arm", &self.arm)?;
         if self.joints.iter().any(|q| !q.is_finite()) {
-            return Err("a joint angle is not finite".into());
+            return Err(Invalid::NonFiniteJoint {
+                what: "joint angle",
+            });
         }
         check_text("detail", &self.detail)
     }
@@ -747,7 +761,7 @@ pub struct EStop {
 
 impl Message for EStop {
     const KIND: MessageKind = MessageKind::EStop;
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), Invalid> {
         check_id("arm", &self.arm)?;
         check_text("reason", &self.reason)
     }
@@ -773,7 +787,7 @@ pub struct ViewRequest {
 
 impl Message for ViewRequest {
     const KIND: MessageKind = MessageKind::ViewRequest;
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), Invalid> {
         check_id("session", &self.session)?;
         check_id("arm", &self.arm)?;
         self.camera.check("camera pose")
@@ -803,12 +817,14 @@ pub struct ViewReply {
 
 impl Message for ViewReply {
     const KIND: MessageKind = MessageKind::ViewReply;
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), Invalid> {
         check_id("session", &self.session)?;
         check_id("arm", &self.arm)?;
         check_text("reason", &self.reason)?;
         if self.joints.iter().any(|j| !j.is_finite()) {
-            return Err("joint angles must be finite".into());
+            return Err(Invalid::NonFiniteJoint {
+                what: "joint angle",
+            });
         }
         Ok(())
     }
@@ -832,7 +848,7 @@ pub struct FrameRejected {
 
 impl Message for FrameRejected {
     const KIND: MessageKind = MessageKind::FrameRejected;
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), Invalid> {
         check_id("session", &self.session)?;
         check_id("worker", &self.worker)?;
         check_text("reason", &self.reason)
@@ -859,17 +875,15 @@ pub struct NodeConfig {
 
 impl Message for NodeConfig {
     const KIND: MessageKind = MessageKind::NodeConfig;
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), Invalid> {
         check_id("cell", &self.cell)?;
         check_id("role", &self.role)?;
         check_id("node id", &self.id)?;
         check_text("version", &self.version)?;
         if self.config_json.len() > crate::limits::MAX_CONFIG_JSON_BYTES {
-            return Err(format!(
-                "configuration is {} bytes (limit {})",
-                self.config_json.len(),
-                crate::limits::MAX_CONFIG_JSON_BYTES
-            ));
+            return Err(Invalid::ConfigTooLarge {
+                len: self.config_json.len(),
+            });
         }
         Ok(())
     }

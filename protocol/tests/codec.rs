@@ -205,10 +205,24 @@ fn invalid_features_are_refused_by_both_ends() {
         .unwrap();
     let mut patched = bytes.clone();
     patched[pos..pos + 4].copy_from_slice(&f32::NAN.to_le_bytes());
-    assert!(matches!(
-        decode::<Features>(&patched),
-        Err(ProtocolError::Invalid { .. })
-    ));
+    let err = decode::<Features>(&patched).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            ProtocolError::Invalid {
+                kind: MessageKind::Features,
+                reason: urs_protocol::Invalid::NonFiniteValue { index: 1, .. },
+            }
+        ),
+        "{err:?}"
+    );
+    // The typed reason is the error's source, with the same text as the message's tail.
+    let source = std::error::Error::source(&err).expect("a source");
+    assert_eq!(source.to_string(), "value 1 is not finite (NaN)");
+    assert_eq!(
+        err.to_string(),
+        "invalid Features message: value 1 is not finite (NaN)"
+    );
 }
 
 #[test]
@@ -219,6 +233,13 @@ fn invalid_manifests_are_refused() {
     let mut m = manifest();
     m.objects[1].id = 0;
     assert!(encode(&m).unwrap_err().to_string().contains("listed twice"));
+    assert!(matches!(
+        encode(&m),
+        Err(ProtocolError::Invalid {
+            reason: urs_protocol::Invalid::DuplicateObject { object: 0 },
+            ..
+        })
+    ));
     let mut m = manifest();
     m.session = "a/b".into();
     assert!(encode(&m).is_err());

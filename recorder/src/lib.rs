@@ -400,11 +400,7 @@ pub async fn run(
     let subscriber = session
         .declare_subscriber(&config.keys)
         .await
-        .map_err(|e| BusError::Zenoh {
-            op: "subscribe",
-            key: config.keys.clone(),
-            reason: e.to_string(),
-        })?;
+        .map_err(BusError::zenoh("subscribe", config.keys.clone()))?;
     let id = format!("recorder-{}", std::process::id());
     // Announced after subscribing, so a camera that waits for the recorder loses nothing; the
     // recorder's own configuration is recorded like every other node's.

@@ -88,11 +88,13 @@ pub struct ReplayReport {
     pub mb_per_s: f64,
 }
 
-fn key_exprs(list: &[String]) -> Result<Vec<KeyExpr<'static>>, BusError> {
+fn key_exprs(list: &[String]) -> Result<Vec<KeyExpr<'static>>, ReplayError> {
     list.iter()
         .map(|k| {
-            KeyExpr::try_from(k.clone())
-                .map_err(|e| BusError::Config(format!("key expression {k:?}: {e}")))
+            KeyExpr::try_from(k.clone()).map_err(|source| ReplayError::KeyExpr {
+                key: k.clone(),
+                source,
+            })
         })
         .collect()
 }
@@ -100,12 +102,30 @@ fn key_exprs(list: &[String]) -> Result<Vec<KeyExpr<'static>>, BusError> {
 /// Why a replay of a file stopped.
 #[derive(Debug, thiserror::Error)]
 pub enum ReplayError {
-    /// The bus failed (or an option is wrong).
+    /// The bus failed.
     #[error(transparent)]
     Bus(#[from] BusError),
     /// The recording cannot be read.
     #[error(transparent)]
     Recording(#[from] urs_recording::RecordingError),
+    /// A `--key` or `--exclude` is not a key expression.
+    #[error("key expression {key:?}: {source}")]
+    KeyExpr {
+        /// The expression given.
+        key: String,
+        /// Zenoh's error.
+        #[source]
+        source: urs_bus::zenoh::Error,
+    },
+    /// `--remap-cell` is not `old=new`.
+    #[error("--remap-cell {0:?}: use old=new")]
+    RemapSyntax(String),
+    /// The new cell id of `--remap-cell` is not an id.
+    #[error("--remap-cell: {0}")]
+    RemapCell(#[source] urs_protocol::KeyError),
+    /// Step mode cannot read the terminal.
+    #[error("step mode needs a terminal: {0}")]
+    Terminal(#[source] std::io::Error),
 }
 
 struct Filter {
@@ -115,16 +135,15 @@ struct Filter {
 }
 
 impl Filter {
-    fn new(args: &ReplayOptions) -> Result<Self, BusError> {
+    fn new(args: &ReplayOptions) -> Result<Self, ReplayError> {
         let include = key_exprs(&args.keys)?;
         let exclude = key_exprs(&args.exclude)?;
         let remap = match &args.remap_cell {
             Some(r) => {
                 let (from, to) = r
                     .split_once('=')
-                    .ok_or_else(|| BusError::Config(format!("--remap-cell {r:?}: use old=new")))?;
-                urs_protocol::keys::validate_id("cell", to)
-                    .map_err(|e| BusError::Config(e.to_string()))?;
+                    .ok_or_else(|| ReplayError::RemapSyntax(r.clone()))?;
+                urs_protocol::keys::validate_id("cell", to).map_err(ReplayError::RemapCell)?;
                 Some((format!("urs/{from}/"), format!("urs/{to}/")))
             }
             None => None,
@@ -189,7 +208,7 @@ where
             let mut line = String::new();
             std::io::stdin()
                 .read_line(&mut line)
-                .map_err(|e| BusError::Config(format!("step mode needs a terminal: {e}")))?;
+                .map_err(ReplayError::Terminal)?;
         }
         let key = match &filter.remap {
             Some((from, to)) if m.topic.starts_with(from.as_str()) => {
@@ -219,7 +238,7 @@ pub async fn replay(
     session: &Session,
     rec: &Recording,
     args: &ReplayOptions,
-) -> Result<ReplayReport, BusError> {
+) -> Result<ReplayReport, ReplayError> {
     let filter = Filter::new(args)?;
     let mut report = ReplayReport::default();
     let began = Instant::now();
@@ -229,11 +248,7 @@ pub async fn replay(
             .iter()
             .cloned()
             .map(Ok::<_, std::convert::Infallible>);
-        match pass(session, messages, &filter, args, &mut report).await {
-            Ok(()) => {}
-            Err(ReplayError::Bus(e)) => return Err(e),
-            Err(ReplayError::Recording(e)) => return Err(BusError::Config(e.to_string())),
-        }
+        pass(session, messages, &filter, args, &mut report).await?;
         if !args.repeat {
             break;
         }

@@ -61,6 +61,7 @@ pub fn model_options() -> Option<ModelOptions> {
 }
 
 pub mod attack_cell;
+pub mod messages;
 pub mod netns;
 pub mod process_cell;
 pub mod tls;

@@ -27,9 +27,10 @@ use urs_bus::zenoh::Session;
 use urs_pki::Role;
 use urs_protocol::keys::select;
 use urs_protocol::{
-    decode_keyed, encode, Assignment, ClusteringSpec, Decision, ErrorCode, Features, Inbound, Key,
-    Method, ObjectSpec, Pose, SessionError, SessionManifest,
+    decode_keyed, encode, Decision, ErrorCode, Features, Inbound, Key, Pose, SessionError,
+    SessionManifest,
 };
+use urs_tests::messages::{self, table_pose};
 use urs_tests::tls::{standard_site, TlsRouter};
 
 const CELL: &str = "sec";
@@ -37,28 +38,10 @@ const CELL: &str = "sec";
 const DIM: usize = 1280;
 
 fn manifest(session: &str, x: f64) -> SessionManifest {
-    SessionManifest {
-        session: session.into(),
-        cell: CELL.into(),
-        created_ns: 1,
-        source: "forgery test".into(),
-        bins: 2,
-        seed: 3,
-        clustering: ClusteringSpec::default(),
-        objects: (0..4)
-            .map(|i| ObjectSpec {
-                id: i,
-                views: 1,
-                pose: Pose {
-                    x_m: x,
-                    y_m: -0.2 + 0.1 * f64::from(i),
-                    z_m: 0.0,
-                    yaw_rad: 0.0,
-                },
-                label: None,
-            })
-            .collect(),
-    }
+    let poses: Vec<Pose> = (0..4)
+        .map(|i| table_pose(x, -0.2 + 0.1 * f64::from(i)))
+        .collect();
+    messages::manifest(CELL, session, "forgery test", &poses, 1, 2)
 }
 
 fn features(session: &str, object: u32, dim: usize, worker: &str) -> Features {
@@ -80,25 +63,7 @@ fn features(session: &str, object: u32, dim: usize, worker: &str) -> Features {
 }
 
 fn decision(m: &SessionManifest, bins: u32) -> Decision {
-    Decision {
-        session: m.session.clone(),
-        cell: m.cell.clone(),
-        method: Method::SingleView,
-        clustering: ClusteringSpec::default(),
-        bins,
-        seed: m.seed,
-        model_sha256: "ab".into(),
-        features_used: m.objects.len() as u32,
-        assignments: m
-            .objects
-            .iter()
-            .map(|o| Assignment {
-                object: o.id,
-                bin: o.id % 2,
-                confidence: 1.0,
-            })
-            .collect(),
-    }
+    messages::decision_of(m, bins, "ab", |o| o % 2)
 }
 
 async fn put(session: &Session, key: &Key, bytes: Vec<u8>) {

@@ -10,43 +10,14 @@ use urs::args::camera::CameraArgs;
 use urs::cell::{args_from, load_workers, CellOptions, LocalCell, Observed, Observer};
 use urs_bus::{publish, publish_bytes, Clock, Counters, SystemClock};
 use urs_camera_edge::CameraConfig;
-use urs_protocol::{
-    encode, Assignment, ClusteringSpec, Decision, ErrorCode, Features, Key, Method, ObjectSpec,
-    Pose, SessionManifest,
-};
+use urs_protocol::{encode, Decision, ErrorCode, Features, Key, Pose, SessionManifest};
+use urs_tests::messages::{self, table_pose as pose};
 use urs_tests::{model_options, sample_dir};
 
 const CELL: &str = "hostile";
 
 fn manifest(session: &str, poses: &[Pose], views: u32, bins: u32) -> SessionManifest {
-    SessionManifest {
-        session: session.into(),
-        cell: CELL.into(),
-        created_ns: 1,
-        source: "test".into(),
-        bins,
-        seed: 3,
-        clustering: ClusteringSpec::default(),
-        objects: poses
-            .iter()
-            .enumerate()
-            .map(|(i, p)| ObjectSpec {
-                id: i as u32,
-                views,
-                pose: *p,
-                label: None,
-            })
-            .collect(),
-    }
-}
-
-fn pose(x: f64, y: f64) -> Pose {
-    Pose {
-        x_m: x,
-        y_m: y,
-        z_m: 0.0,
-        yaw_rad: 0.0,
-    }
+    messages::manifest(CELL, session, "test", poses, views, bins)
 }
 
 fn features(session: &str, object: u32, values: Vec<f32>) -> Features {
@@ -65,24 +36,14 @@ fn features(session: &str, object: u32, values: Vec<f32>) -> Features {
 }
 
 fn decision(session: &str, objects: &[u32], bins: u32) -> Decision {
-    Decision {
-        session: session.into(),
-        cell: CELL.into(),
-        method: Method::SingleView,
-        clustering: ClusteringSpec::default(),
+    messages::decision(
+        CELL,
+        session,
+        3,
         bins,
-        seed: 3,
-        model_sha256: "00".into(),
-        features_used: objects.len() as u32,
-        assignments: objects
-            .iter()
-            .map(|&object| Assignment {
-                object,
-                bin: 0,
-                confidence: 1.0,
-            })
-            .collect(),
-    }
+        "00",
+        objects.iter().map(|&o| (o, 0)),
+    )
 }
 
 fn camera_args(session: &str, extra: &[&str]) -> CameraConfig {

@@ -16,7 +16,7 @@ use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
 use std::sync::mpsc;
-use std::sync::Mutex;
+use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
@@ -25,6 +25,17 @@ use urs_tests::{model_options, sample_dir, urs_bin, worker_options, Proc};
 
 /// One topology at a time: the machine has two cores and the cases measure recovery, not speed.
 static SERIAL: Mutex<()> = Mutex::new(());
+
+/// The start of every case: `None` (the case is skipped, and says why) without network
+/// namespaces or the model; otherwise the lock that runs the cases one at a time.
+fn serial_case() -> Option<MutexGuard<'static, ()>> {
+    if let Some(reason) = netns::skip_reason() {
+        eprintln!("skipped: {reason}");
+        return None;
+    }
+    model_options()?;
+    Some(SERIAL.lock().unwrap_or_else(|e| e.into_inner()))
+}
 
 const HOSTS: [&str; 7] = ["router", "cam", "w1", "w2", "cons", "arm", "obs"];
 
@@ -362,12 +373,7 @@ fn check_complete(c: &Cell, sid: &str, seen: &Seen, objects: usize) {
 
 #[test]
 fn a_cell_across_hosts_survives_kills_link_cuts_and_restarts() {
-    if let Some(reason) = netns::skip_reason() {
-        eprintln!("skipped: {reason}");
-        return;
-    }
-    let Some(_) = model_options() else { return };
-    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let Some(_serial) = serial_case() else { return };
     let mut c = Cell::new("f");
     c.start_all("0.02");
     let sample = sample_dir();
@@ -484,12 +490,7 @@ fn large_frames(dir: &Path, w: u32, h: u32) -> u64 {
 
 #[test]
 fn large_frames_cross_a_throttled_link_without_loss() {
-    if let Some(reason) = netns::skip_reason() {
-        eprintln!("skipped: {reason}");
-        return;
-    }
-    let Some(_) = model_options() else { return };
-    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let Some(_serial) = serial_case() else { return };
     let dir = tempfile::tempdir().unwrap();
     let bytes = large_frames(dir.path(), 2048, 1536);
     let mut c = Cell::new("t");
@@ -521,12 +522,7 @@ fn large_frames_cross_a_throttled_link_without_loss() {
 
 #[test]
 fn a_worker_that_joins_mid_session_takes_work_and_two_cameras_share_the_workers() {
-    if let Some(reason) = netns::skip_reason() {
-        eprintln!("skipped: {reason}");
-        return;
-    }
-    let Some(_) = model_options() else { return };
-    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let Some(_serial) = serial_case() else { return };
     let mut c = Cell::new("j");
     c.start_router();
     c.start_consensus();

@@ -390,7 +390,7 @@ async fn replay_republishes_every_urs_message_in_order_under_a_remapped_cell() {
     .await
     .unwrap();
     let args = urs::args::replay::ReplayArgs::into_options(
-        urs_bus::parse_args(&["--rate", "max", "--remap-cell", "demo=rp"]).unwrap(),
+        urs::args::parse_args(&["--rate", "max", "--remap-cell", "demo=rp"]).unwrap(),
     );
     let report = urs_replay::replay(&replayer, &rec, &args).await.unwrap();
     assert_eq!(report.messages as usize, expected.len());

@@ -35,10 +35,8 @@ use std::time::{Duration, Instant};
 use urs_bus::zenoh::Session;
 use urs_bus::{publish, publish_bytes, BusConfig};
 use urs_pki::{Member, Role};
-use urs_protocol::{
-    decode, ArmState, ArmStatus, Assignment, ClusteringSpec, Decision, EStop, Key, Method,
-    ObjectSpec, Pose, SessionManifest,
-};
+use urs_protocol::{decode, ArmState, ArmStatus, Decision, EStop, Key, SessionManifest};
+use urs_tests::messages::{self, table_pose};
 use urs_tests::tls::{standard_site, TlsRouter};
 use urs_tests::{model_options, sample_dir, Proc};
 
@@ -267,53 +265,12 @@ impl Seen {
 // Messages
 
 fn manifest(cell: &str, session: &str) -> SessionManifest {
-    let poses = [(0.4, -0.2), (0.5, 0.1), (0.6, -0.3)];
-    SessionManifest {
-        session: session.into(),
-        cell: cell.into(),
-        created_ns: 1,
-        source: "security test".into(),
-        bins: 2,
-        seed: 3,
-        clustering: ClusteringSpec::default(),
-        objects: poses
-            .iter()
-            .enumerate()
-            .map(|(i, &(x, y))| ObjectSpec {
-                id: i as u32,
-                views: 1,
-                pose: Pose {
-                    x_m: x,
-                    y_m: y,
-                    z_m: 0.0,
-                    yaw_rad: 0.0,
-                },
-                label: None,
-            })
-            .collect(),
-    }
+    let poses = [(0.4, -0.2), (0.5, 0.1), (0.6, -0.3)].map(|(x, y)| table_pose(x, y));
+    messages::manifest(cell, session, "security test", &poses, 1, 2)
 }
 
 fn decision(m: &SessionManifest) -> Decision {
-    Decision {
-        session: m.session.clone(),
-        cell: m.cell.clone(),
-        method: Method::SingleView,
-        clustering: ClusteringSpec::default(),
-        bins: m.bins,
-        seed: m.seed,
-        model_sha256: "00".into(),
-        features_used: m.objects.len() as u32,
-        assignments: m
-            .objects
-            .iter()
-            .map(|o| Assignment {
-                object: o.id,
-                bin: o.id % m.bins,
-                confidence: 1.0,
-            })
-            .collect(),
-    }
+    messages::decision_of(m, m.bins, "00", |o| o % m.bins)
 }
 
 // ---------------------------------------------------------------------------------------------

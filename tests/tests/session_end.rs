@@ -765,3 +765,225 @@ async fn a_session_executed_while_camera_edge_was_down_is_reported_executed() {
         assert_ne!(e.session, "x1", "an executed session was failed: {e:?}");
     }
 }
+
+/// The arm-bridge as a `urs node` process on cell `cell` (simulated arm at a tenth of real time,
+/// so a session of a few picks takes seconds), on journal `journal`.
+fn arm_bridge(port: u16, cell: &str, journal: &Path, log: &Path) -> Proc {
+    let args: Vec<String> = [
+        "node",
+        "arm-bridge",
+        "--connect",
+        &format!("tcp/127.0.0.1:{port}"),
+        "--cell",
+        cell,
+        "--journal",
+        &journal.display().to_string(),
+        "--time-scale",
+        "0.1",
+    ]
+    .map(String::from)
+    .to_vec();
+    spawn_logged(&urs_bin(), &args, log, "info,zenoh=warn")
+}
+
+/// The arm-bridge's answer to `urs/<cell>/arm/*/status?session=<sid>`, if any.
+async fn queried_status(hub: &Session, cell: &str, sid: &str) -> Option<ArmStatus> {
+    let replies = hub
+        .get(format!("{}?session={sid}", select::arm_status(cell)))
+        .timeout(Duration::from_secs(3))
+        .await
+        .unwrap();
+    while let Ok(r) = replies.recv_async().await {
+        if let Ok(s) = r.result() {
+            if let Ok((_, Inbound::ArmStatus(st))) =
+                decode_keyed(s.key_expr().as_str(), &s.payload().to_bytes())
+            {
+                return Some(st);
+            }
+        }
+    }
+    None
+}
+
+/// A session error published by consensus while the arm-bridge (a real process, simulated arm)
+/// executes the session stops the arm before its next pick: the picks done before it stay done
+/// (each commanded once), the rest are never commanded, the bridge reports the session `failed`
+/// with the reason (published, and answered by its status queryable), and a bridge killed -9 and
+/// restarted on the same journal does not resume it and still answers `failed`. On the main
+/// before this test, the bridge finished the session (8 picks, `session_complete`).
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_session_error_mid_execution_stops_the_arm_with_the_rest_not_picked() {
+    let started = std::time::Instant::now();
+    let cell = "midfail";
+    let sid = "mf1";
+    let (port, hub) = router_hub().await;
+    let dir = tempfile::tempdir().unwrap();
+    let journal = dir.path().join("arm.journal");
+    let statuses = hub
+        .declare_subscriber(format!("urs/{cell}/arm/arm0/status"))
+        .await
+        .unwrap();
+    let commands = hub
+        .declare_subscriber(format!("urs/{cell}/arm/arm0/command"))
+        .await
+        .unwrap();
+    let roles = [urs_bus::roles::ARM_BRIDGE.to_string()];
+    let mut bridge = arm_bridge(port, cell, &journal, &dir.path().join("arm1.log"));
+    urs_bus::wait_for_roles(&hub, cell, &roles, Duration::from_secs(30))
+        .await
+        .unwrap();
+    // Eight reachable objects, two bins: consensus's decision is played by the test.
+    let objects: Vec<urs_protocol::ObjectSpec> = (0..8u32)
+        .map(|id| urs_protocol::ObjectSpec {
+            id,
+            views: 1,
+            pose: urs_protocol::Pose {
+                x_m: 0.4 + 0.1 * f64::from(id % 2),
+                y_m: -0.2 + 0.1 * f64::from(id / 2),
+                z_m: 0.0,
+                yaw_rad: 0.0,
+            },
+            label: None,
+        })
+        .collect();
+    let manifest = urs_protocol::SessionManifest {
+        session: sid.into(),
+        cell: cell.into(),
+        created_ns: 1,
+        source: "test".into(),
+        bins: 2,
+        seed: 0,
+        clustering: ClusteringSpec::default(),
+        objects,
+    };
+    let mkey = Key::Manifest {
+        cell: cell.into(),
+        session: sid.into(),
+    };
+    urs_bus::publish(&hub, &mkey, &manifest).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    publish_decision(&hub, cell, sid, 8).await;
+    // Two picks done, then the session fails elsewhere (consensus gives it up, say).
+    let mut seen: Vec<ArmStatus> = Vec::new();
+    let next = |seen: &mut Vec<ArmStatus>, s: urs_bus::zenoh::sample::Sample| {
+        if let Ok((_, Inbound::ArmStatus(st))) =
+            decode_keyed(s.key_expr().as_str(), &s.payload().to_bytes())
+        {
+            seen.push(st);
+        }
+    };
+    let done = |seen: &[ArmStatus]| {
+        seen.iter()
+            .filter(|s| s.session == sid && s.state == ArmState::Done)
+            .count()
+    };
+    while done(&seen) < 2 {
+        let s = tokio::time::timeout(Duration::from_secs(30), statuses.recv_async())
+            .await
+            .expect("two picks in time")
+            .unwrap();
+        next(&mut seen, s);
+    }
+    let error = SessionError {
+        session: sid.into(),
+        cell: cell.into(),
+        stage: "consensus".into(),
+        code: ErrorCode::Timeout,
+        reason: "the batch was given up by the operator".into(),
+        missing: Vec::new(),
+    };
+    let ekey = Key::SessionError {
+        cell: cell.into(),
+        session: sid.into(),
+    };
+    urs_bus::publish(&hub, &ekey, &error).await.unwrap();
+    let failed = loop {
+        let s = tokio::time::timeout(Duration::from_secs(15), statuses.recv_async())
+            .await
+            .expect("the session reported failed")
+            .unwrap();
+        next(&mut seen, s);
+        let last = seen.last().unwrap();
+        assert_ne!(
+            last.state,
+            ArmState::SessionComplete,
+            "the session was finished: {seen:#?}"
+        );
+        if last.state == ArmState::Failed {
+            break last.clone();
+        }
+    };
+    assert!(
+        failed
+            .detail
+            .starts_with("session failed: consensus (Timeout): the batch was given up"),
+        "{failed:?}"
+    );
+    // Nothing moves after it.
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    while let Ok(Some(s)) = statuses.try_recv() {
+        next(&mut seen, s);
+    }
+    let picked: Vec<u32> = seen
+        .iter()
+        .filter(|s| s.state == ArmState::Done)
+        .map(|s| s.object)
+        .collect();
+    let mut commanded = Vec::new();
+    while let Ok(Some(s)) = commands.try_recv() {
+        if let Ok((_, Inbound::ArmCommand(c))) =
+            decode_keyed(s.key_expr().as_str(), &s.payload().to_bytes())
+        {
+            commanded.push(c.object);
+        }
+    }
+    assert!(
+        (2..8).contains(&picked.len()),
+        "some picks done, not all: {picked:?}"
+    );
+    assert_eq!(
+        commanded, picked,
+        "each pick commanded once, the rest never"
+    );
+    assert_eq!(
+        seen.iter()
+            .filter(|s| s.state != ArmState::Started && s.state != ArmState::Picked)
+            .count(),
+        picked.len() + 1,
+        "nothing after the failure: {seen:#?}"
+    );
+    assert!(
+        !picked.contains(&failed.object),
+        "stopped before the next pick: {failed:?}"
+    );
+    let answered = queried_status(&hub, cell, sid)
+        .await
+        .expect("a status answer");
+    assert_eq!(
+        (answered.state, &answered.detail),
+        (ArmState::Failed, &failed.detail)
+    );
+
+    // A crash and a restart on the same journal: the session is not resumed.
+    bridge.child.kill().unwrap();
+    bridge.child.wait().unwrap();
+    let _bridge = arm_bridge(port, cell, &journal, &dir.path().join("arm2.log"));
+    urs_bus::wait_for_roles(&hub, cell, &roles, Duration::from_secs(30))
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    assert!(
+        matches!(commands.try_recv(), Ok(None)),
+        "a restarted bridge moved the arm"
+    );
+    let answered = queried_status(&hub, cell, sid)
+        .await
+        .expect("a status answer");
+    assert_eq!(
+        (answered.state, &answered.detail),
+        (ArmState::Failed, &failed.detail)
+    );
+    let log = std::fs::read_to_string(dir.path().join("arm2.log")).unwrap();
+    assert!(!log.contains("resuming"), "{log}");
+    eprintln!("wall time {:?}", started.elapsed());
+}

@@ -138,9 +138,9 @@ mod tests {
 
     #[test]
     fn the_flag_defaults_are_the_config_defaults() {
-        let args: ArmArgs = urs_bus::parse_args(&[]).unwrap();
+        let args: ArmArgs = crate::args::parse_args(&[]).unwrap();
         assert_eq!(args.into_config().unwrap(), ArmConfig::default());
-        let args: ArmArgs = urs_bus::parse_args(&[
+        let args: ArmArgs = crate::args::parse_args(&[
             "--cell",
             "c1",
             "--tool-m",
@@ -159,7 +159,7 @@ mod tests {
         assert_eq!(config.driver, Driver::Ur);
         assert_eq!(config.manifest_wait_ms, 10);
         assert_eq!(config.await_first_ms, 20);
-        let args: ArmArgs = urs_bus::parse_args(&["--joint-speed", "0"]).unwrap();
+        let args: ArmArgs = crate::args::parse_args(&["--joint-speed", "0"]).unwrap();
         assert!(args.into_config().is_err());
     }
 
@@ -169,11 +169,11 @@ mod tests {
         let path = dir.path().join("bins.json");
         std::fs::write(&path, r#"[{"x_m":0.3,"y_m":0.4,"z_m":0.1,"yaw_rad":0.0}]"#).unwrap();
         let p = path.display().to_string();
-        let args: ArmArgs = urs_bus::parse_args(&["--bins-file", &p]).unwrap();
+        let args: ArmArgs = crate::args::parse_args(&["--bins-file", &p]).unwrap();
         let config = args.into_config().unwrap();
         assert_eq!(config.bins.as_ref().map(Vec::len), Some(1));
         let args: ArmArgs =
-            urs_bus::parse_args(&["--bins-file", "/nonexistent/bins.json"]).unwrap();
+            crate::args::parse_args(&["--bins-file", "/nonexistent/bins.json"]).unwrap();
         assert!(args.into_config().is_err());
     }
 }

@@ -254,7 +254,7 @@ mod tests {
 
     #[test]
     fn the_defaults_are_the_configs_defaults() {
-        let args: CameraArgs = urs_bus::parse_args(&[]).unwrap();
+        let args: CameraArgs = crate::args::parse_args(&[]).unwrap();
         let config = args.into_config().unwrap();
         // The state folder is the one default the flags add (a node keeps its record).
         assert_eq!(config.state_dir, default_state_dir());
@@ -265,13 +265,13 @@ mod tests {
             },
             CameraConfig::default()
         );
-        let args: CameraArgs = urs_bus::parse_args(&["--no-state-dir"]).unwrap();
+        let args: CameraArgs = crate::args::parse_args(&["--no-state-dir"]).unwrap();
         assert_eq!(args.into_config().unwrap(), CameraConfig::default());
     }
 
     #[test]
     fn every_flag_reaches_the_config() {
-        let args: CameraArgs = urs_bus::parse_args(&[
+        let args: CameraArgs = crate::args::parse_args(&[
             "--plan",
             "arm-mounted",
             "--layout",
@@ -308,6 +308,6 @@ mod tests {
         assert_eq!(c.require, ["consensus"]);
         assert_eq!(c.execution_wait_ms, 7);
         assert_eq!(c.state_dir.as_deref(), Some(std::path::Path::new("/tmp/x")));
-        assert!(urs_bus::parse_args::<CameraArgs>(&["--plan", "sideways"]).is_err());
+        assert!(crate::args::parse_args::<CameraArgs>(&["--plan", "sideways"]).is_err());
     }
 }

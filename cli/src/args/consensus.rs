@@ -90,13 +90,13 @@ mod tests {
 
     #[test]
     fn the_flag_defaults_are_the_config_defaults() {
-        let args: ConsensusArgs = urs_bus::parse_args(&[]).unwrap();
+        let args: ConsensusArgs = crate::args::parse_args(&[]).unwrap();
         assert_eq!(args.into_config().unwrap(), ConsensusConfig::default());
         let args: ConsensusArgs =
-            urs_bus::parse_args(&["--cell", "c1", "--requery-ms", "0"]).unwrap();
+            crate::args::parse_args(&["--cell", "c1", "--requery-ms", "0"]).unwrap();
         let config = args.into_config().unwrap();
         assert_eq!((config.cell.as_str(), config.requery_ms), ("c1", 0));
-        let args: ConsensusArgs = urs_bus::parse_args(&["--cell", "a/b"]).unwrap();
+        let args: ConsensusArgs = crate::args::parse_args(&["--cell", "a/b"]).unwrap();
         assert!(args.into_config().is_err());
     }
 }

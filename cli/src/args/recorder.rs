@@ -88,13 +88,13 @@ mod tests {
 
     #[test]
     fn the_command_line_defaults_are_the_configuration_defaults() {
-        let args: RecorderArgs = urs_bus::parse_args(&[]).unwrap();
+        let args: RecorderArgs = crate::args::parse_args(&[]).unwrap();
         assert_eq!(args.into_config().unwrap(), RecorderConfig::default());
     }
 
     #[test]
     fn a_bad_exclude_is_refused_before_the_node_starts() {
-        let args: RecorderArgs = urs_bus::parse_args(&["--exclude", "urs/a//b"]).unwrap();
+        let args: RecorderArgs = crate::args::parse_args(&["--exclude", "urs/a//b"]).unwrap();
         assert!(args.into_config().is_err());
     }
 }

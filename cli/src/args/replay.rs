@@ -53,8 +53,8 @@ mod tests {
 
     #[test]
     fn the_command_line_defaults_are_the_option_defaults() {
-        let args: ReplayArgs = urs_bus::parse_args(&[]).unwrap();
+        let args: ReplayArgs = crate::args::parse_args(&[]).unwrap();
         assert_eq!(args.into_options(), ReplayOptions::default());
-        assert!(urs_bus::parse_args::<ReplayArgs>(&["--rate", "0"]).is_err());
+        assert!(crate::args::parse_args::<ReplayArgs>(&["--rate", "0"]).is_err());
     }
 }

@@ -117,13 +117,13 @@ mod tests {
 
     #[test]
     fn the_defaults_are_the_configuration_defaults() {
-        let args: WorkerArgs = urs_bus::parse_args(&[]).unwrap();
+        let args: WorkerArgs = crate::args::parse_args(&[]).unwrap();
         assert_eq!(args.into_config().unwrap(), WorkerConfig::default());
     }
 
     #[test]
     fn every_flag_reaches_the_configuration() {
-        let args: WorkerArgs = urs_bus::parse_args(&[
+        let args: WorkerArgs = crate::args::parse_args(&[
             "--cell",
             "line1",
             "--id",
@@ -183,8 +183,8 @@ mod tests {
                 ..WorkerConfig::default()
             }
         );
-        assert!(urs_bus::parse_args::<WorkerArgs>(&["--backend", "gpu"]).is_err());
-        let bad: WorkerArgs = urs_bus::parse_args(&["--id", "a/b"]).unwrap();
+        assert!(crate::args::parse_args::<WorkerArgs>(&["--backend", "gpu"]).is_err());
+        let bad: WorkerArgs = crate::args::parse_args(&["--id", "a/b"]).unwrap();
         assert!(bad.into_config().is_err());
     }
 }
