@@ -11,7 +11,8 @@
 //!   not answered yet gets at most [`PROBATION_FRAMES`] frames in flight (one more per answer, up
 //!   to its capacity), so a ghost token cannot draw every frame;
 //! - a worker whose frames time out [`MAX_STRIKES`] times without an answer in between is taken
-//!   out of dispatch (benched) and its frames go to the others; a late answer from it puts it
+//!   out of dispatch (benched) and its frames go to the others (when no other is left, the
+//!   benched come back on probation); a late answer from it puts it
 //!   back.
 
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
@@ -381,6 +382,15 @@ impl Dispatcher {
                 l.benched = true;
             }
         }
+        // Benching only prefers the workers that answer: with none of them left (every worker
+        // slow behind a flood, say), the benched ones come back on probation rather than the
+        // session waiting for a worker that is there.
+        if self.workers.is_empty() && !self.benched.is_empty() {
+            for (id, capacity) in std::mem::take(&mut self.benched) {
+                self.workers.insert(id, WorkerSlot::new(capacity));
+            }
+            self.no_worker_since = None;
+        }
         if let Some(since) = self.no_worker_since {
             let waited = now.saturating_sub(since);
             if waited > self.limits.worker_wait {
@@ -589,6 +599,24 @@ mod tests {
         // A late answer does.
         assert_eq!(d.ack(silent[0], "silent"), Ack::Accepted);
         assert!(d.benched().is_empty());
+    }
+
+    #[test]
+    fn when_every_worker_is_benched_they_come_back_on_probation() {
+        let views: Vec<ViewRef> = (0..6).map(|i| v(i, 0)).collect();
+        let (mut d, clock) = dispatcher(&views, &[("a", 8), ("b", 8)]);
+        let first = drain(&mut d);
+        assert!(!first.is_empty());
+        clock.advance(Duration::from_millis(101));
+        let late = d.tick().unwrap();
+        assert!(late.iter().any(|l| l.benched), "{late:?}");
+        // Both were late: neither stays out, and the frames go to them again.
+        assert!(d.benched().is_empty());
+        let again = drain(&mut d);
+        assert!(!again.is_empty(), "dispatch goes on");
+        // And the wait for a worker does not run out while they are there.
+        clock.advance(Duration::from_millis(50));
+        assert!(d.tick().is_ok());
     }
 
     #[test]
