@@ -194,7 +194,9 @@ async fn a_certificate_holder_cannot_move_the_arm_with_forged_manifests_decision
     let attacker_cam = tls.client(CELL, Role::Camera, "cam0").await;
     let attacker_worker = tls.client(CELL, Role::Worker, "worker-2").await;
     let attacker_consensus = tls.client(CELL, Role::Consensus, "consensus").await;
-    tokio::time::sleep(Duration::from_millis(500)).await;
+    // Time for the router to learn the new clients' routes (a loaded CI machine needs more than
+    // a quiet one: a put before that reaches no subscriber).
+    tokio::time::sleep(Duration::from_millis(1500)).await;
 
     // 1. A forged manifest right after the real one: every pick at the attacker's pose (x 0.55).
     let real = manifest("forged", 0.45);
@@ -209,7 +211,7 @@ async fn a_certificate_holder_cannot_move_the_arm_with_forged_manifests_decision
     }
     wait_until(
         "the conflicting-manifest alarms",
-        Duration::from_secs(15),
+        Duration::from_secs(30),
         || {
             let h = heard.lock().unwrap();
             let stages: Vec<&str> = h
@@ -232,7 +234,7 @@ async fn a_certificate_holder_cannot_move_the_arm_with_forged_manifests_decision
     for o in 0..4 {
         put_features(&worker, &features("dim8", o, DIM, "worker-1")).await;
     }
-    wait_until("the decision of dim8", Duration::from_secs(20), || {
+    wait_until("the decision of dim8", Duration::from_secs(40), || {
         heard
             .lock()
             .unwrap()
@@ -241,7 +243,7 @@ async fn a_certificate_holder_cannot_move_the_arm_with_forged_manifests_decision
             .any(|d| d.session == "dim8")
     })
     .await;
-    wait_until("the picks of dim8", Duration::from_secs(20), || {
+    wait_until("the picks of dim8", Duration::from_secs(40), || {
         heard
             .lock()
             .unwrap()
@@ -284,7 +286,7 @@ async fn a_certificate_holder_cannot_move_the_arm_with_forged_manifests_decision
     .await;
     wait_until(
         "the bridge's refusal of 200 bins",
-        Duration::from_secs(10),
+        Duration::from_secs(40),
         || {
             heard.lock().unwrap().errors.iter().any(|e| {
                 e.session == "bins" && e.stage == "arm-bridge" && e.reason.contains("200 bins")
@@ -317,7 +319,7 @@ async fn a_certificate_holder_cannot_move_the_arm_with_forged_manifests_decision
     .await;
     wait_until(
         "the picks of a real decision",
-        Duration::from_secs(20),
+        Duration::from_secs(40),
         || {
             heard
                 .lock()
@@ -423,7 +425,7 @@ async fn an_orphan_feature_flood_keeps_consensus_under_its_memory_ceiling() {
     }
     wait_until(
         "the real session's decision",
-        Duration::from_secs(20),
+        Duration::from_secs(40),
         || {
             heard
                 .lock()
