@@ -224,6 +224,25 @@ pub fn agglomerative(
     k: usize,
     linkage: Linkage,
 ) -> Result<Vec<usize>, ClusterError> {
+    cluster_features(features, k, linkage, |features| {
+        check_vectors(
+            features
+                .iter()
+                .enumerate()
+                .map(|(object, v)| (Location { object, view: None }, *v)),
+        )?;
+        Ok(pairwise(features))
+    })
+}
+
+/// What every clustering of feature vectors shares: the input checks, the condensed distances
+/// (`distances`: exact per pair, or [`crate::distance::pairwise_distances`]) and the merge.
+pub(crate) fn cluster_features(
+    features: &[&[f32]],
+    k: usize,
+    linkage: Linkage,
+    distances: impl FnOnce(&[&[f32]]) -> Result<Vec<f64>, ClusterError>,
+) -> Result<Vec<usize>, ClusterError> {
     let n = features.len();
     if n == 0 {
         return Err(ClusterError::EmptyInput {
@@ -231,13 +250,7 @@ pub fn agglomerative(
         });
     }
     check_k(k, n)?;
-    check_vectors(
-        features
-            .iter()
-            .enumerate()
-            .map(|(object, v)| (Location { object, view: None }, *v)),
-    )?;
-    let mut condensed = pairwise(features);
+    let mut condensed = distances(features)?;
     let mut labels = Vec::with_capacity(n);
     Engine::new().cluster(&mut condensed, n, k, linkage, &mut labels);
     Ok(labels)

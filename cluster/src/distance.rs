@@ -12,7 +12,7 @@
 use ndarray::{s, Array2};
 use rayon::prelude::*;
 
-use crate::agglomerative::{check_k, check_vectors, Engine};
+use crate::agglomerative::check_vectors;
 use crate::{ClusterError, Linkage, Location};
 
 /// Rows per block: one block's products are `BLOCK x n` f64 (15 MB at n = 7200), and blocks are
@@ -103,17 +103,7 @@ pub fn agglomerative_blocked(
     k: usize,
     linkage: Linkage,
 ) -> Result<Vec<usize>, ClusterError> {
-    let n = features.len();
-    if n == 0 {
-        return Err(ClusterError::EmptyInput {
-            what: "no feature vectors to cluster",
-        });
-    }
-    check_k(k, n)?;
-    let mut condensed = pairwise_distances(features)?;
-    let mut labels = Vec::with_capacity(n);
-    Engine::new().cluster(&mut condensed, n, k, linkage, &mut labels);
-    Ok(labels)
+    crate::agglomerative::cluster_features(features, k, linkage, pairwise_distances)
 }
 
 #[cfg(test)]
