@@ -12,6 +12,10 @@ step() { printf '\n== %s\n' "$*"; }
 # Every camera driver, for every cargo command below but the newcomer's build (default features).
 DRIVERS="urs/gige,urs/v4l2,urs-camera/gige,urs-camera/v4l2,urs-camera-edge/gige,urs-camera-edge/v4l2"
 
+# No incremental caches: CI builds once from a fresh clone, and the caches more than double the
+# target directory (a CI run once ran out of disk at the layering step).
+export CARGO_INCREMENTAL=0
+
 step "disk"
 df -h . || true
 
@@ -34,7 +38,9 @@ target_dir=$(cargo metadata --format-version 1 --no-deps --locked | python3 -c '
 urs="$target_dir/debug/urs"
 
 step "layering (cargo metadata: pure cores link no transport, node shells never each other)"
-cargo test -p urs-tests --test layering --locked
+# The same packages and features as the build above, so it reuses its artifacts (`-p urs-tests`
+# alone resolves other features and rebuilds zenoh and the rest a second time).
+cargo test --workspace --test layering --locked --features "$DRIVERS"
 
 step "cargo test"
 # A missing model fails the inference tests instead of skipping them, missing network
@@ -108,4 +114,7 @@ ok = ok and rest == 0 and rows == 7
 sys.exit(0 if ok else 1)
 PY
 rm -rf "$out"
+step "disk after the run"
+df -h . || true
+du -sh "$target_dir" 2>/dev/null || true
 echo "all checks passed"
