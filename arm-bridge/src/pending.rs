@@ -313,6 +313,7 @@ mod tests {
 
     fn decision(session: &str) -> Decision {
         Decision {
+            memory: None,
             session: session.into(),
             cell: "c".into(),
             method: Method::SingleView,

@@ -57,6 +57,7 @@ fn manifest(session: &str, poses: &[Pose], bins: u32) -> SessionManifest {
 
 fn decision(session: &str, n: u32, bins: u32) -> Decision {
     Decision {
+        memory: None,
         session: session.into(),
         cell: CELL.into(),
         method: Method::SingleView,

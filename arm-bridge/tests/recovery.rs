@@ -46,6 +46,7 @@ fn manifest(session: &str, n: u32) -> SessionManifest {
 
 fn decision(session: &str, n: u32) -> Decision {
     Decision {
+        memory: None,
         session: session.into(),
         cell: CELL.into(),
         method: Method::SingleView,

@@ -667,6 +667,7 @@ mod tests {
             objects: Vec::new(),
         };
         let decision = Decision {
+            memory: None,
             session: "open".into(),
             cell: "c".into(),
             method: urs_protocol::Method::SingleView,
@@ -815,6 +816,7 @@ mod tests {
             objects: Vec::new(),
         };
         let decision = Decision {
+            memory: None,
             session: sid.into(),
             cell: "c".into(),
             method: urs_protocol::Method::SingleView,

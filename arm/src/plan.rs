@@ -191,6 +191,7 @@ mod tests {
 
     fn decision(bins: u32) -> Decision {
         Decision {
+            memory: None,
             session: "s".into(),
             cell: "c".into(),
             method: Method::SingleView,

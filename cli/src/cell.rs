@@ -15,7 +15,7 @@ use urs_embed::Backend;
 use urs_inference_worker::WorkerConfig;
 use urs_protocol::{
     decode, peek_header, ArmCommand, ArmState, ArmStatus, Decision, Features, MessageKind,
-    SessionError,
+    SessionError, SessionManifest,
 };
 use urs_recording::RecordingSummary;
 
@@ -259,10 +259,18 @@ pub struct Observed {
     pub features_at: Vec<Instant>,
     /// Worker compute time of each feature vector.
     pub compute_us: Vec<u64>,
+    /// The worker of each feature vector.
+    pub features_from: Vec<String>,
+    /// The feature space (model id and recipe) of the first feature vector.
+    pub feature_space: Option<String>,
+    /// The session's manifest and when it came.
+    pub manifest: Option<(Instant, SessionManifest)>,
     /// The decision and when it came.
     pub decision: Option<(Instant, Decision)>,
     /// Every command the arm was sent.
     pub commands: Vec<ArmCommand>,
+    /// When each command came.
+    pub commands_at: Vec<Instant>,
     /// Objects placed in their bin.
     pub done: BTreeSet<u32>,
     /// Objects whose command was refused.
@@ -311,11 +319,22 @@ impl Observer {
                     continue;
                 };
                 match header.kind {
+                    MessageKind::Manifest => {
+                        if let Ok(m) = decode::<SessionManifest>(&bytes) {
+                            if m.session == sid && seen.manifest.is_none() {
+                                seen.manifest = Some((Instant::now(), m));
+                            }
+                        }
+                    }
                     MessageKind::Features => {
                         if let Ok(f) = decode::<Features>(&bytes) {
                             if f.session == sid {
                                 seen.features_at.push(Instant::now());
                                 seen.compute_us.push(f.compute_us);
+                                if seen.feature_space.is_none() {
+                                    seen.feature_space = Some(f.model_id.clone());
+                                }
+                                seen.features_from.push(f.worker.clone());
                                 if narrate && seen.features_at.len() >= next_report {
                                     println!(
                                         "  features {:>3}/{total_frames} (last from {})",
@@ -348,6 +367,7 @@ impl Observer {
                     MessageKind::ArmCommand => {
                         if let Ok(c) = decode::<ArmCommand>(&bytes) {
                             if c.session == sid {
+                                seen.commands_at.push(Instant::now());
                                 seen.commands.push(c);
                             }
                         }

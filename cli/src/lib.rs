@@ -1,6 +1,8 @@
 //! The `urs` command line as a library, so tests can run the demo in process.
 
 pub mod args;
+pub mod bench_session;
+pub mod bins;
 pub mod cell;
 pub mod contact_sheet;
 pub mod demo;

@@ -54,6 +54,14 @@ enum Command {
         #[command(flatten)]
         args: urs::watch::WatchArgs,
     },
+    /// What each bin of a cell holds (consensus's bin memory), and `urs bins empty <bin>|--all`
+    /// when the operator has emptied bins.
+    Bins {
+        #[command(flatten)]
+        bus: BusArgs,
+        #[command(flatten)]
+        args: urs::bins::BinsArgs,
+    },
     /// Serves a cell live to Foxglove over its WebSocket protocol (camera frames, bins, arm
     /// pose, session progress): open `ws://<host>:8765` in Foxglove.
     View {
@@ -154,6 +162,9 @@ enum Bench {
     Scale(urs::scale::ScaleArgs),
     /// Zenoh throughput of frame-sized messages between two processes (run one per host).
     Transport(urs::transport::TransportArgs),
+    /// Manifest-to-decision latency of the sample's session through the multi-process cell (every
+    /// node its own process), for 1 and 2 workers: p50/p99 and each stage's share.
+    Session(urs::bench_session::SessionBenchArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -332,6 +343,10 @@ async fn main() -> anyhow::Result<()> {
                 }
             }
         }
+        Command::Bins { bus, args } => {
+            urs_bus::init_tracing_with("warn");
+            urs::bins::run(&bus.into_config(), &args).await?;
+        }
         Command::View { bus, args } => {
             urs_bus::init_tracing_with("warn");
             urs::view::run(&bus.into_config(), &args).await?;
@@ -341,6 +356,15 @@ async fn main() -> anyhow::Result<()> {
         } => {
             urs_bus::init_tracing_with("warn,zenoh::net::runtime::orchestrator=error");
             let report = urs::scale::run(&args).await?;
+            if args.json {
+                println!("{}", serde_json::to_string(&report)?);
+            }
+        }
+        Command::Bench {
+            bench: Bench::Session(args),
+        } => {
+            urs_bus::init_tracing_with("warn,zenoh::net::runtime::orchestrator=error");
+            let report = urs::bench_session::run(&args).await?;
             if args.json {
                 println!("{}", serde_json::to_string(&report)?);
             }
@@ -393,7 +417,7 @@ async fn main() -> anyhow::Result<()> {
             let verify = || -> anyhow::Result<urs_replay::Outcome> {
                 // The embedding of each file; `None` when the file does not say (no worker
                 // configuration, no features): it embeds with whatever its stream does.
-                let config_of = |rec: &urs_recording::Recording| -> anyhow::Result<_> {
+                let config_of = |rec: &urs_replay::Scanned| -> anyhow::Result<_> {
                     if let Some(space) = &model {
                         let c =
                             urs_embed::EmbedConfig::from_feature_space(space).ok_or_else(|| {
@@ -408,18 +432,17 @@ async fn main() -> anyhow::Result<()> {
                 };
                 let mut recs = Vec::new();
                 for file in &files {
-                    let rec = urs_recording::Recording::open(file)?;
+                    // The first of two streaming passes (the second verifies): memory holds
+                    // a few numbers per session, whatever the file's size.
+                    let rec = urs_replay::Scanned::file(file)?;
                     let config = config_of(&rec)?;
                     recs.push((rec, config));
                 }
                 if !separately {
-                    recs.sort_by_key(|(r, _)| r.messages.iter().map(|m| m.log_time_ns).min());
+                    recs.sort_by_key(|(r, _)| r.min_log_ns);
                 }
                 // The files of each stream, in log-time order, and the stream's embedding.
-                type Stream = (
-                    Vec<urs_recording::Recording>,
-                    Option<urs_embed::EmbedConfig>,
-                );
+                type Stream = (Vec<urs_replay::Scanned>, Option<urs_embed::EmbedConfig>);
                 let mut streams: Vec<Stream> = Vec::new();
                 for (rec, config) in recs {
                     let why_not = match streams.last() {

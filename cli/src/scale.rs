@@ -67,7 +67,8 @@ pub struct ScaleReport {
     pub runs: Vec<Run>,
 }
 
-fn percentile(sorted: &[f64], p: f64) -> f64 {
+/// The `p` quantile (0..1) of sorted values, nearest rank; 0 when there are none.
+pub fn percentile(sorted: &[f64], p: f64) -> f64 {
     if sorted.is_empty() {
         return 0.0;
     }

@@ -310,7 +310,9 @@ pub async fn run(bus: &BusConfig, args: &WatchArgs) -> anyhow::Result<Ending> {
             | Inbound::EStop(_)
             | Inbound::ViewRequest(_)
             | Inbound::ViewReply(_)
-            | Inbound::NodeConfig(_) => None,
+            | Inbound::NodeConfig(_)
+            | Inbound::BinMemory(_)
+            | Inbound::BinsEmptied(_) => None,
         };
         let Some(event) = event else { continue };
         let session_of = match &event {

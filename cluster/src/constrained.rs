@@ -232,6 +232,24 @@ pub fn assign_to_bins(
     k: usize,
     cfg: &ConstrainedConfig,
 ) -> Result<BinAssignment, ClusterError> {
+    assign_to_bins_cancellable(
+        objects,
+        anchors,
+        k,
+        cfg,
+        &std::sync::atomic::AtomicBool::new(false),
+    )
+}
+
+/// [`assign_to_bins`] that gives up with [`ClusterError::Cancelled`] soon after `cancel` is set
+/// (it is read before each draw). Its results are [`assign_to_bins`]'s.
+pub fn assign_to_bins_cancellable(
+    objects: &[Vec<&[f32]>],
+    anchors: &[Anchor],
+    k: usize,
+    cfg: &ConstrainedConfig,
+    cancel: &std::sync::atomic::AtomicBool,
+) -> Result<BinAssignment, ClusterError> {
     let n = objects.len();
     if n == 0 {
         return Err(ClusterError::EmptyInput {
@@ -309,6 +327,9 @@ pub fn assign_to_bins(
     let mut chosen = vec![0usize; n];
     let mut single_places = None;
     for _ in 0..draws {
+        if cancel.load(std::sync::atomic::Ordering::Relaxed) {
+            return Err(ClusterError::Cancelled);
+        }
         for (o, views) in objects.iter().enumerate() {
             chosen[o] = if multi {
                 first_view[o] + rng.random_range(0..views.len())

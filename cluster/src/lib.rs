@@ -27,7 +27,8 @@ pub mod fixtures;
 
 pub use agglomerative::{agglomerative, agglomerative_precomputed, condensed_index};
 pub use constrained::{
-    assign_to_bins, Anchor, BinAssignment, ConstrainedConfig, DEFAULT_NEW_KIND_DISTANCE,
+    assign_to_bins, assign_to_bins_cancellable, Anchor, BinAssignment, ConstrainedConfig,
+    DEFAULT_NEW_KIND_DISTANCE,
 };
 pub use distance::{agglomerative_blocked, pairwise_distances};
 pub use error::{ClusterError, Location};

@@ -57,6 +57,16 @@ pub struct ConsensusConfig {
     /// Bytes of features held for all open sessions together; a vector beyond it is dropped,
     /// counted (`features_shed`) and logged (default 1 GiB).
     pub max_feature_bytes: usize,
+    /// The cell's bin memory: each session is decided together with what the bins already hold,
+    /// so a kind keeps its bin all shift long; off: each session on its own, its bins numbered
+    /// from scratch (the paper's protocol) (default on).
+    pub bin_memory: bool,
+    /// Items the bin memory keeps per bin (a seeded reservoir of what was placed there)
+    /// (default 64).
+    pub bin_memory_size: u32,
+    /// Ward height above which a cluster of a session is a kind no bin holds yet (features are
+    /// L2-normalised) (default 0.7).
+    pub new_kind_distance: f64,
 }
 
 impl Default for ConsensusConfig {
@@ -79,6 +89,9 @@ impl Default for ConsensusConfig {
             max_decision_bytes: limits.max_decision_bytes,
             max_orphan_bytes: urs_decide::DEFAULT_MAX_ORPHAN_BYTES,
             max_feature_bytes: urs_decide::DEFAULT_MAX_FEATURE_BYTES,
+            bin_memory: true,
+            bin_memory_size: urs_decide::memory::DEFAULT_MEMORY_SIZE,
+            new_kind_distance: urs_decide::shift::MemorySettings::default().new_kind_distance,
         }
     }
 }
@@ -106,6 +119,15 @@ impl ConsensusConfig {
             max_partitions: self.max_partitions,
             max_mvec_pairs: self.max_mvec_pairs,
             max_decision_bytes: self.max_decision_bytes,
+        }
+    }
+
+    /// The bin memory's settings.
+    pub fn memory(&self) -> urs_decide::shift::MemorySettings {
+        urs_decide::shift::MemorySettings {
+            capacity: self.bin_memory_size.max(1),
+            seed: 0,
+            new_kind_distance: self.new_kind_distance,
         }
     }
 

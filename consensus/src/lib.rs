@@ -38,10 +38,12 @@
 //! the work and memory of its decision; [`ConsensusConfig`]'s `max_*`) fails up front with the
 //! numbers, so no session can keep the node busy for hours.
 
+pub mod bins;
 mod config;
 pub mod served;
 mod state;
 
+use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
@@ -53,8 +55,11 @@ use urs_bus::{publish_with_retry, BusError, Counters, SharedClock, Shutdown, Sys
 use urs_decide::{decide_cancellable, Action, DecideError, Ready, SessionTable};
 use urs_protocol::keys::select;
 use urs_protocol::{
-    decode_keyed, encode, Decision, Inbound, Key, MessageKind, SessionError, SessionManifest,
+    decode_keyed, encode, Decision, Features, Inbound, Key, MemoryCause, MessageKind, SessionError,
+    SessionManifest, ViewRef,
 };
+
+use crate::bins::Bins;
 
 pub use config::ConsensusConfig;
 pub use served::Served;
@@ -75,11 +80,18 @@ pub enum ConsensusError {
     State(#[from] StateError),
 }
 
+/// What a decision on the blocking pool gives back: its inputs and its result.
+type Decided = (
+    SessionManifest,
+    BTreeMap<ViewRef, Features>,
+    Result<Decision, DecideError>,
+);
+
 /// A decision that finished on the blocking pool.
 struct Outcome {
     session: String,
     elapsed: Duration,
-    result: Result<(SessionManifest, Result<Decision, DecideError>), tokio::task::JoinError>,
+    result: Result<Decided, tokio::task::JoinError>,
 }
 
 /// Runs the consensus node until `shutdown`, on the system clock.
@@ -118,7 +130,14 @@ pub async fn run_with_clock(
                 .map_err(BusError::zenoh("subscribe", key.clone()))
         }
     };
+    let mut bins = Bins::open(
+        &cell,
+        config.bin_memory,
+        config.memory(),
+        config.state_dir.as_deref(),
+    )?;
     let manifests = subscribe(select::manifests(&cell)).await?;
+    let emptied = subscribe(select::bins_emptied(&cell)).await?;
     let features = subscribe(select::features(&cell)).await?;
     let rejections = subscribe(select::rejections(&cell)).await?;
     let served = Served::new(
@@ -127,6 +146,11 @@ pub async fn run_with_clock(
     );
     let _serving = if config.serve_decided_ms > 0 {
         Some(serve_decided(&session, &cell, served.clone()).await?)
+    } else {
+        None
+    };
+    let _memory = if bins.enabled {
+        Some(bins::serve_latest(&session, &cell, bins.latest.clone()).await?)
     } else {
         None
     };
@@ -155,6 +179,11 @@ pub async fn run_with_clock(
         );
     }
     table.restore(restored);
+    if bins.enabled {
+        if let Some(state) = bins.publishable(MemoryCause::Restored) {
+            shell.publish_memory(&state).await;
+        }
+    }
     // Sessions already under way (this node restarted): their state, from camera-edge.
     shell.query_state(select::open_sessions(&cell));
     let mut tick = tokio::time::interval(Duration::from_millis(200));
@@ -188,14 +217,21 @@ pub async fn run_with_clock(
                     _ => Vec::new(),
                 }
             }
+            s = emptied.recv_async() => match s {
+                Ok(s) => {
+                    shell.on_emptied(&mut bins, s.key_expr().as_str(), &s.payload().to_bytes()).await;
+                    Vec::new()
+                }
+                Err(_) => break,
+            },
             Some(outcome) = done_rx.recv() => {
-                shell.finish(&mut table, outcome).await;
+                shell.finish(&mut table, &mut bins, outcome).await;
                 Vec::new()
             }
             _ = tick.tick() => table.tick(),
         };
         for action in actions {
-            shell.act(action).await;
+            shell.act(action, &mut table, &mut bins).await;
         }
         // Every session's end is on disk before the next input is read.
         for finished in table.take_new_finished() {
@@ -244,8 +280,11 @@ impl Shell {
         }
     }
 
-    async fn act(&self, action: Action) {
+    async fn act(&self, action: Action, table: &mut SessionTable, bins: &mut Bins) {
         match action {
+            Action::Decide(ready) if bins.enabled => {
+                self.decide_with_memory(table, bins, ready).await
+            }
             Action::Decide(ready) => self.spawn_decision(ready),
             Action::Fail(error) | Action::Refuse(error) => self.publish_error(error).await,
             Action::Requery { session } => {
@@ -260,6 +299,18 @@ impl Shell {
 
     /// Decides on the blocking pool; the outcome comes back to the event loop on `done_tx`.
     fn spawn_decision(&self, ready: Ready) {
+        self.spawn_decide(ready, |ready, cancel| {
+            decide_cancellable(&ready.manifest, &ready.features, cancel)
+        });
+    }
+
+    /// Runs `decide` on the blocking pool (with the node's cancel flag); the outcome comes back
+    /// to the event loop on `done_tx`.
+    fn spawn_decide(
+        &self,
+        ready: Ready,
+        decide: impl FnOnce(&Ready, &AtomicBool) -> Result<Decision, DecideError> + Send + 'static,
+    ) {
         let (tx, cancel, clock) = (
             self.done_tx.clone(),
             self.cancel.clone(),
@@ -269,8 +320,8 @@ impl Shell {
         tokio::spawn(async move {
             let started = clock.monotonic();
             let result = tokio::task::spawn_blocking(move || {
-                let decision = decide_cancellable(&ready.manifest, &ready.features, &cancel);
-                (ready.manifest, decision)
+                let decision = decide(&ready, &cancel);
+                (ready.manifest, ready.features, decision)
             })
             .await;
             let elapsed = clock.monotonic().saturating_sub(started);
@@ -284,44 +335,58 @@ impl Shell {
     }
 
     /// Publishes what a decision came to.
-    async fn finish(&self, table: &mut SessionTable, outcome: Outcome) {
+    async fn finish(&self, table: &mut SessionTable, bins: &mut Bins, outcome: Outcome) {
         let Outcome {
             session,
             elapsed,
             result,
         } = outcome;
         let (code, reason) = match result {
-            Ok((manifest, Ok(decision))) => {
-                self.counters.incr(counters::DECIDED);
-                info!(session, method = %decision.method, ms = elapsed.as_millis() as u64, "decided");
-                let key = Key::Decision {
-                    cell: self.cell.clone(),
-                    session: session.clone(),
-                };
-                if publish_with_retry(&self.session, &key, &decision, &self.counters)
-                    .await
-                    .is_err()
-                {
-                    warn!(
-                        session,
-                        "the decision could not be published; it is still served to whoever asks"
-                    );
+            Ok((manifest, features, Ok(decision))) => {
+                if decision.memory.is_some() {
+                    if let Err(reason) = self.remember(bins, &manifest, &features, &decision).await
+                    {
+                        let reason = format!("cannot remember the decision: {reason}");
+                        let code = urs_protocol::ErrorCode::InvalidInput;
+                        self.fail_session(table, &session, code, reason).await;
+                        return;
+                    }
                 }
-                self.keep_decided(&manifest, &decision);
+                self.counters.incr(counters::DECIDED);
+                info!(
+                    session,
+                    method = %decision.method,
+                    memory = decision.memory.as_ref().map(|m| m.version),
+                    ms = elapsed.as_millis() as u64,
+                    "decided"
+                );
+                self.publish_decision(&manifest, &decision).await;
                 return;
             }
-            Ok((_, Err(e))) if e.is_cancelled() => return,
-            Ok((_, Err(e))) => (e.code(), e.to_string()),
+            Ok((_, _, Err(e))) if e.is_cancelled() => return,
+            Ok((_, _, Err(e))) => (e.code(), e.to_string()),
             Err(e) => (
                 urs_protocol::ErrorCode::ClusteringFailed,
                 format!("decision task failed: {e}"),
             ),
         };
+        let reason = format!("cannot decide: {reason}");
+        self.fail_session(table, &session, code, reason).await;
+    }
+
+    /// Fails a session this node cannot decide: counted, closed in the table, and published.
+    async fn fail_session(
+        &self,
+        table: &mut SessionTable,
+        session: &str,
+        code: urs_protocol::ErrorCode,
+        reason: String,
+    ) {
         self.counters.incr(counters::FAILED);
-        table.decision_failed(&session);
-        warn!(session, "cannot decide: {reason}");
+        table.decision_failed(session);
+        warn!(session, "{reason}");
         self.publish_error(SessionError {
-            session: session.clone(),
+            session: session.to_string(),
             cell: self.cell.clone(),
             stage: "consensus".into(),
             code,
@@ -336,15 +401,35 @@ impl Shell {
             cell: self.cell.clone(),
             session: error.session.clone(),
         };
-        if publish_with_retry(&self.session, &key, &error, &self.counters)
+        self.publish_or_warn(&key, &error, "").await;
+    }
+
+    /// Publishes `message` on `key` (with retries); says so when it cannot (`served`: what still
+    /// reaches whoever asks).
+    async fn publish_or_warn<M: urs_protocol::Message>(
+        &self,
+        key: &Key,
+        message: &M,
+        served: &str,
+    ) -> bool {
+        let ok = publish_with_retry(&self.session, key, message, &self.counters)
             .await
-            .is_err()
-        {
-            warn!(
-                session = error.session,
-                "the session error could not be published"
-            );
+            .is_ok();
+        if !ok {
+            warn!("{key}: could not be published{served}");
         }
+        ok
+    }
+
+    /// Publishes a decision and serves it (with its manifest) to whoever asks later.
+    async fn publish_decision(&self, manifest: &SessionManifest, decision: &Decision) {
+        let key = Key::Decision {
+            cell: self.cell.clone(),
+            session: decision.session.clone(),
+        };
+        let served = "; it is still served to whoever asks";
+        self.publish_or_warn(&key, decision, served).await;
+        self.keep_decided(manifest, decision);
     }
 
     fn keep_decided(&self, manifest: &SessionManifest, decision: &Decision) {

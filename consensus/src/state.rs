@@ -17,15 +17,15 @@ pub const RECORD_FILE: &str = "decided.log";
 
 /// The record could not be read or written.
 #[derive(Debug, thiserror::Error)]
-#[error("the record of finished sessions {path}: {op}")]
+#[error("the state file {path}: {op}")]
 pub struct StateError {
     /// What was being done.
-    op: &'static str,
+    pub(crate) op: &'static str,
     /// The file or directory.
-    path: PathBuf,
+    pub(crate) path: PathBuf,
     /// The I/O error.
     #[source]
-    source: std::io::Error,
+    pub(crate) source: std::io::Error,
 }
 
 /// The open record.

@@ -74,6 +74,49 @@ pub fn decide_cancellable(
     features: &BTreeMap<ViewRef, Features>,
     cancel: &AtomicBool,
 ) -> Result<Decision, DecideError> {
+    let (per_object, model) = gather(manifest, features)?;
+    let k = manifest.bins as usize;
+    let method = manifest.resolved_method();
+    let (labels, confidence) = match method {
+        Method::Mvec => {
+            let cfg = MvecConfig {
+                partitions: manifest.clustering.partitions as usize,
+                view_linkage: manifest.clustering.linkage,
+                consensus_linkage: manifest.clustering.consensus_linkage,
+                seed: manifest.seed,
+            };
+            let result =
+                mvec_cancellable(&per_object, k, &cfg, cancel).map_err(DecideError::Clustering)?;
+            (result.labels, result.confidence)
+        }
+        // Single view: the first usable view of each object.
+        Method::SingleView | Method::Auto => {
+            let first: Vec<&[f32]> = per_object.iter().map(|views| views[0]).collect();
+            let labels = agglomerative(&first, k, manifest.clustering.linkage)
+                .map_err(DecideError::Clustering)?;
+            let n = labels.len();
+            (labels, vec![1.0; n])
+        }
+    };
+    Ok(assemble(
+        manifest,
+        method,
+        model,
+        features.len(),
+        &labels,
+        &confidence,
+    ))
+}
+
+/// Each object's views' feature vectors, in manifest order.
+pub(crate) type ObjectViews<'a> = Vec<Vec<&'a [f32]>>;
+
+/// Each object's usable views' feature vectors, in manifest order, and the one model they come
+/// from (checked: one model, one dimension, a view for every object).
+pub(crate) fn gather<'a>(
+    manifest: &SessionManifest,
+    features: &'a BTreeMap<ViewRef, Features>,
+) -> Result<(ObjectViews<'a>, String), DecideError> {
     let mut models = BTreeSet::new();
     let mut dims = BTreeSet::new();
     for f in features.values() {
@@ -100,48 +143,39 @@ pub fn decide_cancellable(
         }
         per_object.push(views);
     }
-    let k = manifest.bins as usize;
-    let method = manifest.resolved_method();
-    let (labels, confidence) = match method {
-        Method::Mvec => {
-            let cfg = MvecConfig {
-                partitions: manifest.clustering.partitions as usize,
-                view_linkage: manifest.clustering.linkage,
-                consensus_linkage: manifest.clustering.consensus_linkage,
-                seed: manifest.seed,
-            };
-            let result =
-                mvec_cancellable(&per_object, k, &cfg, cancel).map_err(DecideError::Clustering)?;
-            (result.labels, result.confidence)
-        }
-        // Single view: the first usable view of each object.
-        Method::SingleView | Method::Auto => {
-            let first: Vec<&[f32]> = per_object.iter().map(|views| views[0]).collect();
-            let labels = agglomerative(&first, k, manifest.clustering.linkage)
-                .map_err(DecideError::Clustering)?;
-            let n = labels.len();
-            (labels, vec![1.0; n])
-        }
-    };
+    let model = models.into_iter().next().unwrap_or_default().to_string();
+    Ok((per_object, model))
+}
+
+/// The decision message of labels and confidences in manifest order.
+pub(crate) fn assemble(
+    manifest: &SessionManifest,
+    method: Method,
+    model_sha256: String,
+    features_used: usize,
+    labels: &[usize],
+    confidence: &[f64],
+) -> Decision {
     let assignments = manifest
         .objects
         .iter()
         .zip(labels.iter().zip(confidence))
-        .map(|(o, (&bin, confidence))| Assignment {
+        .map(|(o, (&bin, &confidence))| Assignment {
             object: o.id,
             bin: bin as u32,
             confidence: confidence.clamp(0.0, 1.0),
         })
         .collect();
-    Ok(Decision {
+    Decision {
+        memory: None,
         session: manifest.session.clone(),
         cell: manifest.cell.clone(),
         method,
         clustering: manifest.clustering,
         bins: manifest.bins,
         seed: manifest.seed,
-        model_sha256: models.into_iter().next().unwrap_or_default().to_string(),
-        features_used: features.len() as u32,
+        model_sha256,
+        features_used: features_used as u32,
         assignments,
-    })
+    }
 }

@@ -12,10 +12,13 @@
 //!   disk by the node so that the memory survives a restart.
 //! * [`SessionLimits`] bound what one session may ask (objects, views, partitions, the work and
 //!   memory of its decision, [`DecisionCost`]); a manifest over them fails up front.
+//! * [`shift::Shift`]: a cell's bin memory across sessions (a shift, not a session), and
+//!   [`shift::decide_with_anchors`], the decision of a session together with it.
 
 mod decision;
 mod limits;
 pub mod memory;
+pub mod shift;
 mod table;
 
 pub use decision::{decide, decide_cancellable, DecideError, InvalidInput};

@@ -257,6 +257,18 @@ const CONSENSUS: &[Template] = &[
         &["query"],
         &["urs/{c}/session/*/**"],
     ),
+    t(
+        "bin-memory",
+        IN,
+        &["put", "declare_queryable", "reply"],
+        &["urs/{c}/bins/memory"],
+    ),
+    t(
+        "bin-memory-queries",
+        OUT,
+        &["query"],
+        &["urs/{c}/bins/memory"],
+    ),
 ];
 
 const ARM_INPUTS: &[&str] = &[
@@ -369,12 +381,27 @@ const OPERATOR: &[Template] = &[
     READ[1],
     t("estop", IN, &["put"], &["urs/{c}/arm/*/estop"]),
     t("bins-emptied", IN, &["put"], &["urs/{c}/bins/empty/**"]),
+    BIN_MEMORY_QUERY[0],
+    BIN_MEMORY_QUERY[1],
 ];
 
-/// An observer (`urs watch`): reads everything of its cell.
+/// Asking consensus what each bin holds (`urs bins`).
+const BIN_MEMORY_QUERY: [Template; 2] = [
+    t("bin-memory-query", IN, &["query"], &["urs/{c}/bins/memory"]),
+    t(
+        "bin-memory-replies",
+        OUT,
+        &["reply"],
+        &["urs/{c}/bins/memory"],
+    ),
+];
+
+/// An observer (`urs watch`, `urs bins`): reads everything of its cell.
 const OBSERVER: &[Template] = &[
     READ[0],
     READ[1],
+    BIN_MEMORY_QUERY[0],
+    BIN_MEMORY_QUERY[1],
     t(
         "presence",
         IN,
@@ -721,12 +748,20 @@ mod tests {
             ["a.worker.w1", "a.worker.w2"]
         );
         assert_eq!(subject("a.worker.w2").cert_common_names, ["a.worker.w2"]);
-        // No rule anywhere lets anything but an operator write bins, or anything but a camera ask
-        // a viewpoint.
+        // No rule anywhere lets anything but an operator say a bin was emptied, or anything but
+        // consensus publish the bin memory, or anything but a camera ask a viewpoint.
         for r in &acl.rules {
             if r.flows == ["ingress"] && r.messages.contains(&"put") {
-                let bins = r.key_exprs.iter().any(|k| k.contains("/bins/"));
-                assert!(!bins || r.id.contains(".operator."), "{}", r.id);
+                let emptied = r.key_exprs.iter().any(|k| k.contains("/bins/empty"));
+                assert!(!emptied || r.id.contains(".operator."), "{}", r.id);
+                let memory = r.key_exprs.iter().any(|k| k.contains("/bins/m"));
+                assert!(!memory || r.id.contains(".consensus."), "{}", r.id);
+                let other = r.key_exprs.iter().any(|k| {
+                    k.contains("/bins/")
+                        && !k.contains("/bins/empty")
+                        && !k.ends_with("/bins/memory")
+                });
+                assert!(!other, "{}", r.id);
             }
             if r.flows == ["ingress"] && r.messages.contains(&"query") {
                 let view = r.key_exprs.iter().any(|k| k.ends_with("/view"));

@@ -17,7 +17,7 @@ pub const HEADER_LEN: usize = 5;
 /// bincode's own allocation limit: no length prefix may claim more than the largest message.
 const BINCODE_LIMIT: usize = limits::MAX_FRAME_MESSAGE_BYTES;
 
-fn bincode_config() -> impl bincode::config::Config {
+pub(crate) fn bincode_config() -> impl bincode::config::Config {
     bincode::config::standard().with_limit::<BINCODE_LIMIT>()
 }
 
@@ -49,11 +49,15 @@ pub enum MessageKind {
     ViewReply = 11,
     /// [`crate::NodeConfig`]
     NodeConfig = 12,
+    /// A new version of a cell's bin memory ([`crate::BinMemoryState`]).
+    BinMemory = 13,
+    /// The operator emptied one bin or all of them ([`crate::BinsEmptied`]).
+    BinsEmptied = 14,
 }
 
 impl MessageKind {
     /// All kinds, in kind-byte order.
-    pub const ALL: [MessageKind; 12] = [
+    pub const ALL: [MessageKind; 14] = [
         MessageKind::Manifest,
         MessageKind::Frame,
         MessageKind::Features,
@@ -66,6 +70,8 @@ impl MessageKind {
         MessageKind::ViewRequest,
         MessageKind::ViewReply,
         MessageKind::NodeConfig,
+        MessageKind::BinMemory,
+        MessageKind::BinsEmptied,
     ];
 
     /// The kind of a header byte.
@@ -91,6 +97,8 @@ impl MessageKind {
             MessageKind::ViewRequest => "urs.ViewRequest",
             MessageKind::ViewReply => "urs.ViewReply",
             MessageKind::NodeConfig => "urs.NodeConfig",
+            MessageKind::BinMemory => "urs.BinMemory",
+            MessageKind::BinsEmptied => "urs.BinsEmptied",
         }
     }
 
@@ -100,6 +108,8 @@ impl MessageKind {
             MessageKind::Frame => limits::MAX_FRAME_MESSAGE_BYTES,
             // 1280 f32 values plus metadata; MAX_FEATURE_DIM f32 values at most.
             MessageKind::Features => limits::MAX_FEATURE_DIM * 5 + 4096,
+            // Centroids (4 bytes a value at most) and the bins' session ids.
+            MessageKind::BinMemory => crate::MAX_MEMORY_CENTROID_VALUES * 4 + (2 << 20),
             _ => limits::MAX_SMALL_MESSAGE_BYTES,
         }
     }
@@ -118,6 +128,17 @@ pub trait Message: Serialize + DeserializeOwned {
     /// Checks the rules a decoded value must follow (limits, consistency); called by [`decode`]
     /// and by [`encode`], so an invalid value is never sent either.
     fn validate(&self) -> Result<(), crate::Invalid>;
+
+    /// Appends the bincode body. The default is serde's layout of the type; a type that grew a
+    /// trailing field overrides this (and [`Message::decode_body`]) to keep its old bytes.
+    fn encode_body(&self, out: &mut Vec<u8>) -> Result<(), bincode::error::EncodeError> {
+        bincode::serde::encode_into_std_write(self, out, bincode_config()).map(|_| ())
+    }
+
+    /// Decodes a bincode body: the value and the bytes it used.
+    fn decode_body(body: &[u8]) -> Result<(Self, usize), bincode::error::DecodeError> {
+        bincode::serde::decode_from_slice(body, bincode_config())
+    }
 }
 
 /// The parsed header of an encoded message.
@@ -165,12 +186,12 @@ pub fn encode<M: Message>(message: &M) -> Result<Vec<u8>, ProtocolError> {
     out.extend_from_slice(&MAGIC);
     out.push(FORMAT_VERSION);
     out.push(M::KIND as u8);
-    bincode::serde::encode_into_std_write(message, &mut out, bincode_config()).map_err(|e| {
-        ProtocolError::Encode {
+    message
+        .encode_body(&mut out)
+        .map_err(|e| ProtocolError::Encode {
             kind: M::KIND,
             reason: e.to_string(),
-        }
-    })?;
+        })?;
     if out.len() > M::KIND.size_limit() {
         return Err(ProtocolError::TooLarge {
             kind: M::KIND,
@@ -198,8 +219,8 @@ pub fn decode<M: Message>(bytes: &[u8]) -> Result<M, ProtocolError> {
         });
     }
     let body = &bytes[HEADER_LEN..];
-    let (message, used): (M, usize) = bincode::serde::decode_from_slice(body, bincode_config())
-        .map_err(|e| ProtocolError::Malformed {
+    let (message, used): (M, usize) =
+        M::decode_body(body).map_err(|e| ProtocolError::Malformed {
             kind: M::KIND,
             reason: e.to_string(),
         })?;
@@ -230,7 +251,7 @@ pub fn schema_text(kind: MessageKind) -> &'static str {
         MessageKind::Manifest => "header: b\"URS\" u8 version=2 u8 kind=1; body: bincode 2 standard (varint)\nSessionManifest { session: String, cell: String, created_ns: u64, source: String, bins: u32, seed: u64, clustering: { method: enum(auto, single_view, mvec), linkage: enum(ward, average, complete, single), consensus_linkage: enum(..), partitions: u32 }, objects: [ObjectSpec { id: u32, views: u32, pose: { x_m: f64, y_m: f64, z_m: f64, yaw_rad: f64 }, label: Option<String> }] }",
         MessageKind::Frame => "header: b\"URS\" u8 version=2 u8 kind=2; body: bincode 2 standard (varint)\nFrame { session: String, object: u32, view: u32, capture_ns: u64, encoding: enum(jpeg, png), width: u32, height: u32, data: bytes, roi: Option<{ x: u32, y: u32, width: u32, height: u32 }> }",
         MessageKind::Features => "header: b\"URS\" u8 version=2 u8 kind=3; body: bincode 2 standard (varint)\nFeatures { session: String, object: u32, view: u32, model_id: String, model_sha256: String, dim: u32, values: [f32], worker: String, capture_ns: u64, compute_us: u64 }",
-        MessageKind::Decision => "header: b\"URS\" u8 version=2 u8 kind=4; body: bincode 2 standard (varint)\nDecision { session: String, cell: String, method: enum(auto, single_view, mvec), clustering: ClusteringSpec, bins: u32, seed: u64, model_sha256: String, features_used: u32, assignments: [{ object: u32, bin: u32, confidence: f64 }] }",
+        MessageKind::Decision => "header: b\"URS\" u8 version=2 u8 kind=4; body: bincode 2 standard (varint)\nDecision { session: String, cell: String, method: enum(auto, single_view, mvec), clustering: ClusteringSpec, bins: u32, seed: u64, model_sha256: String, features_used: u32, assignments: [{ object: u32, bin: u32, confidence: f64 }] } then, only when the session was decided with the cell's bin memory, a trailer Option<MemoryRef { version: u64, digest: String }> (always Some)",
         MessageKind::SessionError => "header: b\"URS\" u8 version=2 u8 kind=5; body: bincode 2 standard (varint)\nSessionError { session: String, cell: String, stage: String, code: enum(timeout, invalid_input, clustering_failed, arm_failed), reason: String, missing: [{ object: u32, view: u32 }] }",
         MessageKind::ArmCommand => "header: b\"URS\" u8 version=2 u8 kind=6; body: bincode 2 standard (varint)\nArmCommand { session: String, arm: String, seq: u32, object: u32, bin: u32, pick: Pose, place: Pose, joints: [[f64; 6]], motion_ms: u64 }",
         MessageKind::ArmStatus => "header: b\"URS\" u8 version=2 u8 kind=7; body: bincode 2 standard (varint)\nArmStatus { session: String, arm: String, seq: u32, object: u32, state: enum(started, picked, done, rejected, failed, session_complete, emergency_stop, reset), sim_time_ms: u64, detail: String, joints: [f64; 6] }",
@@ -239,5 +260,7 @@ pub fn schema_text(kind: MessageKind) -> &'static str {
         MessageKind::ViewRequest => "header: b\"URS\" u8 version=2 u8 kind=10; body: bincode 2 standard (varint)\nViewRequest { session: String, arm: String, object: u32, view: u32, camera: Pose }",
         MessageKind::ViewReply => "header: b\"URS\" u8 version=2 u8 kind=11; body: bincode 2 standard (varint)\nViewReply { session: String, arm: String, object: u32, view: u32, reached: bool, reason: String, joints: [f64; 6], motion_ms: u64 }",
         MessageKind::NodeConfig => "header: b\"URS\" u8 version=2 u8 kind=12; body: bincode 2 standard (varint)\nNodeConfig { cell: String, role: String, id: String, started_ns: u64, version: String, config_json: String }",
+        MessageKind::BinMemory => "header: b\"URS\" u8 version=2 u8 kind=13; body: bincode 2 standard (varint)\nBinMemoryState { cell: String, version: u64, digest: String, cause: enum(session { session: String, used_version: u64 }, emptied { bin: Option<u32>, event: String }, restored), model_sha256: String, capacity: u32, seed: u64, bins: [BinSummary { placed: u64, items: u32, sessions: [String], centroid: [f32] }] }",
+        MessageKind::BinsEmptied => "header: b\"URS\" u8 version=2 u8 kind=14; body: bincode 2 standard (varint)\nBinsEmptied { cell: String, bin: Option<u32>, event: String, operator: String, created_ns: u64 }",
     }
 }

@@ -6,8 +6,9 @@
 
 use crate::keys::Key;
 use crate::{
-    decode, ArmCommand, ArmStatus, Decision, EStop, Features, Frame, FrameRejected, MessageKind,
-    NodeConfig, ProtocolError, SessionError, SessionManifest, ViewReply, ViewRequest,
+    decode, ArmCommand, ArmStatus, BinMemoryState, BinsEmptied, Decision, EStop, Features, Frame,
+    FrameRejected, MessageKind, NodeConfig, ProtocolError, SessionError, SessionManifest,
+    ViewReply, ViewRequest,
 };
 
 /// A decoded, validated message of any kind.
@@ -37,6 +38,10 @@ pub enum Inbound {
     ViewReply(ViewReply),
     /// A node's effective configuration.
     NodeConfig(NodeConfig),
+    /// A version of the cell's bin memory.
+    BinMemory(BinMemoryState),
+    /// A bin (or every bin) emptied by the operator.
+    BinsEmptied(BinsEmptied),
 }
 
 impl Inbound {
@@ -55,6 +60,8 @@ impl Inbound {
             Inbound::ViewRequest(_) => MessageKind::ViewRequest,
             Inbound::ViewReply(_) => MessageKind::ViewReply,
             Inbound::NodeConfig(_) => MessageKind::NodeConfig,
+            Inbound::BinMemory(_) => MessageKind::BinMemory,
+            Inbound::BinsEmptied(_) => MessageKind::BinsEmptied,
         }
     }
 }
@@ -140,6 +147,8 @@ fn decode_for(parsed: &Key, key: &str, payload: &[u8]) -> Result<Inbound, Inboun
             _ => Inbound::ViewRequest(decode(payload).map_err(err)?),
         },
         Key::NodeConfig { .. } => Inbound::NodeConfig(decode(payload).map_err(err)?),
+        Key::BinMemory { .. } => Inbound::BinMemory(decode(payload).map_err(err)?),
+        Key::BinsEmptied { .. } => Inbound::BinsEmptied(decode(payload).map_err(err)?),
         Key::Node { .. } | Key::Worker { .. } => {
             return Err(InboundError::NoMessage {
                 key: key.to_string(),
@@ -227,6 +236,27 @@ fn check_identity(parsed: &Key, key: &str, message: &Inbound) -> Result<(), Inbo
                 same(key, "node id", c.id.as_str(), id.as_str())?;
             }
             Ok(())
+        }
+        Inbound::BinMemory(m) => same(key, "cell", m.cell.as_str(), cell),
+        Inbound::BinsEmptied(e) => {
+            same(key, "cell", e.cell.as_str(), cell)?;
+            if let Key::BinsEmptied { bin, .. } = parsed {
+                same(key, "bin", BinKey(e.bin), BinKey(*bin))?;
+            }
+            Ok(())
+        }
+    }
+}
+
+/// A bin as its key names it (`all` for every bin).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct BinKey(Option<u32>);
+
+impl std::fmt::Display for BinKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.0 {
+            Some(b) => write!(f, "{b}"),
+            None => f.write_str("all"),
         }
     }
 }

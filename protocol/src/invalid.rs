@@ -183,4 +183,38 @@ pub enum Invalid {
         /// Bytes of the JSON.
         len: usize,
     },
+    /// A bin memory with no bin or more than [`MAX_BINS`] (or an emptied bin it does not have).
+    #[error("a bin memory of {bins} bins (1 to {MAX_BINS} allowed)")]
+    MemoryBins {
+        /// Bins of the memory.
+        bins: usize,
+    },
+    /// A bin listing more sessions than [`crate::MAX_BIN_SESSIONS`].
+    #[error(
+        "bin {bin} lists {sessions} sessions (limit {})",
+        crate::MAX_BIN_SESSIONS
+    )]
+    MemorySessions {
+        /// The bin.
+        bin: usize,
+        /// Sessions listed.
+        sessions: usize,
+    },
+    /// A bin's centroid whose size disagrees with its items or with the other bins'.
+    #[error("bin {bin}'s centroid has {dim} values, not what its items and the other bins say")]
+    MemoryCentroid {
+        /// The bin.
+        bin: usize,
+        /// Values of its centroid.
+        dim: usize,
+    },
+    /// Centroids over [`crate::MAX_MEMORY_CENTROID_VALUES`] values in all.
+    #[error(
+        "the bin memory's centroids hold {values} values (limit {})",
+        crate::MAX_MEMORY_CENTROID_VALUES
+    )]
+    MemoryTooLarge {
+        /// Values in all.
+        values: usize,
+    },
 }

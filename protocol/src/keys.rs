@@ -110,6 +110,10 @@ pub enum Key {
         role: String,
         id: String,
     },
+    /// The bin memory of a cell, its latest version (consensus publishes and serves it).
+    BinMemory { cell: String },
+    /// The operator emptied a bin (`None`: every bin).
+    BinsEmptied { cell: String, bin: Option<u32> },
     /// Liveliness token of an inference worker and how many frames it takes at once.
     Worker {
         cell: String,
@@ -133,6 +137,8 @@ impl Key {
             Key::EStop { .. } => MessageKind::EStop,
             Key::ArmView { .. } => MessageKind::ViewRequest,
             Key::NodeConfig { .. } => MessageKind::NodeConfig,
+            Key::BinMemory { .. } => MessageKind::BinMemory,
+            Key::BinsEmptied { .. } => MessageKind::BinsEmptied,
             Key::Worker { .. } | Key::Node { .. } => return None,
         })
     }
@@ -152,6 +158,8 @@ impl Key {
             | Key::ArmView { cell, .. }
             | Key::Worker { cell, .. }
             | Key::NodeConfig { cell, .. }
+            | Key::BinMemory { cell }
+            | Key::BinsEmptied { cell, .. }
             | Key::Node { cell, .. } => cell,
         }
     }
@@ -243,6 +251,12 @@ impl Key {
                     id: id.to_string(),
                 })
             }
+            ["bins", "memory"] => Ok(Key::BinMemory { cell }),
+            ["bins", "empty", "all"] => Ok(Key::BinsEmptied { cell, bin: None }),
+            ["bins", "empty", bin] => Ok(Key::BinsEmptied {
+                cell,
+                bin: Some(number("bin", bin)?),
+            }),
             ["worker", worker, capacity] => {
                 validate_id("worker", worker)?;
                 Ok(Key::Worker {
@@ -307,6 +321,12 @@ impl fmt::Display for Key {
             } => write!(f, "{ROOT}/{cell}/worker/{worker}/{capacity}"),
             Key::Node { cell, role, id } => write!(f, "{ROOT}/{cell}/node/{role}/{id}"),
             Key::NodeConfig { cell, role, id } => write!(f, "{ROOT}/{cell}/config/{role}/{id}"),
+            Key::BinMemory { cell } => write!(f, "{ROOT}/{cell}/bins/memory"),
+            Key::BinsEmptied { cell, bin: None } => write!(f, "{ROOT}/{cell}/bins/empty/all"),
+            Key::BinsEmptied {
+                cell,
+                bin: Some(bin),
+            } => write!(f, "{ROOT}/{cell}/bins/empty/{bin}"),
         }
     }
 }
@@ -314,6 +334,16 @@ impl fmt::Display for Key {
 /// Wildcard selectors, for subscribers.
 pub mod select {
     use super::ROOT;
+
+    /// The bin memory of a cell (consensus's latest version).
+    pub fn bin_memory(cell: &str) -> String {
+        format!("{ROOT}/{cell}/bins/memory")
+    }
+
+    /// Every bin-emptied event of a cell.
+    pub fn bins_emptied(cell: &str) -> String {
+        format!("{ROOT}/{cell}/bins/empty/*")
+    }
 
     /// Everything of one cell (`*` for every cell).
     pub fn cell(cell: &str) -> String {

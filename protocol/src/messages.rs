@@ -495,14 +495,106 @@ pub struct Decision {
     pub features_used: u32,
     /// One assignment per object, ordered by object id.
     pub assignments: Vec<Assignment>,
+    /// The version of the cell's bin memory the session was decided with; `None` when the memory
+    /// is off (each session on its own, the paper's protocol). On the wire a trailer after the
+    /// fields above, present only when `Some`: a decision without memory keeps the bytes it always
+    /// had, and recordings made before the memory existed decode as `None`.
+    #[serde(default)]
+    pub memory: Option<MemoryRef>,
+}
+
+/// The wire fields of a [`Decision`] before its memory trailer (its layout since format 2).
+#[derive(Serialize)]
+struct DecisionFields<'a> {
+    session: &'a str,
+    cell: &'a str,
+    method: Method,
+    clustering: ClusteringSpec,
+    bins: u32,
+    seed: u64,
+    model_sha256: &'a str,
+    features_used: u32,
+    assignments: &'a [Assignment],
+}
+
+/// [`DecisionFields`], decoded.
+#[derive(Deserialize)]
+struct OwnedDecisionFields {
+    session: String,
+    cell: String,
+    method: Method,
+    clustering: ClusteringSpec,
+    bins: u32,
+    seed: u64,
+    model_sha256: String,
+    features_used: u32,
+    assignments: Vec<Assignment>,
+}
+
+/// A version of a cell's bin memory, as a decision names it.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct MemoryRef {
+    /// Version: 0 is the empty memory, each applied session and each emptied bin adds one.
+    pub version: u64,
+    /// SHA-256 (hex) of the memory's canonical encoding at that version.
+    pub digest: String,
 }
 
 impl Message for Decision {
     const KIND: MessageKind = MessageKind::Decision;
+
+    fn encode_body(&self, out: &mut Vec<u8>) -> Result<(), bincode::error::EncodeError> {
+        let config = crate::codec::bincode_config();
+        let fields = DecisionFields {
+            session: &self.session,
+            cell: &self.cell,
+            method: self.method,
+            clustering: self.clustering,
+            bins: self.bins,
+            seed: self.seed,
+            model_sha256: &self.model_sha256,
+            features_used: self.features_used,
+            assignments: &self.assignments,
+        };
+        bincode::serde::encode_into_std_write(&fields, out, config)?;
+        if let Some(memory) = &self.memory {
+            bincode::serde::encode_into_std_write(Some(memory), out, config)?;
+        }
+        Ok(())
+    }
+
+    fn decode_body(body: &[u8]) -> Result<(Self, usize), bincode::error::DecodeError> {
+        let config = crate::codec::bincode_config();
+        let (f, mut used): (OwnedDecisionFields, usize) =
+            bincode::serde::decode_from_slice(body, config)?;
+        let mut decision = Decision {
+            session: f.session,
+            cell: f.cell,
+            method: f.method,
+            clustering: f.clustering,
+            bins: f.bins,
+            seed: f.seed,
+            model_sha256: f.model_sha256,
+            features_used: f.features_used,
+            assignments: f.assignments,
+            memory: None,
+        };
+        if used < body.len() {
+            let (memory, more): (Option<MemoryRef>, usize) =
+                bincode::serde::decode_from_slice(&body[used..], config)?;
+            decision.memory = memory;
+            used += more;
+        }
+        Ok((decision, used))
+    }
+
     fn validate(&self) -> Result<(), Invalid> {
         check_id("session", &self.session)?;
         check_id("cell", &self.cell)?;
         check_text("model sha256", &self.model_sha256)?;
+        if let Some(memory) = &self.memory {
+            check_text("memory digest", &memory.digest)?;
+        }
         if self.bins == 0 || self.bins > MAX_BINS {
             return Err(Invalid::DecisionBins { bins: self.bins });
         }
@@ -883,6 +975,171 @@ impl Message for NodeConfig {
         if self.config_json.len() > crate::limits::MAX_CONFIG_JSON_BYTES {
             return Err(Invalid::ConfigTooLarge {
                 len: self.config_json.len(),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// Items of the bin memory's centroids a [`BinMemoryState`] may carry (bins x dimensions).
+pub const MAX_MEMORY_CENTROID_VALUES: usize = 2 * 1024 * 1024;
+/// Session ids a [`BinSummary`] lists at most.
+pub const MAX_BIN_SESSIONS: usize = 64;
+
+/// Why the bin memory has a new version.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum MemoryCause {
+    /// A decided session was remembered; it was decided with version `used_version`.
+    Session {
+        /// The session.
+        session: String,
+        /// The version its decision used (this one minus one).
+        used_version: u64,
+    },
+    /// The operator emptied a bin (`None`: all of them).
+    Emptied {
+        /// The bin.
+        bin: Option<u32>,
+        /// The event's id ([`BinsEmptied::event`]).
+        event: String,
+    },
+    /// No change: the memory as a (re)started consensus holds it, published once at start.
+    Restored,
+}
+
+/// What one bin holds, as published: enough to decide against it (its centroid and how many
+/// items it stands for) and to show it (`urs bins`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct BinSummary {
+    /// Objects placed since the bin was last emptied.
+    pub placed: u64,
+    /// Items the memory keeps for it (at most its capacity).
+    pub items: u32,
+    /// The last sessions that placed something here, oldest first (at most [`MAX_BIN_SESSIONS`]).
+    pub sessions: Vec<String>,
+    /// Mean of the kept items' feature vectors (empty for an empty bin).
+    pub centroid: Vec<f32>,
+}
+
+/// A version of a cell's bin memory, published by consensus on `urs/<cell>/bins/memory` after
+/// every change (and once at start), so that it is recorded: `urs verify` decides a recorded
+/// session against the version its decision names.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct BinMemoryState {
+    /// Cell id.
+    pub cell: String,
+    /// Version (see [`MemoryRef::version`]).
+    pub version: u64,
+    /// SHA-256 (hex) of the full memory's canonical encoding ([`MemoryRef::digest`]).
+    pub digest: String,
+    /// What made this version.
+    pub cause: MemoryCause,
+    /// Model of the remembered features (empty while nothing is remembered).
+    pub model_sha256: String,
+    /// Items kept per bin at most.
+    pub capacity: u32,
+    /// Seed of the reservoir.
+    pub seed: u64,
+    /// One entry per bin.
+    pub bins: Vec<BinSummary>,
+}
+
+impl Message for BinMemoryState {
+    const KIND: MessageKind = MessageKind::BinMemory;
+    fn validate(&self) -> Result<(), Invalid> {
+        check_id("cell", &self.cell)?;
+        check_text("memory digest", &self.digest)?;
+        check_text("model sha256", &self.model_sha256)?;
+        match &self.cause {
+            MemoryCause::Session { session, .. } => check_id("session", session)?,
+            MemoryCause::Emptied { event, bin } => {
+                check_id("event", event)?;
+                if bin.is_some_and(|b| b as usize >= self.bins.len()) {
+                    return Err(Invalid::MemoryBins {
+                        bins: self.bins.len(),
+                    });
+                }
+            }
+            MemoryCause::Restored => {}
+        }
+        if self.bins.is_empty() || self.bins.len() > MAX_BINS as usize {
+            return Err(Invalid::MemoryBins {
+                bins: self.bins.len(),
+            });
+        }
+        let mut dim = None;
+        let mut values = 0usize;
+        for (bin, b) in self.bins.iter().enumerate() {
+            if b.sessions.len() > MAX_BIN_SESSIONS {
+                return Err(Invalid::MemorySessions {
+                    bin,
+                    sessions: b.sessions.len(),
+                });
+            }
+            for s in &b.sessions {
+                check_id("session", s)?;
+            }
+            if b.centroid.is_empty() != (b.items == 0) {
+                return Err(Invalid::MemoryCentroid {
+                    bin,
+                    dim: b.centroid.len(),
+                });
+            }
+            if b.centroid.is_empty() {
+                continue;
+            }
+            if *dim.get_or_insert(b.centroid.len()) != b.centroid.len()
+                || b.centroid.len() > MAX_FEATURE_DIM
+            {
+                return Err(Invalid::MemoryCentroid {
+                    bin,
+                    dim: b.centroid.len(),
+                });
+            }
+            if let Some((index, value)) =
+                b.centroid.iter().enumerate().find(|(_, v)| !v.is_finite())
+            {
+                return Err(Invalid::NonFiniteValue {
+                    index,
+                    value: *value,
+                });
+            }
+            values += b.centroid.len();
+        }
+        if values > MAX_MEMORY_CENTROID_VALUES {
+            return Err(Invalid::MemoryTooLarge { values });
+        }
+        Ok(())
+    }
+}
+
+/// The operator emptied one bin, or all of them: published on `urs/<cell>/bins/empty/<bin|all>`
+/// (`urs bins empty`, the operator's role only under the ACL). Consensus forgets what the bin
+/// held (a new memory version); the arm-bridge starts counting it from zero.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct BinsEmptied {
+    /// Cell id.
+    pub cell: String,
+    /// The bin, or `None` for every bin.
+    pub bin: Option<u32>,
+    /// A unique id of this event (the same event received twice is applied once).
+    pub event: String,
+    /// Who emptied it (free text: an operator's name or station).
+    pub operator: String,
+    /// When, nanoseconds since the Unix epoch.
+    pub created_ns: u64,
+}
+
+impl Message for BinsEmptied {
+    const KIND: MessageKind = MessageKind::BinsEmptied;
+    fn validate(&self) -> Result<(), Invalid> {
+        check_id("cell", &self.cell)?;
+        check_id("event", &self.event)?;
+        check_text("operator", &self.operator)?;
+        if self.bin.is_some_and(|b| b >= MAX_BINS) {
+            return Err(Invalid::DecisionBins {
+                bins: self.bin.unwrap_or_default(),
             });
         }
         Ok(())

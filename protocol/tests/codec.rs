@@ -69,6 +69,7 @@ fn messages_round_trip() {
     assert!(bytes.len() < fr.data.len() + 40, "{}", bytes.len());
     assert_eq!(decode::<Frame>(&bytes).unwrap(), fr);
     let d = Decision {
+        memory: None,
         session: "s1".into(),
         cell: "cell-a".into(),
         method: Method::Mvec,
@@ -91,6 +92,136 @@ fn messages_round_trip() {
         ],
     };
     assert_eq!(decode::<Decision>(&encode(&d).unwrap()).unwrap(), d);
+}
+
+/// A decision made with the bin memory carries the memory's version as a trailer; one without
+/// keeps the bytes decisions always had, so recordings made before the memory still decode (and
+/// verify byte for byte), and a damaged trailer is refused, not ignored.
+#[test]
+fn the_memory_reference_is_a_trailer_only_when_present() {
+    let bytes = |d: &Decision| encode(d).unwrap();
+    let mut d = decode::<Decision>(&{
+        let d = Decision {
+            memory: None,
+            session: "s1".into(),
+            cell: "cell-a".into(),
+            method: Method::SingleView,
+            clustering: ClusteringSpec::default(),
+            bins: 3,
+            seed: 1,
+            model_sha256: "00".into(),
+            features_used: 1,
+            assignments: vec![Assignment {
+                object: 0,
+                bin: 2,
+                confidence: 1.0,
+            }],
+        };
+        bytes(&d)
+    })
+    .unwrap();
+    let plain = bytes(&d);
+    // The bytes of a decision without memory: exactly the fields, nothing after them (the
+    // layout before the memory existed: the last byte is the confidence's last byte).
+    assert_eq!(&plain[plain.len() - 8..], &1.0f64.to_le_bytes());
+    d.memory = Some(urs_protocol::MemoryRef {
+        version: 12,
+        digest: "ab".repeat(32),
+    });
+    let with = bytes(&d);
+    assert_eq!(&with[..plain.len()], &plain[..]);
+    assert!(with.len() > plain.len() + 64);
+    assert_eq!(decode::<Decision>(&with).unwrap(), d);
+    // A trailer cut short, or garbage after it, is an error.
+    assert!(decode::<Decision>(&with[..with.len() - 1]).is_err());
+    let mut extra = with.clone();
+    extra.push(0);
+    assert!(matches!(
+        decode::<Decision>(&extra),
+        Err(ProtocolError::TrailingBytes { .. })
+    ));
+    let mut bad_tag = plain.clone();
+    bad_tag.push(7);
+    assert!(decode::<Decision>(&bad_tag).is_err());
+}
+
+#[test]
+fn bin_memory_states_and_emptied_events_round_trip_and_are_checked() {
+    use urs_protocol::{BinMemoryState, BinSummary, BinsEmptied, MemoryCause};
+    let state = BinMemoryState {
+        cell: "cell-a".into(),
+        version: 3,
+        digest: "cd".repeat(32),
+        cause: MemoryCause::Session {
+            session: "s3".into(),
+            used_version: 2,
+        },
+        model_sha256: "00".into(),
+        capacity: 64,
+        seed: 0,
+        bins: vec![
+            BinSummary {
+                placed: 5,
+                items: 5,
+                sessions: vec!["s1".into(), "s3".into()],
+                centroid: vec![0.5, 0.25],
+            },
+            BinSummary {
+                placed: 0,
+                items: 0,
+                sessions: vec![],
+                centroid: vec![],
+            },
+        ],
+    };
+    assert_eq!(
+        decode::<BinMemoryState>(&encode(&state).unwrap()).unwrap(),
+        state
+    );
+    let mut bad = state.clone();
+    bad.bins[1].centroid = vec![1.0, 2.0, 3.0];
+    bad.bins[1].items = 1;
+    assert!(encode(&bad).is_err(), "centroids of two sizes");
+    let mut bad = state.clone();
+    bad.bins[0].centroid[0] = f32::NAN;
+    assert!(encode(&bad).is_err(), "a NaN centroid");
+    let mut bad = state.clone();
+    bad.bins.clear();
+    assert!(encode(&bad).is_err(), "no bins");
+    let e = BinsEmptied {
+        cell: "cell-a".into(),
+        bin: Some(1),
+        event: "op-1".into(),
+        operator: "station 2".into(),
+        created_ns: 5,
+    };
+    assert_eq!(decode::<BinsEmptied>(&encode(&e).unwrap()).unwrap(), e);
+    for (key, ok) in [
+        ("urs/cell-a/bins/empty/1", true),
+        ("urs/cell-a/bins/empty/2", false),
+        ("urs/cell-a/bins/empty/all", false),
+        ("urs/cell-b/bins/empty/1", false),
+    ] {
+        assert_eq!(
+            urs_protocol::decode_keyed(key, &encode(&e).unwrap()).is_ok(),
+            ok,
+            "{key}"
+        );
+    }
+    assert_eq!(
+        urs_protocol::Key::parse("urs/c/bins/empty/all").unwrap(),
+        urs_protocol::Key::BinsEmptied {
+            cell: "c".into(),
+            bin: None
+        }
+    );
+    assert!(urs_protocol::Key::parse("urs/c/bins/empty/07").is_err());
+    assert_eq!(
+        urs_protocol::Key::parse("urs/c/bins/memory")
+            .unwrap()
+            .to_string(),
+        "urs/c/bins/memory"
+    );
 }
 
 #[test]

@@ -1,7 +1,9 @@
 //! Recorder throughput through the real writer path: the bounded queue (`try_send`, never
 //! waiting: a full queue drops and counts), the writer thread, the split writer and the MCAP sink
-//! with the recorder's default options (uncompressed chunks, viewable copies on: every frame is
-//! also written as a protobuf `foxglove.CompressedImage`, chunks closed every 200 ms).
+//! with the recorder's default options (uncompressed chunks, viewable copies on, chunks closed
+//! every 200 ms). Every frame is written once, as the protobuf `foxglove.CompressedImage` that
+//! holds the urs frame whole (`urs_recording::frame_image`: nothing decoded, the image copied
+//! once into the message).
 //!
 //! `cargo bench -p urs-recorder --bench throughput` (release build; run from the repository
 //! root). Frames are ~75 KB: four JPEGs of the bundled sample back to back, so the bytes have

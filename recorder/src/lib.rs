@@ -108,7 +108,8 @@ pub struct RecorderConfig {
     pub max_message_bytes: usize,
     /// zstd-compress chunks (default false: frames are JPEG, which does not compress).
     pub compress: bool,
-    /// Do not write the viewable copies (Foxglove images, JSON; default false).
+    /// Do not write the viewable copies (scene, transforms, logs, JSON; default false). Frames
+    /// stay their own Foxglove images: stored once, they cost nothing.
     pub no_viz: bool,
 }
 

@@ -2,9 +2,10 @@
 //! (`urs info`, `urs replay`, `urs verify`) read.
 //!
 //! - [`McapSink`] writes one MCAP file: a channel per cell and message kind
-//!   (`urs/<cell>/Frame`, ...; [`layout`]), each message in a small envelope with the Zenoh key
-//!   it arrived on, one schema per message kind (the protocol's schema texts), chunks with
-//!   message indexes and a summary, plus viewable copies on channels of their own.
+//!   (`urs/<cell>/Features`, ...; [`layout`]), each message in a small envelope with the Zenoh
+//!   key it arrived on, one schema per message kind (the protocol's schema texts), chunks with
+//!   message indexes and a summary, plus viewable copies on channels of their own. A frame is
+//!   stored once, as the cell's camera image that holds the urs frame whole ([`frame_image`]).
 //! - [`SplitWriter`] is a sink that starts a new file past a size or a time span
 //!   ([`SplitPolicy`]), into a named file and its `-0001` parts or into a folder, numbered on
 //!   from the files already there ([`Output`]), never overwriting one.
@@ -17,6 +18,7 @@
 //! The bytes written depend only on what is written, so the same input gives the same file.
 
 mod error;
+pub mod frame_image;
 pub mod layout;
 pub mod read;
 mod split;

@@ -14,8 +14,9 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
-use urs_protocol::{decode_keyed, Inbound, InboundError, Key};
+use urs_protocol::{decode_keyed, Inbound, InboundError, Key, MessageKind};
 
+use crate::frame_image;
 use crate::layout::{open_envelope, KEYED_ENCODING, KEYED_RAW_ENCODING};
 use crate::{Dropped, McapSink, RecordingError, SinkOptions};
 
@@ -83,6 +84,8 @@ struct ChannelInfo {
     topic: String,
     encoding: String,
     schema: Option<Arc<SchemaInfo>>,
+    /// A camera channel whose images hold urs frames ([`crate::frame_image`]).
+    frame_images: bool,
 }
 
 /// Reads a file message by message through a fixed buffer: memory holds one chunk (a few MB),
@@ -218,6 +221,7 @@ impl MessageReader {
                     self.channels.insert(
                         c.id,
                         ChannelInfo {
+                            frame_images: c.metadata.contains_key(frame_image::CHANNEL_META),
                             topic: c.topic,
                             encoding: c.message_encoding,
                             schema,
@@ -275,6 +279,22 @@ fn convert(
         Some(s) => (Some(s.name.clone()), s.encoding.clone(), s.data.clone()),
         None => (None, String::new(), Vec::new()),
     };
+    if channel.frame_images {
+        if let Some((key, payload)) = frame_image::open(data) {
+            let kind = MessageKind::Frame;
+            return RecordedMessage {
+                topic: key,
+                channel: channel.topic.clone(),
+                schema: Some(kind.schema_name().to_string()),
+                schema_encoding: urs_protocol::SCHEMA_ENCODING.to_string(),
+                schema_data: urs_protocol::schema_text(kind).as_bytes().to_vec(),
+                encoding: urs_protocol::MESSAGE_ENCODING.to_string(),
+                log_time_ns: header.log_time,
+                publish_time_ns: header.publish_time,
+                data: payload,
+            };
+        }
+    }
     let keyed = match channel.encoding.as_str() {
         KEYED_ENCODING => Some(urs_protocol::MESSAGE_ENCODING),
         KEYED_RAW_ENCODING => Some(RAW_ENCODING),

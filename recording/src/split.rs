@@ -213,7 +213,9 @@ impl SplitWriter {
             || self.policy.max_span_ns.is_some_and(|m| span >= m);
         if full {
             let path = Self::path_of(&self.output, self.number + 1, log_time_ns);
-            let next = McapSink::create_with(&path, self.metadata.clone(), self.options)?;
+            let mut next = McapSink::create_with(&path, self.metadata.clone(), self.options)?;
+            // The recent manifests go on: a decision just past the split is still drawn.
+            next.continue_viewables(self.sink.take_viewables());
             self.write_dropped()?;
             self.part += 1;
             self.number += 1;
@@ -266,6 +268,80 @@ mod tests {
 
     use super::*;
     use crate::Recording;
+
+    #[test]
+    fn a_decision_past_a_split_still_colours_the_poses_of_its_manifest() {
+        use urs_protocol::{
+            Assignment, ClusteringSpec, Decision, Method, ObjectSpec, Pose, SessionManifest,
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let base = dir.path().join("r.mcap");
+        let policy = SplitPolicy {
+            max_bytes: Some(1),
+            ..SplitPolicy::default()
+        };
+        let mut w = SplitWriter::create(&base, BTreeMap::new(), true, policy).unwrap();
+        let objects = 3u32;
+        let manifest = SessionManifest {
+            session: "s".into(),
+            cell: "c".into(),
+            created_ns: 1,
+            source: "test".into(),
+            bins: 2,
+            seed: 1,
+            clustering: ClusteringSpec::default(),
+            objects: (0..objects)
+                .map(|id| ObjectSpec {
+                    id,
+                    pose: Pose::default(),
+                    views: 1,
+                    label: None,
+                })
+                .collect(),
+        };
+        let decision = Decision {
+            memory: None,
+            session: "s".into(),
+            cell: "c".into(),
+            method: Method::SingleView,
+            clustering: ClusteringSpec::default(),
+            bins: 2,
+            seed: 1,
+            model_sha256: "ab".into(),
+            features_used: objects,
+            assignments: (0..objects)
+                .map(|object| Assignment {
+                    object,
+                    bin: object % 2,
+                    confidence: 1.0,
+                })
+                .collect(),
+        };
+        let key = |k: Key| k.to_string();
+        let mkey = key(Key::Manifest {
+            cell: "c".into(),
+            session: "s".into(),
+        });
+        let dkey = key(Key::Decision {
+            cell: "c".into(),
+            session: "s".into(),
+        });
+        w.write(&mkey, &encode(&manifest).unwrap(), 10, 10).unwrap();
+        w.write(&dkey, &encode(&decision).unwrap(), 20, 20).unwrap();
+        let summary = w.finish().unwrap();
+        assert_eq!(
+            summary.files.len(),
+            2,
+            "the decision is in a file of its own"
+        );
+        let second = Recording::open(&summary.files[1]).unwrap();
+        let scene: Vec<_> = second
+            .messages
+            .iter()
+            .filter(|m| m.channel == "/urs/c/scene")
+            .collect();
+        assert_eq!(scene.len(), 1, "the decision's pick poses, coloured by bin");
+    }
 
     #[test]
     fn every_file_starts_with_the_latest_node_configurations() {

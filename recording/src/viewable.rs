@@ -12,6 +12,10 @@
 //! | `/urs/<cell>/log`          | `foxglove.Log` (protobuf)                  | sessions, errors, e-stops     |
 //! | `/urs/<cell>/<kind>`       | `urs.json.<Type>` (jsonschema, json)       | every message but frames      |
 //!
+//! In a file a frame's image is the frame itself ([`crate::frame_image`]: the urs frame rides in
+//! two fields readers skip), so the sink writes no copy of it; the live view (`urs view`) sends
+//! the image [`Viewables::copies`] gives.
+//!
 //! `<kind>` is [`json_topic_kind`] (`manifest`, `features`, `decision`, `arm_status`, ...). The
 //! JSON copy is the message's serde form, and its schema is [`json_schema`] of its kind, generated
 //! with `schemars` from the Rust type: a reader decodes it from the schema alone.
@@ -131,6 +135,8 @@ pub fn json_topic_kind(kind: MessageKind) -> &'static str {
         MessageKind::ViewRequest => "view_request",
         MessageKind::ViewReply => "view_reply",
         MessageKind::NodeConfig => "node_config",
+        MessageKind::BinMemory => "bin_memory",
+        MessageKind::BinsEmptied => "bins_emptied",
     }
 }
 
@@ -174,6 +180,8 @@ fn generate_json_schema(kind: MessageKind) -> String {
         MessageKind::ViewRequest => schemars::schema_for!(p::ViewRequest),
         MessageKind::ViewReply => schemars::schema_for!(p::ViewReply),
         MessageKind::NodeConfig => schemars::schema_for!(p::NodeConfig),
+        MessageKind::BinMemory => schemars::schema_for!(p::BinMemoryState),
+        MessageKind::BinsEmptied => schemars::schema_for!(p::BinsEmptied),
     };
     let mut value = schema.to_value();
     if let Some(obj) = value.as_object_mut() {
@@ -186,7 +194,7 @@ fn generate_json_schema(kind: MessageKind) -> String {
 }
 
 /// Foxglove's message types (their protobuf field numbers), as far as urs fills them.
-mod fox {
+pub(crate) mod fox {
     /// `google.protobuf.Timestamp`.
     #[derive(Clone, PartialEq, prost::Message)]
     pub struct Timestamp {
@@ -361,7 +369,7 @@ enum Level {
     Error = 4,
 }
 
-fn stamp(ns: u64) -> Option<fox::Timestamp> {
+pub(crate) fn stamp(ns: u64) -> Option<fox::Timestamp> {
     Some(fox::Timestamp {
         seconds: i64::try_from(ns / 1_000_000_000).unwrap_or(i64::MAX),
         // Below 10^9: always fits.
@@ -804,7 +812,11 @@ impl Viewables {
                     e.reason
                 ),
             ),
-            Inbound::Features(_) | Inbound::ViewRequest(_) | Inbound::NodeConfig(_) => {}
+            Inbound::Features(_)
+            | Inbound::ViewRequest(_)
+            | Inbound::NodeConfig(_)
+            | Inbound::BinMemory(_)
+            | Inbound::BinsEmptied(_) => {}
         }
         out
     }
@@ -840,6 +852,8 @@ fn json_of(message: &Inbound) -> Result<Vec<u8>, serde_json::Error> {
         Inbound::ViewRequest(m) => serde_json::to_vec(m),
         Inbound::ViewReply(m) => serde_json::to_vec(m),
         Inbound::NodeConfig(m) => serde_json::to_vec(m),
+        Inbound::BinMemory(m) => serde_json::to_vec(m),
+        Inbound::BinsEmptied(m) => serde_json::to_vec(m),
     }
 }
 
@@ -939,6 +953,7 @@ mod tests {
         let topics: Vec<_> = copies.iter().map(|c| c.topic.as_str()).collect();
         assert_eq!(topics, ["/urs/c1/manifest", "/urs/c1/scene", "/urs/c1/log"]);
         let d = Decision {
+            memory: None,
             session: "s1".into(),
             cell: "c1".into(),
             method: Method::SingleView,

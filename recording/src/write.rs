@@ -9,12 +9,16 @@ use std::path::{Path, PathBuf};
 
 use urs_protocol::{peek_header, schema_text, MessageKind, SCHEMA_ENCODING};
 
+use crate::frame_image;
 use crate::layout::{
-    channel_topic, envelope_into, ENVELOPE_DOC, KEYED_ENCODING, KEYED_RAW_ENCODING,
+    cell_of, channel_topic, envelope_into, ENVELOPE_DOC, KEYED_ENCODING, KEYED_RAW_ENCODING,
 };
 use crate::read::RecordedMessage;
-use crate::viewable::Viewables;
+use crate::viewable::{view_topic, ViewSchema, Viewables, PROTOBUF};
 use crate::RecordingError;
+
+/// Topic ending of a cell's camera channel (`/urs/<cell>/camera`).
+const CAMERA_SUFFIX: &str = "/camera";
 
 /// Messages a recorder could not write, by reason.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -210,6 +214,18 @@ impl McapSink {
         })
     }
 
+    /// The viewable copies' state (the recent manifests), taken: what the next file of a split
+    /// recording goes on with ([`Self::continue_viewables`]).
+    pub(crate) fn take_viewables(&mut self) -> Viewables {
+        std::mem::take(&mut self.viewables)
+    }
+
+    /// Goes on with the viewable copies' state of the file before, so that a decision just past a
+    /// split still colours the pick poses of a manifest recorded before it.
+    pub(crate) fn continue_viewables(&mut self, viewables: Viewables) {
+        self.viewables = viewables;
+    }
+
     /// Turns the viewable copies off (smaller files).
     pub fn without_viz(mut self) -> Self {
         self.options.viewable = false;
@@ -263,6 +279,12 @@ impl McapSink {
         }
         let metadata = if encoding == KEYED_ENCODING || encoding == KEYED_RAW_ENCODING {
             BTreeMap::from([("envelope".to_string(), ENVELOPE_DOC.to_string())])
+        } else if topic.ends_with(CAMERA_SUFFIX) && encoding == PROTOBUF {
+            // The cell's camera channel: its images are the urs frames (see `frame_image`).
+            BTreeMap::from([(
+                frame_image::CHANNEL_META.to_string(),
+                frame_image::CHANNEL_DOC.to_string(),
+            )])
         } else {
             BTreeMap::new()
         };
@@ -314,8 +336,10 @@ impl McapSink {
     }
 
     /// Writes one payload received on `key` on its kind's channel, in the envelope that keeps
-    /// the key (no viewable copy). Returns the kind, `None` for a payload that is not a urs
-    /// message (written on the cell's `unparsed` channel).
+    /// the key (no viewable copy); a frame whose key agrees with its body as the cell's camera
+    /// image that holds it whole ([`crate::frame_image`]: the image stored once). Returns the
+    /// kind, `None` for a payload that is not a urs message (written on the cell's `unparsed`
+    /// channel).
     pub fn write_keyed(
         &mut self,
         key: &str,
@@ -324,8 +348,26 @@ impl McapSink {
         publish_time_ns: u64,
     ) -> Result<Option<MessageKind>, RecordingError> {
         let kind = peek_header(payload).ok().map(|h| h.kind);
-        let topic = channel_topic(key, kind);
         let mut envelope = std::mem::take(&mut self.envelope);
+        if kind == Some(MessageKind::Frame)
+            && frame_image::encode(key, payload, &mut envelope).is_some()
+        {
+            // The frame once, as the cell's camera image that holds it whole.
+            let topic = view_topic(cell_of(key), "camera");
+            let schema = ViewSchema::CompressedImage;
+            let name = schema.name();
+            let written = self.write_raw(
+                &topic,
+                Some((&name, schema.encoding(), schema.data())),
+                schema.message_encoding(),
+                log_time_ns,
+                publish_time_ns,
+                &envelope,
+            );
+            self.envelope = envelope;
+            return written.map(|()| kind);
+        }
+        let topic = channel_topic(key, kind);
         if envelope_into(key, payload, &mut envelope).is_none() {
             self.envelope = envelope;
             return Err(RecordingError::KeyTooLong {
@@ -388,7 +430,8 @@ impl McapSink {
         publish_time_ns: u64,
     ) -> Result<Option<MessageKind>, RecordingError> {
         let kind = self.write_keyed(key, payload, log_time_ns, publish_time_ns)?;
-        if self.options.viewable && kind.is_some() {
+        // A frame is its own image (`write_keyed`): no copy, nothing decoded.
+        if self.options.viewable && kind.is_some() && kind != Some(MessageKind::Frame) {
             for v in self.viewables.copies_of_payload(key, payload, log_time_ns) {
                 let name = v.schema.name();
                 self.write_raw(

@@ -63,6 +63,7 @@ fn messages_read_back_with_their_schemas_and_viewable_copies() {
         .unwrap();
     assert_eq!(kind, Some(urs_protocol::MessageKind::Frame));
     let d = Decision {
+        memory: None,
         session: "s".into(),
         cell: "c".into(),
         method: Method::SingleView,
@@ -85,11 +86,17 @@ fn messages_read_back_with_their_schemas_and_viewable_copies() {
     sink.write(&dkey, &encode(&d).unwrap(), 12, 12).unwrap();
     assert_eq!(sink.write("other/key", b"not urs", 13, 13).unwrap(), None);
     let summary = sink.finish().unwrap();
-    // 2 frames + decision + the raw payload, on a channel per cell and kind.
+    // 2 frames + decision + the raw payload, on a channel per cell and kind; the frame its key
+    // agrees with is the cell's camera image (stored once, even without viewable copies).
     assert_eq!(summary.messages, 4);
     assert_eq!(
         summary.per_channel.keys().collect::<Vec<_>>(),
-        ["urs/_/unparsed", "urs/c/Decision", "urs/c/Frame"]
+        [
+            "/urs/c/camera",
+            "urs/_/unparsed",
+            "urs/c/Decision",
+            "urs/c/Frame"
+        ]
     );
 
     let rec = Recording::open(&path).unwrap();
@@ -108,13 +115,16 @@ fn messages_read_back_with_their_schemas_and_viewable_copies() {
     assert_eq!(
         topics,
         [
-            (frame_key("c", "s", 0).as_str(), "urs/c/Frame"),
+            (frame_key("c", "s", 0).as_str(), "/urs/c/camera"),
             (frame_key("c", "s", 7).as_str(), "urs/c/Frame"),
             (dkey.as_str(), "urs/c/Decision"),
             ("other/key", "urs/_/unparsed"),
         ]
     );
     assert_eq!(rec.messages[0].schema.as_deref(), Some("urs.Frame"));
+    // Both frames come back bit for bit, whichever way they were stored.
+    assert_eq!(rec.messages[0].data, encode(&f).unwrap());
+    assert_eq!(rec.messages[1].data, encode(&f).unwrap());
     assert_eq!(rec.urs_messages().count(), 3, "two frames and the decision");
     let decoded: Vec<_> = rec.decoded().collect();
     assert!(matches!(decoded[0].1, Ok((_, Inbound::Frame(_)))));

@@ -21,7 +21,6 @@ use std::collections::{BTreeMap, BTreeSet};
 
 use urs_arm::{Joints, Planner};
 use urs_protocol::{encode, ArmCommand, ArmState, ArmStatus, Inbound, Key};
-use urs_recording::Recording;
 
 use crate::configs::ARM_ROLE;
 
@@ -47,29 +46,88 @@ pub(crate) struct Timeline {
 }
 
 impl Timeline {
-    /// The arm events of a recording (through `decode_keyed`, as everything else).
-    pub(crate) fn of(rec: &Recording) -> Self {
-        let mut t = Self::default();
-        for (_, decoded) in rec.decoded() {
-            let Ok((key, message)) = decoded else {
-                continue;
-            };
-            match (key, message) {
-                (Key::ArmCommand { arm, .. }, Inbound::ArmCommand(c)) => {
-                    t.arms.entry(arm).or_default().push(Event::Command(c));
-                }
-                (Key::ArmStatus { arm, .. }, Inbound::ArmStatus(s)) => {
-                    t.arms.entry(arm).or_default().push(Event::Status(s));
-                }
-                (_, Inbound::NodeConfig(c)) if c.role == ARM_ROLE => {
-                    t.arms.entry(c.id).or_default().push(Event::Bridge {
+    /// Adds a message, if it is an arm event (decoded through `decode_keyed`, as everything
+    /// else).
+    pub(crate) fn push(&mut self, key: &Key, message: &Inbound) {
+        match (key, message) {
+            (Key::ArmCommand { arm, .. }, Inbound::ArmCommand(c)) => {
+                self.arms
+                    .entry(arm.clone())
+                    .or_default()
+                    .push(Event::Command(c.clone()));
+            }
+            (Key::ArmStatus { arm, .. }, Inbound::ArmStatus(s)) => {
+                self.arms
+                    .entry(arm.clone())
+                    .or_default()
+                    .push(Event::Status(s.clone()));
+            }
+            (_, Inbound::NodeConfig(c)) if c.role == ARM_ROLE => {
+                self.arms
+                    .entry(c.id.clone())
+                    .or_default()
+                    .push(Event::Bridge {
                         started_ns: c.started_ns,
                     });
-                }
-                _ => {}
             }
+            _ => {}
         }
-        t
+    }
+
+    /// Forgets the events no session still to be checked can need, keeping the memory of a long
+    /// recording bounded: of each arm's events before the first one of a session for which
+    /// `open` holds, only the bridge starts, the last command and the last status are kept
+    /// (what [`check_session`] looks back at: the joints a command may have started from, the
+    /// bridges known before a re-send), in order. A session not yet begun has all its events
+    /// after the cut.
+    pub(crate) fn trim(&mut self, open: impl Fn(&str) -> bool) {
+        for events in self.arms.values_mut() {
+            let cut = events
+                .iter()
+                .position(|e| match e {
+                    Event::Command(c) => open(&c.session),
+                    Event::Status(s) => open(&s.session),
+                    Event::Bridge { .. } => false,
+                })
+                .unwrap_or(events.len());
+            let last_command = events[..cut]
+                .iter()
+                .rposition(|e| matches!(e, Event::Command(_)));
+            let last_status = events[..cut]
+                .iter()
+                .rposition(|e| matches!(e, Event::Status(_)));
+            let kept_before = events[..cut]
+                .iter()
+                .enumerate()
+                .filter(|(i, e)| {
+                    matches!(e, Event::Bridge { .. })
+                        || Some(*i) == last_command
+                        || Some(*i) == last_status
+                })
+                .count();
+            if kept_before == cut {
+                continue;
+            }
+            let rest = events.split_off(cut);
+            let mut kept: Vec<Event> = std::mem::take(events)
+                .into_iter()
+                .enumerate()
+                .filter(|(i, e)| {
+                    matches!(e, Event::Bridge { .. })
+                        || Some(*i) == last_command
+                        || Some(*i) == last_status
+                })
+                .map(|(_, e)| e)
+                .collect();
+            kept.extend(rest);
+            *events = kept;
+        }
+    }
+
+    /// Events held, over every arm.
+    #[cfg(test)]
+    pub(crate) fn len(&self) -> usize {
+        self.arms.values().map(Vec::len).sum()
     }
 }
 
@@ -469,6 +527,70 @@ mod tests {
             .plan(&pose(0.5, 0.1, 0.0), &pose(0.25, -0.4, 0.1), &p.home())
             .unwrap();
         m.final_joints().unwrap()
+    }
+
+    #[test]
+    fn trimming_the_timeline_keeps_what_a_later_session_is_checked_with() {
+        let p = Planner::default();
+        let renamed = |events: Vec<Event>, sid: &str| -> Vec<Event> {
+            events
+                .into_iter()
+                .map(|e| match e {
+                    Event::Command(c) => Event::Command(ArmCommand {
+                        session: sid.into(),
+                        ..c
+                    }),
+                    Event::Status(s) => Event::Status(ArmStatus {
+                        session: sid.into(),
+                        ..s
+                    }),
+                    e => e,
+                })
+                .collect()
+        };
+        // Session a, a bridge start, then session s without its started statuses: its first
+        // command starts where a ended (the previous command's end, a's last status).
+        let mut timeline = Timeline::default();
+        let first = renamed(session_from(&p, away(&p)), "a");
+        let a_end = first.iter().rev().find_map(|e| match e {
+            Event::Status(s) => Some(s.joints),
+            _ => None,
+        });
+        let mut events = first;
+        events.push(Event::Bridge { started_ns: 7 });
+        events.extend(
+            session_from(&p, a_end.unwrap())
+                .into_iter()
+                .filter(|e| !matches!(e, Event::Status(s) if s.state == ArmState::Started)),
+        );
+        timeline.arms.insert("arm0".into(), events.clone());
+        let whole = check_session(&events, "s", &p, Some(&templates()), false);
+        assert!(whole.divergences.is_empty(), "{:?}", whole.divergences);
+        let before = timeline.len();
+        timeline.trim(|sid| sid == "s");
+        let trimmed = &timeline.arms["arm0"];
+        // a's 10 events become its last command and last status; the bridge start stays.
+        assert_eq!(before - timeline.len(), 8);
+        let c = check_session(trimmed, "s", &p, Some(&templates()), false);
+        assert_eq!(
+            (
+                c.compared,
+                c.replanned,
+                &c.divergences,
+                &c.incomplete,
+                &c.notes
+            ),
+            (
+                whole.compared,
+                whole.replanned,
+                &whole.divergences,
+                &whole.incomplete,
+                &whole.notes
+            )
+        );
+        // Nothing open: only what a later session could look back at is left.
+        timeline.trim(|_| false);
+        assert_eq!(timeline.len(), 3);
     }
 
     #[test]

@@ -7,10 +7,10 @@ use std::collections::BTreeMap;
 use serde::Serialize;
 use urs_arm::ArmConfig;
 use urs_embed::{EmbedConfig, WorkerEmbedding};
-use urs_protocol::{Inbound, NodeConfig};
-use urs_recording::Recording;
+use urs_protocol::NodeConfig;
 
-use crate::verify::{recorded_feature_space, VerifyError};
+use crate::scan::Source;
+use crate::verify::VerifyError;
 
 /// Role of the arm-bridge's published configuration.
 pub(crate) const ARM_ROLE: &str = "arm-bridge";
@@ -63,18 +63,26 @@ pub(crate) struct RecordedConfigs {
     pub(crate) arms: BTreeMap<String, Vec<RecordedArm>>,
 }
 
-pub(crate) fn recorded_configs(rec: &Recording) -> Result<RecordedConfigs, VerifyError> {
+#[cfg(test)]
+pub(crate) fn recorded_configs<S: Source + ?Sized>(
+    rec: &S,
+) -> Result<RecordedConfigs, VerifyError> {
+    configs_from(rec.scan().configs.iter())
+}
+
+/// The configurations of node configuration messages (with their log times), in recording
+/// order.
+pub(crate) fn configs_from<'a>(
+    messages: impl Iterator<Item = &'a (u64, NodeConfig)>,
+) -> Result<RecordedConfigs, VerifyError> {
     let mut out = RecordedConfigs::default();
-    for (m, decoded) in rec.decoded() {
-        let Ok((_, Inbound::NodeConfig(c))) = decoded else {
-            continue;
-        };
+    for (at_ns, c) in messages {
         let NodeConfig {
             role,
             id,
             config_json,
             ..
-        } = c;
+        } = c.clone();
         match role.as_str() {
             ARM_ROLE => {
                 let config: ArmConfig = serde_json::from_str(&config_json).map_err(|source| {
@@ -88,7 +96,7 @@ pub(crate) fn recorded_configs(rec: &Recording) -> Result<RecordedConfigs, Verif
                 // may be recorded twice.
                 if !list.iter().any(|a| a.node == id && a.config == config) {
                     list.push(RecordedArm {
-                        at_ns: m.log_time_ns,
+                        at_ns: *at_ns,
                         node: id,
                         config,
                     });
@@ -166,8 +174,11 @@ pub(crate) fn arm_config_for(
 /// inference workers published (the first one), or, for a recording without one, the default
 /// configuration in the feature space its features name (default model and recipe when it holds
 /// no features). Load it with `Embedder::from_config`.
-pub fn embedding_for(rec: &Recording) -> Result<(EmbedConfig, ConfigUsed), VerifyError> {
-    let configs = recorded_configs(rec)?;
+pub fn embedding_for<S: Source + ?Sized>(
+    rec: &S,
+) -> Result<(EmbedConfig, ConfigUsed), VerifyError> {
+    let scan = rec.scan();
+    let configs = configs_from(scan.configs.iter())?;
     if let Some((worker, e)) = configs.workers.first() {
         return Ok((
             e.embed.clone(),
@@ -177,7 +188,7 @@ pub fn embedding_for(rec: &Recording) -> Result<(EmbedConfig, ConfigUsed), Verif
             },
         ));
     }
-    let config = match recorded_feature_space(rec) {
+    let config = match scan.feature_space() {
         Some(space) => EmbedConfig::from_feature_space(&space)
             .ok_or(VerifyError::UnknownFeatureSpace(space))?,
         None => EmbedConfig::default(),
@@ -195,9 +206,10 @@ mod tests {
     use std::path::Path;
 
     use urs_protocol::{encode, Key, NodeConfig, Pose};
-    use urs_recording::McapSink;
+    use urs_recording::{McapSink, Recording};
 
     use super::*;
+    use crate::verify::recorded_feature_space;
 
     fn node_config(role: &str, id: &str, json: String) -> (String, Vec<u8>) {
         let c = NodeConfig {

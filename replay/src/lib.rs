@@ -6,13 +6,16 @@
 mod arm_check;
 pub mod configs;
 pub mod info;
+pub mod memory;
 pub mod replay;
+pub mod scan;
 mod stream;
 mod verdict;
 pub mod verify;
 
 pub use info::{info, info_file, Info, InfoBuilder};
 pub use replay::{replay, replay_file, BadRate, Rate, ReplayError, ReplayOptions, ReplayReport};
+pub use scan::{Scanned, Source, Span};
 pub use verify::{
     embedding_for, joinable, recorded_feature_space, verify, verify_joined, ConfigUsed,
     EmbeddingUsed, Outcome, SessionVerdict, Verdict, VerifyError, VerifyOptions,

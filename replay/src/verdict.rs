@@ -51,6 +51,8 @@ pub struct Verdict {
     pub embedding: EmbeddingUsed,
     /// Per session.
     pub sessions: Vec<SessionVerdict>,
+    /// The bin memory's versions: how many were re-computed and matched, and what differs.
+    pub memory: crate::memory::MemoryReport,
 }
 
 /// The outcome of a session, or of a whole verification (the worst of its sessions).
@@ -92,11 +94,17 @@ impl SessionVerdict {
 impl Verdict {
     /// The worst outcome of the sessions (identical for a recording without any).
     pub fn outcome(&self) -> Outcome {
+        let memory = if self.memory.divergences.is_empty() {
+            Outcome::Identical
+        } else {
+            Outcome::Diverged
+        };
         self.sessions
             .iter()
             .map(SessionVerdict::outcome)
             .max()
             .unwrap_or(Outcome::Identical)
+            .max(memory)
     }
 
     /// Whether everything matched and every session is whole.
@@ -166,6 +174,18 @@ pub fn print(v: &Verdict) {
             println!("  missing: {m}");
         }
         for d in &s.divergences {
+            println!("  - {d}");
+        }
+    }
+    if v.memory.versions > 0 {
+        println!(
+            "{}: bin memory: {} versions recorded, {} re-computed and identical",
+            v.path, v.memory.versions, v.memory.chain_checked
+        );
+        if let Some(n) = &v.memory.chain_note {
+            println!("  note: {n}");
+        }
+        for d in &v.memory.divergences {
             println!("  - {d}");
         }
     }

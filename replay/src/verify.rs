@@ -24,6 +24,12 @@
 //! A recording without configurations (made before nodes published them) falls back to the
 //! defaults, with the feature space its features name. The [`Verdict`] says which was used.
 //!
+//! In bounded memory: a recording is read twice, streaming (`verify_sources`). The first pass
+//! ([`crate::Scanned`]) finds the configurations and where each session's messages begin and
+//! end; the second holds a session from its first message to its last, checks it there
+//! (`check_one`) and lets it go, so memory holds the sessions under way (and the embedder),
+//! not the file. The verdicts, and their order, are those of reading the file whole.
+//!
 //! Nothing here reads a clock or depends on arrival order: views are processed in (object, view)
 //! order, MVEC draws come from the manifest's seed, and the time fields of the outputs are copied
 //! from inputs (capture time), never read.
@@ -35,11 +41,12 @@ use urs_protocol::{
     encode, ArmCommand, Decision, Features, Frame, FrameRejected, Inbound, Key, SessionError,
     SessionManifest, ViewRef,
 };
-use urs_recording::Recording;
+use urs_recording::RecordingError;
 
 use crate::arm_check::{self, Timeline};
-use crate::configs::{arm_config_for, non_default, recorded_configs, RecordedConfigs, WORKER_ROLE};
+use crate::configs::{arm_config_for, configs_from, non_default, RecordedConfigs, WORKER_ROLE};
 pub use crate::configs::{embedding_for, ConfigUsed};
+use crate::scan::{Source, Span};
 pub use crate::stream::{joinable, verify_joined};
 pub use crate::verdict::{print, EmbeddingUsed, Outcome, SessionVerdict, Verdict};
 
@@ -93,6 +100,10 @@ pub enum VerifyError {
     /// The features name a feature space whose recipe is unknown here.
     #[error("unknown feature space {0:?} in the recording")]
     UnknownFeatureSpace(String),
+    /// The recording could not be read again for the second pass (changed or damaged since it
+    /// was scanned).
+    #[error(transparent)]
+    Read(#[from] RecordingError),
 }
 
 #[derive(Debug, Default)]
@@ -109,72 +120,65 @@ struct Recorded {
     errors: Vec<SessionError>,
 }
 
-/// The recording's sessions: every urs message through `decode_keyed` (a message its key
-/// disowns is left out, as every node leaves it out).
-fn group(rec: &Recording) -> BTreeMap<String, Recorded> {
-    let mut sessions: BTreeMap<String, Recorded> = BTreeMap::new();
-    for (m, decoded) in rec.decoded() {
-        let Ok((key, message)) = decoded else {
-            continue;
-        };
-        match (key, message) {
-            (Key::Manifest { cell, session }, Inbound::Manifest(man)) => {
-                let s = sessions.entry(session).or_default();
-                s.cell = cell;
-                s.manifest.get_or_insert(man);
-            }
-            (Key::Frame { session, .. }, Inbound::Frame(f)) => {
-                // A re-dispatched frame is recorded once per dispatch, with the same bytes.
-                let view = ViewRef {
-                    object: f.object,
-                    view: f.view,
-                };
-                sessions
-                    .entry(session)
-                    .or_default()
-                    .frames
-                    .entry(view)
-                    .or_insert(f);
-            }
-            (Key::Features { session, .. }, Inbound::Features(f)) => {
-                let view = ViewRef {
-                    object: f.object,
-                    view: f.view,
-                };
-                sessions
-                    .entry(session)
-                    .or_default()
-                    .features
-                    .entry(view)
-                    .or_insert(f);
-            }
-            (Key::FrameRejected { session, .. }, Inbound::Rejected(r)) => {
-                let view = ViewRef {
-                    object: r.object,
-                    view: r.view,
-                };
-                sessions
-                    .entry(session)
-                    .or_default()
-                    .rejected
-                    .entry(view)
-                    .or_insert(r);
-            }
-            (Key::Decision { session, .. }, Inbound::Decision(d)) => {
-                sessions.entry(session).or_default().decisions.push(d);
-            }
-            (Key::SessionError { session, .. }, Inbound::SessionError(e)) => {
-                sessions.entry(session).or_default().errors.push(e);
-            }
-            (Key::ArmCommand { .. }, Inbound::ArmCommand(c)) => {
-                let s = sessions.entry(c.session.clone()).or_default();
-                s.first_command_ns.get_or_insert(m.log_time_ns);
-                s.commands.push(c);
-            }
-            _ => {}
+/// Adds a urs message (through `decode_keyed`: a message its key disowns is left out, as every
+/// node leaves it out) to the session it belongs to.
+fn add(sessions: &mut BTreeMap<String, Recorded>, log_time_ns: u64, key: Key, message: Inbound) {
+    match (key, message) {
+        (Key::Manifest { cell, session }, Inbound::Manifest(man)) => {
+            let s = sessions.entry(session).or_default();
+            s.cell = cell;
+            s.manifest.get_or_insert(man);
         }
+        (Key::Frame { session, .. }, Inbound::Frame(f)) => {
+            // A re-dispatched frame is recorded once per dispatch, with the same bytes.
+            let view = ViewRef {
+                object: f.object,
+                view: f.view,
+            };
+            sessions
+                .entry(session)
+                .or_default()
+                .frames
+                .entry(view)
+                .or_insert(f);
+        }
+        (Key::Features { session, .. }, Inbound::Features(f)) => {
+            let view = ViewRef {
+                object: f.object,
+                view: f.view,
+            };
+            sessions
+                .entry(session)
+                .or_default()
+                .features
+                .entry(view)
+                .or_insert(f);
+        }
+        (Key::FrameRejected { session, .. }, Inbound::Rejected(r)) => {
+            let view = ViewRef {
+                object: r.object,
+                view: r.view,
+            };
+            sessions
+                .entry(session)
+                .or_default()
+                .rejected
+                .entry(view)
+                .or_insert(r);
+        }
+        (Key::Decision { session, .. }, Inbound::Decision(d)) => {
+            sessions.entry(session).or_default().decisions.push(d);
+        }
+        (Key::SessionError { session, .. }, Inbound::SessionError(e)) => {
+            sessions.entry(session).or_default().errors.push(e);
+        }
+        (Key::ArmCommand { .. }, Inbound::ArmCommand(c)) => {
+            let s = sessions.entry(c.session.clone()).or_default();
+            s.first_command_ns.get_or_insert(log_time_ns);
+            s.commands.push(c);
+        }
+        _ => {}
     }
-    sessions
 }
 
 fn diff_decisions(recorded: &Decision, fresh: &Decision) -> Vec<String> {
@@ -230,23 +234,44 @@ fn diff_decisions(recorded: &Decision, fresh: &Decision) -> Vec<String> {
 }
 
 /// The feature space (model id and recipe, see `urs_embed::Recipe`) of the first features in a
-/// recording, if it holds any.
-pub fn recorded_feature_space(rec: &Recording) -> Option<String> {
-    group(rec)
-        .into_values()
-        .find_map(|r| r.features.values().next().map(|f| f.model_id.clone()))
+/// recording (of its first session, by id, that holds any), if it holds any.
+pub fn recorded_feature_space<S: Source + ?Sized>(rec: &S) -> Option<String> {
+    rec.scan().feature_space()
 }
 
-/// Verifies a recording with a loaded embedder (whose feature space must be the recording's: see
-/// [`embedding_for`]); arms are re-planned with their recorded configurations.
-pub fn verify(
-    rec: &Recording,
+/// Verifies a recording (a [`urs_recording::Recording`] in memory, or a file
+/// [`crate::Scanned`] and streamed) with a loaded embedder (whose feature space must be the
+/// recording's: see [`embedding_for`]); arms are re-planned with their recorded configurations.
+pub fn verify<S: Source>(
+    rec: &S,
     embedder: &mut Embedder,
     opts: &VerifyOptions,
 ) -> Result<Verdict, VerifyError> {
+    verify_sources(&[rec as &dyn Source], embedder, opts)
+}
+
+/// What every session's check shares.
+struct Context<'a> {
+    local_sha: &'a str,
+    local_space: &'a str,
+    configs: &'a RecordedConfigs,
+}
+
+/// Verifies recordings that follow each other as one stream, in two passes: the first (each
+/// source's [`crate::Scanned`]) says where each session's messages begin and end; the second
+/// streams the messages, holds each session from its first message to its last, and checks it
+/// there ([`check_one`]), so that memory holds the sessions under way, not the file. The arm
+/// timeline is trimmed as sessions end ([`Timeline::trim`]). Verdicts come in the order the
+/// sessions reached the arm (the others after them, by id), as if the whole file were read.
+pub(crate) fn verify_sources(
+    sources: &[&dyn Source],
+    embedder: &mut Embedder,
+    opts: &VerifyOptions,
+) -> Result<Verdict, VerifyError> {
+    let scans: Vec<_> = sources.iter().map(|s| s.scan()).collect();
     let local_sha = embedder.model().spec.sha256.clone();
     let local_space = embedder.feature_space();
-    let configs = recorded_configs(rec)?;
+    let configs = configs_from(scans.iter().flat_map(|s| s.configs.iter()))?;
     for (worker, e) in &configs.workers {
         if e.model_id != local_space || e.model_sha256 != local_sha {
             return Err(VerifyError::ModelMismatch {
@@ -267,199 +292,288 @@ pub fn verify(
                 .unwrap_or_default(),
         },
     };
+    let mut memory = crate::memory::MemoryTrack::new(crate::memory::recorded_new_kind_distance(
+        scans.iter().flat_map(|s| s.configs.iter()),
+    ));
     let mut verdict = Verdict {
-        path: rec.path.display().to_string(),
+        path: scans
+            .first()
+            .map(|s| s.path.display().to_string())
+            .unwrap_or_default(),
         embedding: EmbeddingUsed {
             feature_space: local_space.clone(),
             model_sha256: local_sha.clone(),
             config: embed_used,
         },
         sessions: Vec::new(),
+        memory: Default::default(),
     };
-    // Sessions in the order they reached the arm (the others after them, by id). Each command is
-    // re-planned from the joints the recording shows the arm started it at, whatever the order.
-    let timeline = Timeline::of(rec);
-    let mut sessions: Vec<(String, Recorded)> = group(rec).into_iter().collect();
-    sessions.sort_by_key(|(_, r)| r.first_command_ns.unwrap_or(u64::MAX));
-    for (sid, r) in sessions {
-        let mut v = SessionVerdict {
-            session: sid.clone(),
-            ..SessionVerdict::default()
-        };
-        let Some(manifest) = &r.manifest else {
-            // Published before this recording began (or lost): what is there is still checked.
-            v.incomplete.push(
-                "no manifest recorded (published before the recording began, or lost)".into(),
-            );
-            let failed = r.errors.iter().any(|e| e.stage == "arm-bridge");
-            check_arm(&mut v, &r, None, failed, &configs, &timeline);
-            verdict.sessions.push(v);
-            continue;
-        };
-        if let Some(f) = r.features.values().next() {
-            if f.model_sha256 != local_sha || f.model_id != local_space {
-                return Err(VerifyError::ModelMismatch {
-                    recorded: format!("{} ({})", f.model_id, f.model_sha256),
-                    local: format!("{local_space} ({local_sha})"),
+    // Where each session lies in the joined stream, and which end at each message.
+    let mut spans: BTreeMap<String, Span> = BTreeMap::new();
+    let mut offset = 0u64;
+    for scan in &scans {
+        for (sid, span) in scan.sessions() {
+            let at = Span {
+                first: offset + span.first,
+                last: offset + span.last,
+            };
+            spans
+                .entry(sid.clone())
+                .and_modify(|s| s.last = at.last)
+                .or_insert(at);
+        }
+        offset += scan.message_count;
+    }
+    let mut ending: BTreeMap<u64, Vec<&str>> = BTreeMap::new();
+    for (sid, span) in &spans {
+        ending.entry(span.last).or_default().push(sid);
+    }
+    drop(scans);
+    let ctx = Context {
+        local_sha: &local_sha,
+        local_space: &local_space,
+        configs: &configs,
+    };
+    let mut open: BTreeMap<String, Recorded> = BTreeMap::new();
+    let mut timeline = Timeline::default();
+    let mut checked: Vec<(Option<u64>, String, SessionVerdict)> = Vec::new();
+    let mut at = 0u64;
+    for source in sources {
+        for m in source.messages()? {
+            let m = m?;
+            if m.is_urs() {
+                if let Ok((key, message)) = m.decode() {
+                    memory.observe(&message);
+                    timeline.push(&key, &message);
+                    add(&mut open, m.log_time_ns, key, message);
+                }
+            }
+            if let Some(ended) = ending.remove(&at) {
+                for sid in ended {
+                    if let Some(r) = open.remove(sid) {
+                        let first_command_ns = r.first_command_ns;
+                        let v = check_one(sid, r, embedder, opts, &ctx, &timeline, &mut memory)?;
+                        checked.push((first_command_ns, sid.to_string(), v));
+                    }
+                }
+                timeline.trim(|s| {
+                    spans
+                        .get(s)
+                        .is_some_and(|sp| sp.first <= at && at < sp.last)
                 });
             }
+            at += 1;
         }
-
-        // Fresh inference on the recorded frames, in (object, view) order.
-        let views: Vec<(&ViewRef, &Frame)> = r.frames.iter().collect();
-        let mut fresh: BTreeMap<ViewRef, Features> = BTreeMap::new();
-        for chunk in views.chunks(opts.batch.max(1)) {
-            let images: Vec<EmbedInput<'_>> = chunk
-                .iter()
-                .map(|(_, f)| EmbedInput {
-                    data: f.data.as_slice(),
-                    encoding: f.encoding,
-                    roi: f.roi,
-                })
-                .collect();
-            for ((view, frame), result) in chunk.iter().zip(embedder.embed(&images)) {
-                v.frames += 1;
-                match (result, r.features.get(view)) {
-                    (Ok(values), recorded) => {
-                        if let Some(rf) = recorded {
-                            if rf.values.len() != values.len() {
-                                v.divergences.push(format!(
-                                    "features {}/{}: recorded dim {}, replayed {}",
-                                    view.object,
-                                    view.view,
-                                    rf.values.len(),
-                                    values.len()
-                                ));
-                            } else {
-                                let d = rf
-                                    .values
-                                    .iter()
-                                    .zip(&values)
-                                    .map(|(a, b)| (a - b).abs())
-                                    .fold(0.0f32, f32::max);
-                                v.max_feature_diff = v.max_feature_diff.max(d);
-                                if d > opts.tolerance {
-                                    v.divergences.push(format!(
-                                        "features {}/{}: max abs difference {d:e} > tolerance {:e}",
-                                        view.object, view.view, opts.tolerance
-                                    ));
-                                }
-                            }
-                        } else if r.rejected.contains_key(view) {
-                            v.divergences.push(format!(
-                                "frame {}/{}: rejected in the recording, embedded by the replay",
-                                view.object, view.view
-                            ));
-                        }
-                        fresh.insert(
-                            **view,
-                            Features {
-                                session: sid.clone(),
-                                object: view.object,
-                                view: view.view,
-                                model_id: local_space.clone(),
-                                model_sha256: local_sha.clone(),
-                                dim: values.len() as u32,
-                                values,
-                                worker: "verify".into(),
-                                capture_ns: frame.capture_ns,
-                                compute_us: 0,
-                            },
-                        );
-                    }
-                    (Err(e), Some(_)) => v.divergences.push(format!(
-                        "frame {}/{}: features in the recording, but the replay rejects it: {e}",
-                        view.object, view.view
-                    )),
-                    (Err(_), None) => {}
-                }
-            }
-        }
-
-        // Fresh decision, when the recording holds what consensus decided on.
-        // A consensus that restarts while the session is still served decides it again, by
-        // design (an arm-bridge may have missed the first); only the same bytes are harmless.
-        if r.decisions.len() > 1 {
-            if r.decisions.iter().all(|d| *d == r.decisions[0]) {
-                v.notes.push(format!(
-                    "decided {} times, every decision the same (a consensus restarted)",
-                    r.decisions.len()
-                ));
-            } else {
-                v.divergences.push(format!(
-                    "the session was decided {} times, and the decisions differ",
-                    r.decisions.len()
-                ));
-            }
-        }
-        let arm_failed = r.errors.iter().any(|e| e.stage == "arm-bridge");
-        let recorded = r.decisions.first();
-        if recorded.is_none() {
-            for e in &r.errors {
-                v.notes.push(format!(
-                    "failed in the recording ({}: {:?}: {})",
-                    e.stage, e.code, e.reason
-                ));
-            }
-            if r.errors.is_empty() {
-                v.incomplete
-                    .push("no decision and no error recorded".into());
-            }
-        }
-        // Consensus decided on the views whose features it had (rejected ones were left out).
-        fresh.retain(|view, _| r.features.contains_key(view));
-        let without_frames = r
-            .features
-            .keys()
-            .filter(|view| !r.frames.contains_key(view))
-            .count();
-        if without_frames > 0 {
-            v.incomplete.push(format!(
-                "{without_frames} of {} recorded features without their frame",
-                r.features.len()
-            ));
-        }
-        let features_missing = recorded
-            .map(|d| (d.features_used as usize).saturating_sub(r.features.len()))
-            .unwrap_or(0);
-        if let Some(d) = recorded.filter(|_| features_missing > 0) {
-            v.incomplete.push(format!(
-                "{} of the {} features decided on recorded",
-                r.features.len(),
-                d.features_used
-            ));
-        }
-        // The decision the arm plans from: the replayed one, or the recorded one when the replay
-        // cannot be compared (inputs missing).
-        let decision = if without_frames == 0 && features_missing == 0 {
-            match urs_decide::decide(manifest, &fresh) {
-                Ok(d) => Some(d),
-                Err(e) => {
-                    if recorded.is_some() {
-                        v.divergences.push(format!("the replay cannot decide: {e}"));
-                    }
-                    None
-                }
-            }
-        } else {
-            recorded.cloned()
-        };
-        if let (Some(recorded), Some(decision)) = (recorded, &decision) {
-            if without_frames == 0 && features_missing == 0 {
-                v.decision_compared = true;
-                let same = matches!((encode(recorded), encode(decision)), (Ok(a), Ok(b)) if a == b);
-                if !same {
-                    for d in diff_decisions(recorded, decision) {
-                        v.divergences.push(format!("decision: {d}"));
-                    }
-                }
-            }
-        }
-        let expected = decision.as_ref().map(|d| (d, manifest));
-        check_arm(&mut v, &r, expected, arm_failed, &configs, &timeline);
-        verdict.sessions.push(v);
     }
+    // Sessions the first pass did not see end (the file grew between the passes).
+    for (sid, r) in std::mem::take(&mut open) {
+        let first_command_ns = r.first_command_ns;
+        let v = check_one(&sid, r, embedder, opts, &ctx, &timeline, &mut memory)?;
+        checked.push((first_command_ns, sid, v));
+    }
+    // Sessions in the order they reached the arm (the others after them, by id). Each command
+    // was re-planned from the joints the recording shows the arm started it at, whatever the
+    // order.
+    checked.sort_by(|a, b| (a.0.unwrap_or(u64::MAX), &a.1).cmp(&(b.0.unwrap_or(u64::MAX), &b.1)));
+    verdict.sessions = checked.into_iter().map(|(_, _, v)| v).collect();
+    verdict.memory = memory.finish();
     Ok(verdict)
+}
+
+/// Checks one session, whole (its last message read): fresh features from its frames, the
+/// decision from them, the arm's commands from the decision (see `check_arm`).
+fn check_one(
+    sid: &str,
+    r: Recorded,
+    embedder: &mut Embedder,
+    opts: &VerifyOptions,
+    ctx: &Context<'_>,
+    timeline: &Timeline,
+    memory: &mut crate::memory::MemoryTrack,
+) -> Result<SessionVerdict, VerifyError> {
+    let mut v = SessionVerdict {
+        session: sid.to_string(),
+        ..SessionVerdict::default()
+    };
+    let Some(manifest) = &r.manifest else {
+        // Published before this recording began (or lost): what is there is still checked.
+        v.incomplete
+            .push("no manifest recorded (published before the recording began, or lost)".into());
+        let failed = r.errors.iter().any(|e| e.stage == "arm-bridge");
+        check_arm(&mut v, &r, None, failed, ctx.configs, timeline);
+        return Ok(v);
+    };
+    if let Some(f) = r.features.values().next() {
+        if f.model_sha256 != ctx.local_sha || f.model_id != ctx.local_space {
+            return Err(VerifyError::ModelMismatch {
+                recorded: format!("{} ({})", f.model_id, f.model_sha256),
+                local: format!("{} ({})", ctx.local_space, ctx.local_sha),
+            });
+        }
+    }
+
+    // Fresh inference on the recorded frames, in (object, view) order.
+    let views: Vec<(&ViewRef, &Frame)> = r.frames.iter().collect();
+    let mut fresh: BTreeMap<ViewRef, Features> = BTreeMap::new();
+    for chunk in views.chunks(opts.batch.max(1)) {
+        let images: Vec<EmbedInput<'_>> = chunk
+            .iter()
+            .map(|(_, f)| EmbedInput {
+                data: f.data.as_slice(),
+                encoding: f.encoding,
+                roi: f.roi,
+            })
+            .collect();
+        for ((view, frame), result) in chunk.iter().zip(embedder.embed(&images)) {
+            v.frames += 1;
+            match (result, r.features.get(view)) {
+                (Ok(values), recorded) => {
+                    if let Some(rf) = recorded {
+                        if rf.values.len() != values.len() {
+                            v.divergences.push(format!(
+                                "features {}/{}: recorded dim {}, replayed {}",
+                                view.object,
+                                view.view,
+                                rf.values.len(),
+                                values.len()
+                            ));
+                        } else {
+                            let d = rf
+                                .values
+                                .iter()
+                                .zip(&values)
+                                .map(|(a, b)| (a - b).abs())
+                                .fold(0.0f32, f32::max);
+                            v.max_feature_diff = v.max_feature_diff.max(d);
+                            if d > opts.tolerance {
+                                v.divergences.push(format!(
+                                    "features {}/{}: max abs difference {d:e} > tolerance {:e}",
+                                    view.object, view.view, opts.tolerance
+                                ));
+                            }
+                        }
+                    } else if r.rejected.contains_key(view) {
+                        v.divergences.push(format!(
+                            "frame {}/{}: rejected in the recording, embedded by the replay",
+                            view.object, view.view
+                        ));
+                    }
+                    fresh.insert(
+                        **view,
+                        Features {
+                            session: sid.to_string(),
+                            object: view.object,
+                            view: view.view,
+                            model_id: ctx.local_space.to_string(),
+                            model_sha256: ctx.local_sha.to_string(),
+                            dim: values.len() as u32,
+                            values,
+                            worker: "verify".into(),
+                            capture_ns: frame.capture_ns,
+                            compute_us: 0,
+                        },
+                    );
+                }
+                (Err(e), Some(_)) => v.divergences.push(format!(
+                    "frame {}/{}: features in the recording, but the replay rejects it: {e}",
+                    view.object, view.view
+                )),
+                (Err(_), None) => {}
+            }
+        }
+    }
+
+    // Fresh decision, when the recording holds what consensus decided on.
+    // A consensus that restarts while the session is still served decides it again, by
+    // design (an arm-bridge may have missed the first); only the same bytes are harmless.
+    if r.decisions.len() > 1 {
+        if r.decisions.iter().all(|d| *d == r.decisions[0]) {
+            v.notes.push(format!(
+                "decided {} times, every decision the same (a consensus restarted)",
+                r.decisions.len()
+            ));
+        } else {
+            v.divergences.push(format!(
+                "the session was decided {} times, and the decisions differ",
+                r.decisions.len()
+            ));
+        }
+    }
+    let arm_failed = r.errors.iter().any(|e| e.stage == "arm-bridge");
+    let recorded = r.decisions.first();
+    if recorded.is_none() {
+        for e in &r.errors {
+            v.notes.push(format!(
+                "failed in the recording ({}: {:?}: {})",
+                e.stage, e.code, e.reason
+            ));
+        }
+        if r.errors.is_empty() {
+            v.incomplete
+                .push("no decision and no error recorded".into());
+        }
+    }
+    // Consensus decided on the views whose features it had (rejected ones were left out).
+    fresh.retain(|view, _| r.features.contains_key(view));
+    let without_frames = r
+        .features
+        .keys()
+        .filter(|view| !r.frames.contains_key(view))
+        .count();
+    if without_frames > 0 {
+        v.incomplete.push(format!(
+            "{without_frames} of {} recorded features without their frame",
+            r.features.len()
+        ));
+    }
+    let features_missing = recorded
+        .map(|d| (d.features_used as usize).saturating_sub(r.features.len()))
+        .unwrap_or(0);
+    if let Some(d) = recorded.filter(|_| features_missing > 0) {
+        v.incomplete.push(format!(
+            "{} of the {} features decided on recorded",
+            r.features.len(),
+            d.features_used
+        ));
+    }
+    // The decision the arm plans from: the replayed one, or the recorded one when the replay
+    // cannot be compared (inputs missing).
+    let decision = if without_frames == 0 && features_missing == 0 {
+        // A session decided with the bin memory is decided again against the recorded version
+        // its decision names.
+        let fresh_decision = match recorded.and_then(|d| d.memory.as_ref()) {
+            Some(reference) => memory.decide(manifest, &fresh, reference),
+            None => urs_decide::decide(manifest, &fresh).map_err(|e| e.to_string()),
+        };
+        match fresh_decision {
+            Ok(d) => Some(d),
+            Err(e) => {
+                if recorded.is_some() {
+                    v.divergences.push(format!("the replay cannot decide: {e}"));
+                }
+                None
+            }
+        }
+    } else {
+        recorded.cloned()
+    };
+    if let (Some(recorded), Some(decision)) = (recorded, &decision) {
+        if without_frames == 0 && features_missing == 0 {
+            v.decision_compared = true;
+            let same = matches!((encode(recorded), encode(decision)), (Ok(a), Ok(b)) if a == b);
+            if !same {
+                for d in diff_decisions(recorded, decision) {
+                    v.divergences.push(format!("decision: {d}"));
+                }
+            }
+        }
+    }
+    if let Some(d) = recorded {
+        memory.session_checked(manifest, &r.features, d);
+    }
+    let expected = decision.as_ref().map(|d| (d, manifest));
+    check_arm(&mut v, &r, expected, arm_failed, ctx.configs, timeline);
+    Ok(v)
 }
 
 /// Re-plans the session's arm commands with the arm's recorded configuration, each from its own

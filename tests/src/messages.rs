@@ -65,6 +65,7 @@ pub fn decision(
         })
         .collect();
     Decision {
+        memory: None,
         session: session.into(),
         cell: cell.into(),
         method: Method::SingleView,

@@ -381,6 +381,14 @@ impl Cell {
         }
     }
 
+    /// Runs `urs <args> <the cell's bus options>` on the observer's host (an operator's command:
+    /// `urs bins`, `urs bins empty 2`) and waits for it.
+    pub fn run_urs(&self, args: &[&str]) -> anyhow::Result<std::process::Output> {
+        let mut c = self.command("obs");
+        c.args(args).args(self.bus());
+        c.output().context("running urs")
+    }
+
     fn bus(&self) -> Vec<String> {
         vec![
             "--mode".into(),

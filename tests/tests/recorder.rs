@@ -1,7 +1,7 @@
 //! The recorder as a service runs it (real `urs record` processes): killed with -9 under a
 //! restart loop it truncates nothing and numbers on, the torn file recovers with everything up to
 //! its last flush; thousands of sessions stay on a handful of channels; what it drops is in the
-//! file and in `urs info`.
+//! file and in `urs info`; `urs info` and `urs verify` read a large shift in bounded memory.
 #![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
 
 use std::path::{Path, PathBuf};
@@ -244,4 +244,229 @@ async fn drops_are_in_the_file_and_a_full_folder_stops_the_recorder_loudly() {
     let last = files(&out).pop().unwrap();
     assert_ne!(last, file);
     Recording::open(&last).unwrap();
+}
+
+/// Pads a JPEG to at least `size` bytes with comment segments (`FF FE`) right after its start
+/// marker: every decoder skips them, so the pixels, the features and the decision stay those of
+/// the original. A camera with a 12-megapixel sensor sends frames of this size.
+fn padded_jpeg(jpeg: &[u8], size: usize) -> Vec<u8> {
+    assert_eq!(&jpeg[..2], &[0xFF, 0xD8], "a JPEG");
+    let mut out = Vec::with_capacity(size + 65_536);
+    out.extend_from_slice(&jpeg[..2]);
+    while out.len() + jpeg.len() < size {
+        let n = (size - out.len() - jpeg.len()).clamp(1, 65_533);
+        out.extend_from_slice(&[0xFF, 0xFE]);
+        out.extend_from_slice(&u16::try_from(n + 2).unwrap().to_be_bytes());
+        out.extend(std::iter::repeat_n(0x5Au8, n));
+    }
+    out.extend_from_slice(&jpeg[2..]);
+    out
+}
+
+/// A shift's recording, written by the recorder's sink (viewable copies on): `copies` back-to-back
+/// copies of the committed single-view session (28 objects, its decision and 28 arm commands),
+/// each under its own session id, with every frame padded to `frame_bytes` (see [`padded_jpeg`]).
+/// Every copy verifies identical. Returns the file's size.
+fn shift_recording(path: &Path, copies: u32, frame_bytes: usize) -> u64 {
+    use urs_protocol::{encode, Inbound};
+    let src = urs_tests::workspace_root().join("recordings/single-view.mcap");
+    let rec = Recording::open(&src).unwrap();
+    let original = "single-view";
+    let (t0, t1) = (
+        rec.messages.iter().map(|m| m.log_time_ns).min().unwrap(),
+        rec.messages.iter().map(|m| m.log_time_ns).max().unwrap(),
+    );
+    let span = t1 - t0 + 1_000_000_000;
+    let mut sink = urs_recording::McapSink::create(path, Default::default()).unwrap();
+    for k in 0..u64::from(copies) {
+        let sid = format!("{original}-{k:04}");
+        let rename = |s: &mut String| {
+            if s == original {
+                s.clone_from(&sid);
+            }
+        };
+        for m in rec.urs_messages() {
+            let (_, message) = m.decode().unwrap();
+            let bytes = match message {
+                Inbound::Manifest(mut x) => {
+                    rename(&mut x.session);
+                    encode(&x)
+                }
+                Inbound::Frame(mut x) => {
+                    rename(&mut x.session);
+                    x.data = padded_jpeg(&x.data, frame_bytes);
+                    encode(&x)
+                }
+                Inbound::Features(mut x) => {
+                    rename(&mut x.session);
+                    encode(&x)
+                }
+                Inbound::Decision(mut x) => {
+                    rename(&mut x.session);
+                    encode(&x)
+                }
+                Inbound::ArmCommand(mut x) => {
+                    rename(&mut x.session);
+                    encode(&x)
+                }
+                Inbound::ArmStatus(mut x) => {
+                    rename(&mut x.session);
+                    encode(&x)
+                }
+                other => panic!("the sample session holds no {:?}", other.kind()),
+            }
+            .unwrap();
+            let key = m.topic.replace(
+                &format!("/session/{original}/"),
+                &format!("/session/{sid}/"),
+            );
+            let t = m.log_time_ns + k * span;
+            sink.write(&key, &bytes, t, t).unwrap();
+        }
+    }
+    sink.finish().unwrap();
+    std::fs::metadata(path).unwrap().len()
+}
+
+/// Runs `urs` to its end and returns its exit status, stdout and peak resident memory
+/// (`VmHWM` of /proc/<pid>/status, read every 10 ms while it runs: the peak only grows, so the
+/// last reading misses at most the last 10 ms).
+fn peak_rss(args: &[std::ffi::OsString]) -> (std::process::ExitStatus, String, u64) {
+    let mut child = Command::new(urs_bin())
+        .args(args)
+        .current_dir(urs_tests::workspace_root())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let stdout = child.stdout.take().unwrap();
+    let reader = std::thread::spawn(move || std::io::read_to_string(stdout).unwrap());
+    let status_file = format!("/proc/{}/status", child.id());
+    let mut peak_kb = 0u64;
+    let status = loop {
+        if let Ok(s) = std::fs::read_to_string(&status_file) {
+            if let Some(kb) = s
+                .lines()
+                .find_map(|l| l.strip_prefix("VmHWM:"))
+                .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+            {
+                peak_kb = peak_kb.max(kb);
+            }
+        }
+        if let Some(status) = child.try_wait().unwrap() {
+            break status;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    (status, reader.join().unwrap(), peak_kb * 1024)
+}
+
+/// `urs info` and `urs verify` on a shift of `copies` sessions with frames of `frame_bytes`:
+/// identical, and in memory bounded by a session, not by the file. Returns (file MB, info peak
+/// MB, verify peak MB, verify peak on the committed single session MB).
+fn large_recording_in_bounded_memory(copies: u32, frame_bytes: usize) -> Option<[f64; 4]> {
+    let model = urs_tests::model_options()?;
+    let ort = model.ort_lib.unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("shift.mcap");
+    let began = Instant::now();
+    let size = shift_recording(&path, copies, frame_bytes);
+    let written_s = began.elapsed().as_secs_f64();
+    let mb = |b: u64| b as f64 / 1e6;
+    let verify_args = |file: &Path| -> Vec<std::ffi::OsString> {
+        vec![
+            "verify".into(),
+            "--json".into(),
+            "--model-dir".into(),
+            "models".into(),
+            "--ort-lib".into(),
+            ort.clone().into_os_string(),
+            file.as_os_str().to_owned(),
+        ]
+    };
+
+    let began = Instant::now();
+    let (status, out, info_peak) = peak_rss(&["info".into(), "--json".into(), path.clone().into()]);
+    let info_s = began.elapsed().as_secs_f64();
+    assert!(status.success(), "urs info: {status}");
+    let info: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(info["sessions"].as_array().unwrap().len(), copies as usize);
+
+    let single = urs_tests::workspace_root().join("recordings/single-view.mcap");
+    let (status, _, base_peak) = peak_rss(&verify_args(&single));
+    assert!(
+        status.success(),
+        "urs verify on the single session: {status}"
+    );
+    let began = Instant::now();
+    let (status, out, verify_peak) = peak_rss(&verify_args(&path));
+    let verify_s = began.elapsed().as_secs_f64();
+    assert!(status.success(), "urs verify on the shift: {status}\n{out}");
+    let verdict: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    let sessions = verdict["sessions"].as_array().unwrap();
+    assert_eq!(sessions.len(), copies as usize, "{verdict}");
+
+    let figures = [mb(size), mb(info_peak), mb(verify_peak), mb(base_peak)];
+    eprintln!(
+        "shift of {copies} sessions, frames of {:.1} MB: {:.0} MB written in {written_s:.1} s; \
+         urs info peak {:.0} MB ({info_s:.1} s); urs verify peak {:.0} MB ({verify_s:.1} s), \
+         {:.0} MB on the single session",
+        mb(frame_bytes as u64),
+        figures[0],
+        figures[1],
+        figures[2],
+        figures[3]
+    );
+    // The file would not fit under either bound: reading it whole fails.
+    assert!(size > 250_000_000, "the shift is {size} bytes");
+    assert!(
+        info_peak < 150_000_000,
+        "urs info peaked at {:.0} MB",
+        mb(info_peak)
+    );
+    // verify holds the model (the same for any file) and one session's frames (28 of them).
+    let session_frames = 28 * frame_bytes as u64;
+    assert!(
+        verify_peak < base_peak + session_frames + 80_000_000,
+        "urs verify peaked at {:.0} MB, {:.0} MB on the single session",
+        mb(verify_peak),
+        mb(base_peak)
+    );
+    // What the whole-file read (`Recording::open`, what verify did before it streamed) holds:
+    // every message, more than either bound allows.
+    let held: u64 = Recording::open(&path)
+        .unwrap()
+        .messages
+        .iter()
+        .map(|m| m.data.len() as u64)
+        .sum();
+    assert!(
+        held > 150_000_000 && held > session_frames + 80_000_000,
+        "{held}"
+    );
+    Some(figures)
+}
+
+/// `urs info` and `urs verify` stream a recording: on a 295 MB shift of three sessions (frames of
+/// 3.5 MB) info stays under 150 MB and verify under its single-session peak (the model) plus one
+/// session's frames (98 MB) and 80 MB; a whole-file read holds more than either (checked).
+/// Measured 2026-12-16 (debug build, 2 cores): 296 MB written in 0.5 s; info peak 23 MB (0.4 s),
+/// verify 553 MB (5.0 s) against 449 MB on the single session (the bound: 627 MB; a whole-file
+/// read would be past 745 MB). With 5 sessions of 2.5 MB frames, 353 MB: info 20 MB, verify
+/// 521 MB against 458 MB.
+#[test]
+fn a_large_recording_is_read_in_bounded_memory() {
+    large_recording_in_bounded_memory(3, 3_500_000);
+}
+
+/// The same on a 4 GB shift (the issue's figure), by hand:
+/// `URS_REQUIRE_MODEL=1 cargo test -p urs-tests --test recorder -- --ignored four_gigabytes --nocapture`.
+/// Measured 2026-12-16 (debug build, 2 loaded cores): 50 sessions of 2.9 MB frames, 4 090 MB
+/// written in 33.9 s; `urs info` peak 21 MB resident (5.2 s); `urs verify` (1 400 frames
+/// re-embedded, every session identical) peak 533 MB (112.4 s) against 441 MB on the committed
+/// single session; 159 s in all.
+#[test]
+#[ignore = "writes 4 GB and verifies 1 400 frames: minutes"]
+fn a_four_gigabytes_recording_is_read_in_bounded_memory_by_hand() {
+    large_recording_in_bounded_memory(50, 2_900_000);
 }

@@ -72,6 +72,7 @@ async fn stand_in_worker(session: Session, cell: &str) -> tokio::task::JoinHandl
 
 fn decision(cell: &str, sid: &str, objects: u32) -> Decision {
     Decision {
+        memory: None,
         session: sid.into(),
         cell: cell.into(),
         method: Method::SingleView,

@@ -110,6 +110,7 @@ async fn publish_session(s: &Session, cell: &str, sid: &str) {
         urs_bus::publish(s, &key, &f).await.unwrap();
     }
     let d = Decision {
+        memory: None,
         session: sid.into(),
         cell: cell.into(),
         method: Method::SingleView,
@@ -464,12 +465,14 @@ fn rerecord(src: &Path, dst: &Path, viewable: bool) -> u64 {
 }
 
 /// The sample's multi-view recording (28 objects, 112 views, 7 bins) through the recorder's
-/// sink: Python decodes every channel from its schemas; the viewable copies cost the images once
-/// more (protobuf, no base64) and the JSON copies at most 2.5 times their bincode. With
-/// `$URS_RERUN` or `.venv/bin/rerun` (rerun-sdk 0.41, not in tools/requirements.txt: 170 MB) `rerun mcap
-/// convert` is checked to make the camera topic `EncodedImage`s. Measured 2026-12-16 (default
-/// sink, uncompressed chunks): 1 841 161 bytes without copies, 4 487 135 with (+143.7 %:
-/// images +1.20 MB, features JSON +1.30 MB, the rest +0.1 MB).
+/// sink: Python decodes every channel from its schemas; each frame is stored once, as its camera
+/// image (`urs_recording::frame_image`), and the copies cost the JSON of the other messages, at
+/// most 2.5 times their bincode. With `$URS_RERUN` or `.venv/bin/rerun` (rerun-sdk 0.41, not in
+/// tools/requirements.txt: 170 MB) `rerun mcap convert` is checked to make the camera topic
+/// `EncodedImage`s. Measured 2026-12-16 (default sink, uncompressed chunks): 1 848 752 bytes
+/// without copies, 3 290 356 with (+78.0 %, nearly all of it the features' JSON). Before frames
+/// were their own image: 1 841 161 and 4 487 135 (+143.7 %: images +1.20 MB, features JSON
+/// +1.30 MB, the rest +0.1 MB).
 #[test]
 fn the_samples_recording_with_viewable_copies_decodes_in_python_at_a_bounded_overhead() {
     let Some(py) = python() else { return };
@@ -493,10 +496,17 @@ fn the_samples_recording_with_viewable_copies_decodes_in_python_at_a_bounded_ove
          bytes, other urs messages {others} bytes)",
         (a as f64 / b as f64 - 1.0) * 100.0
     );
+    // A frame is its own image (stored once, with or without the copies): the copies cost the
+    // JSON of the other messages, at most 2.5 times their bincode, and the scene, tf and log.
     assert!(
-        a - b <= images + others * 5 / 2,
+        a - b <= others * 5 / 2,
         "viewable copies cost {} bytes",
         a - b
+    );
+    assert!(
+        b <= images + others + 100_000,
+        "{b} bytes without the copies for {} bytes of urs messages",
+        images + others
     );
     let report = check_recording(&py, &with);
     assert_eq!(report["images"], frames, "every frame's image decodes");

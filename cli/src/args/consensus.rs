@@ -57,6 +57,18 @@ pub struct ConsensusArgs {
     /// Bytes of features held for all open sessions together (a vector beyond it is dropped).
     #[arg(long, default_value_t = 1 << 30)]
     pub max_feature_bytes: usize,
+    /// The cell's bin memory: `on` decides each session together with what the bins already hold
+    /// (a kind keeps its bin all shift long; saved in --state-dir); `off` sorts each session on its
+    /// own, its bins numbered from scratch (the paper's protocol).
+    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
+    pub bin_memory: String,
+    /// Items the bin memory keeps per bin (a seeded reservoir of what was placed there).
+    #[arg(long, default_value_t = urs_decide::memory::DEFAULT_MEMORY_SIZE)]
+    pub bin_memory_size: u32,
+    /// Ward height above which a cluster of a session is a kind no bin holds yet: it takes an
+    /// empty bin (features are L2-normalised; docs/bin-memory.md).
+    #[arg(long, default_value_t = urs_cluster::DEFAULT_NEW_KIND_DISTANCE)]
+    pub new_kind_distance: f64,
 }
 
 impl ConsensusArgs {
@@ -80,6 +92,9 @@ impl ConsensusArgs {
             max_decision_bytes: self.max_decision_bytes,
             max_orphan_bytes: self.max_orphan_bytes,
             max_feature_bytes: self.max_feature_bytes,
+            bin_memory: self.bin_memory == "on",
+            bin_memory_size: self.bin_memory_size,
+            new_kind_distance: self.new_kind_distance,
         })
     }
 }

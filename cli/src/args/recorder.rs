@@ -49,7 +49,7 @@ pub struct RecorderArgs {
     /// Start a new file once the current one spans this many seconds.
     #[arg(long)]
     pub split_duration_s: Option<u64>,
-    /// Do not write the viewable copies (Foxglove images, scene, JSON).
+    /// Do not write the viewable copies (scene, transforms, logs, JSON); frames stay Foxglove images.
     #[arg(long)]
     pub no_viz: bool,
 }
