@@ -63,6 +63,11 @@ pub struct DemoArgs {
     /// Give up after this long, seconds.
     #[arg(long, default_value_t = 300)]
     pub timeout_s: u64,
+    /// Sort the sample as a shift: its objects, in an order the seed gives, in this many batches
+    /// one after the other into the same bins (the cell's bin memory on), printing what each bin
+    /// holds after each batch.
+    #[arg(long, default_value_t = 1)]
+    pub sessions: usize,
 }
 
 /// Per-stage wall-clock times, milliseconds.

@@ -6,6 +6,7 @@ pub mod bins;
 pub mod cell;
 pub mod contact_sheet;
 pub mod demo;
+pub mod demo_shift;
 pub mod pki;
 pub mod scale;
 pub mod transport;

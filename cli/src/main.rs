@@ -233,6 +233,13 @@ async fn main() -> anyhow::Result<()> {
         Command::Demo(args) => {
             // The demo narrates on stdout; node logs only when something goes wrong.
             urs_bus::init_tracing_with("warn,zenoh::net::runtime::orchestrator=error");
+            if args.sessions > 1 {
+                let report = urs::demo_shift::run(&args, args.sessions).await?;
+                if args.json {
+                    println!("{}", serde_json::to_string(&report)?);
+                }
+                return Ok(());
+            }
             let report = urs::demo::run(&args).await?;
             if args.json {
                 println!("{}", serde_json::to_string(&report)?);

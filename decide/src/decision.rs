@@ -75,7 +75,8 @@ pub fn decide_cancellable(
     cancel: &AtomicBool,
 ) -> Result<Decision, DecideError> {
     let (per_object, model) = gather(manifest, features)?;
-    let k = manifest.bins as usize;
+    // More bins than objects (a small batch): every object may have a bin of its own.
+    let k = (manifest.bins as usize).min(per_object.len());
     let method = manifest.resolved_method();
     let (labels, confidence) = match method {
         Method::Mvec => {

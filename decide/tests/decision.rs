@@ -119,14 +119,26 @@ fn invalid_input_is_reported_with_its_code() {
 
 #[test]
 fn clustering_errors_keep_their_source() {
-    let m = manifest(1, 2, 5, Method::Auto);
-    let err = decide(&m, &features(&m)).unwrap_err();
+    let m = manifest(2, 4, 2, Method::Mvec);
+    let err = decide_cancellable(&m, &features(&m), &AtomicBool::new(true)).unwrap_err();
     assert_eq!(err.code(), ErrorCode::ClusteringFailed);
     let source = err.source().expect("the clustering error is the source");
     assert_eq!(
         source.downcast_ref::<ClusterError>(),
-        Some(&ClusterError::InvalidK { k: 5, n: 2 })
+        Some(&ClusterError::Cancelled)
     );
+}
+
+/// A small batch of a shift: more bins than objects puts every object in a bin of its own.
+#[test]
+fn more_bins_than_objects_gives_each_object_its_own_bin() {
+    let m = manifest(1, 2, 5, Method::Auto);
+    let d = decide(&m, &features(&m)).unwrap();
+    assert_eq!(d.bins, 5);
+    let mut bins: Vec<u32> = d.assignments.iter().map(|a| a.bin).collect();
+    bins.dedup();
+    assert_eq!(bins.len(), 2);
+    assert!(bins.iter().all(|b| *b < 2));
 }
 
 #[test]

@@ -46,8 +46,9 @@ pub enum Invalid {
         /// Objects listed.
         count: usize,
     },
-    /// A manifest asking for no bin, more than [`MAX_BINS`], or more bins than objects.
-    #[error("{bins} bins for {objects} objects (1 to min(objects, {MAX_BINS}) allowed)")]
+    /// A manifest asking for no bin or more than [`MAX_BINS`]. (More bins than objects is fine: a
+    /// small batch of a shift goes into the cell's bins, some of which stay empty.)
+    #[error("{bins} bins for {objects} objects (1 to {MAX_BINS} allowed)")]
     ManifestBins {
         /// Bins asked for.
         bins: u32,

@@ -272,7 +272,7 @@ impl Message for SessionManifest {
                 count: self.objects.len(),
             });
         }
-        if self.bins == 0 || self.bins > MAX_BINS || self.bins as usize > self.objects.len() {
+        if self.bins == 0 || self.bins > MAX_BINS {
             return Err(Invalid::ManifestBins {
                 bins: self.bins,
                 objects: self.objects.len(),

@@ -359,8 +359,13 @@ fn invalid_features_are_refused_by_both_ends() {
 #[test]
 fn invalid_manifests_are_refused() {
     let mut m = manifest();
-    m.bins = 5;
+    m.bins = 0;
     assert!(encode(&m).is_err());
+    m.bins = urs_protocol::limits::MAX_BINS + 1;
+    assert!(encode(&m).is_err());
+    // More bins than objects: a small batch of a shift into the cell's bins.
+    m.bins = 5;
+    assert!(encode(&m).is_ok());
     let mut m = manifest();
     m.objects[1].id = 0;
     assert!(encode(&m).unwrap_err().to_string().contains("listed twice"));

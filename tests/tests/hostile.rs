@@ -118,6 +118,10 @@ async fn bad_input_is_refused_and_counted_while_the_session_completes() {
                 // take about 2.5 s on one worker here); the reach session ends on it.
                 "--session-timeout-ms".into(),
                 "8000".into(),
+                // Sessions of 1, 2 and 7 bins side by side, each on its own: with the bin memory
+                // on, a cell's bins keep one number (tests/tests/shift.rs).
+                "--bin-memory".into(),
+                "off".into(),
             ],
             arm_argv: vec!["--manifest-wait-ms".into(), "1000".into()],
         },

@@ -125,7 +125,13 @@ async fn nodes_as_processes_sort_the_sample_and_survive_a_killed_worker() {
     let Some(model) = model_options() else { return };
     let c = cell("mp").await;
     let logs = c.logs.path().to_path_buf();
-    let _consensus = spawn("consensus", &node("consensus", &c.cell, c.port, &[]), &logs);
+    // Off: the two sessions below are the same batch, and the second must decide as the first
+    // (with the memory on it would be decided together with what the first placed).
+    let _consensus = spawn(
+        "consensus",
+        &node("consensus", &c.cell, c.port, &["--bin-memory", "off"]),
+        &logs,
+    );
     let _arm = spawn(
         "arm-bridge",
         &node(

@@ -52,7 +52,9 @@ async fn run_sample(session: &str, views: Option<usize>) -> Option<Outcome> {
             cell: cell.clone(),
             recording: Some(recording.clone()),
             metadata: BTreeMap::new(),
-            consensus_argv: vec![],
+            // The paper's pipeline, session by session (decided again below with
+            // `urs_decide::decide`); the bin memory's own tests are shift.rs and the stream eval.
+            consensus_argv: vec!["--bin-memory".into(), "off".into()],
             arm_argv: vec![],
         },
         workers,

@@ -136,3 +136,45 @@ fn a_shift_keeps_its_bins_across_a_consensus_crash_and_an_emptied_bin() {
         "{text}"
     );
 }
+
+/// `urs demo --sessions 4`: the sample in four batches of 7 into the same 7 bins. Each batch is
+/// decided with the version the one before it made, and the shift's final bins are far better
+/// sorted than without the memory (about 0.42 NMI for sessions of 7 into 7 bins, docs/bin-memory.md).
+/// Lite0 and single view keep it quick: measured 0.793 (the first batch split two kinds over two bins
+/// each); the default recipe (Lite2, 4 views) gave 1.000 by hand.
+#[test]
+fn the_demo_sorts_the_sample_as_a_shift_of_four_batches() {
+    let Some(model) = urs_tests::model_options() else {
+        eprintln!("skipped: no model installed");
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let mut c = std::process::Command::new(urs_tests::urs_bin());
+    // From the repository root, where the bundled sample is.
+    c.current_dir(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(".."))
+        .args(["demo", "--sessions", "4", "--json", "--views", "1"])
+        .args(["--model", &model.model, "--recording"])
+        .arg(dir.path().join("shift.mcap"));
+    if let Some(d) = &model.model_dir {
+        c.arg("--model-dir").arg(d);
+    }
+    if let Some(l) = &model.ort_lib {
+        c.arg("--ort-lib").arg(l);
+    }
+    let out = c.output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let batches = v["batches"].as_array().unwrap();
+    assert_eq!(batches.len(), 4, "{v}");
+    for (b, batch) in batches.iter().enumerate() {
+        assert_eq!(batch["memory_version"].as_u64(), Some(b as u64), "{v}");
+        assert_eq!(batch["picks_executed"].as_u64(), Some(7), "{v}");
+    }
+    let nmi = v["final_nmi"].as_f64().unwrap();
+    eprintln!("shift demo: final NMI {nmi:.3}");
+    assert!(nmi >= 0.6, "{v}");
+}
