@@ -70,6 +70,26 @@ pub struct DemoArgs {
     pub sessions: usize,
 }
 
+impl DemoArgs {
+    /// The demo's inference workers for `cell`, each with the model loaded.
+    pub fn load_workers(
+        &self,
+        cell: &str,
+    ) -> anyhow::Result<Vec<(urs_inference_worker::WorkerConfig, urs_embed::Backend)>> {
+        crate::cell::load_workers(
+            cell,
+            self.workers.max(1),
+            &ModelOptions {
+                model: self.model.clone(),
+                model_dir: self.model_dir.clone(),
+                ort_lib: self.ort_lib.clone(),
+                threads: self.threads,
+                extra: Vec::new(),
+            },
+        )
+    }
+}
+
 /// Per-stage wall-clock times, milliseconds.
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct Timings {
@@ -216,17 +236,7 @@ pub async fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
 
     // 2. The model, once per worker (each worker owns its ONNX Runtime session).
     let t = Instant::now();
-    let workers = crate::cell::load_workers(
-        &cell,
-        args.workers.max(1),
-        &ModelOptions {
-            model: args.model.clone(),
-            model_dir: args.model_dir.clone(),
-            ort_lib: args.ort_lib.clone(),
-            threads: args.threads,
-            extra: Vec::new(),
-        },
-    )?;
+    let workers = args.load_workers(&cell)?;
     let load_model_ms = ms(t.elapsed());
     let mut metadata = BTreeMap::new();
     metadata.insert("session".to_string(), sid.clone());

@@ -9,7 +9,7 @@ use serde::Serialize;
 use urs_bus::{Clock, SystemClock};
 
 use crate::args::camera::CameraArgs;
-use crate::cell::{args_from, CellOptions, LocalCell, ModelOptions, Observer};
+use crate::cell::{args_from, CellOptions, LocalCell, Observer};
 use crate::demo::DemoArgs;
 
 /// What one bin holds after a batch: the true classes of the objects placed in it.
@@ -68,17 +68,7 @@ pub async fn run(args: &DemoArgs, sessions: usize) -> anyhow::Result<ShiftReport
         );
     }
     shuffle(&mut objects, args.seed);
-    let workers = crate::cell::load_workers(
-        &cell,
-        args.workers.max(1),
-        &ModelOptions {
-            model: args.model.clone(),
-            model_dir: args.model_dir.clone(),
-            ort_lib: args.ort_lib.clone(),
-            threads: args.threads,
-            extra: Vec::new(),
-        },
-    )?;
+    let workers = args.load_workers(&cell)?;
     let mut local = LocalCell::start(
         CellOptions {
             cell: cell.clone(),
