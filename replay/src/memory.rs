@@ -256,6 +256,12 @@ impl MemoryTrack {
         self.report
     }
 
+    /// Whether the recording holds the version `reference` names (version 0, the empty memory,
+    /// needs none).
+    pub fn holds(&self, reference: &MemoryRef) -> bool {
+        reference.version == 0 || self.states.contains_key(&reference.version)
+    }
+
     /// Whether the recording holds any memory version.
     pub fn is_empty(&self) -> bool {
         self.states.is_empty()

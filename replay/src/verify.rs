@@ -538,7 +538,19 @@ fn check_one(
     }
     // The decision the arm plans from: the replayed one, or the recorded one when the replay
     // cannot be compared (inputs missing).
-    let decision = if without_frames == 0 && features_missing == 0 {
+    // A memory version the recording lacks (published while the recorder was down) is a missing
+    // input, like a missing frame: the decision cannot be compared.
+    let memory_missing = recorded
+        .and_then(|d| d.memory.as_ref())
+        .filter(|m| !memory.holds(m))
+        .map(|m| m.version);
+    if let Some(version) = memory_missing {
+        v.incomplete.push(format!(
+            "bin memory version {version} (the one the decision used) not recorded"
+        ));
+    }
+    let inputs_whole = without_frames == 0 && features_missing == 0 && memory_missing.is_none();
+    let decision = if inputs_whole {
         // A session decided with the bin memory is decided again against the recorded version
         // its decision names.
         let fresh_decision = match recorded.and_then(|d| d.memory.as_ref()) {
@@ -558,7 +570,7 @@ fn check_one(
         recorded.cloned()
     };
     if let (Some(recorded), Some(decision)) = (recorded, &decision) {
-        if without_frames == 0 && features_missing == 0 {
+        if inputs_whole {
             v.decision_compared = true;
             let same = matches!((encode(recorded), encode(decision)), (Ok(a), Ok(b)) if a == b);
             if !same {
