@@ -289,10 +289,6 @@ pub async fn run(
         .await
         .map_err(BusError::zenoh("subscribe", config.keys.clone()))?;
     let id = format!("recorder-{}", std::process::id());
-    // Announced after subscribing, so a camera that waits for the recorder loses nothing; the
-    // recorder's own configuration is recorded like every other node's.
-    let _presence =
-        urs_bus::announce(&session, &config.cell, urs_bus::roles::RECORDER, &id).await?;
     // Recording matters more than announcing: a configuration the bus refuses (after the
     // publish retries, counted) is logged and the recorder records on.
     let _config = match urs_bus::announce_config(
@@ -311,6 +307,11 @@ pub async fn run(
             None
         }
     };
+    // Announced after subscribing and after its own configuration went out, so a camera that
+    // waits for the recorder loses nothing, and the first file starts with what the recorder runs
+    // (recorded like every other node's configuration, through the subscription).
+    let _presence =
+        urs_bus::announce(&session, &config.cell, urs_bus::roles::RECORDER, &id).await?;
     let own_key = urs_protocol::Key::NodeConfig {
         cell: config.cell.clone(),
         role: urs_bus::roles::RECORDER.to_string(),
