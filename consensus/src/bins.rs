@@ -31,7 +31,8 @@ use urs_protocol::{
     SessionManifest, ViewRef,
 };
 
-use crate::{counters, Shell, StateError};
+use crate::shell::Shell;
+use crate::{counters, StateError};
 
 /// The memory's file inside the state directory.
 pub const MEMORY_FILE: &str = "bin-memory.bin";

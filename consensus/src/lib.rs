@@ -41,9 +41,9 @@
 pub mod bins;
 mod config;
 pub mod served;
+mod shell;
 mod state;
 
-use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
@@ -51,15 +51,13 @@ use std::time::Duration;
 use tokio::sync::mpsc;
 use tracing::{info, warn};
 use urs_bus::zenoh::Session;
-use urs_bus::{publish_with_retry, BusError, Counters, SharedClock, Shutdown, SystemClock};
-use urs_decide::{decide_cancellable, Action, DecideError, Ready, SessionTable};
+use urs_bus::{BusError, Counters, SharedClock, Shutdown, SystemClock};
+use urs_decide::SessionTable;
 use urs_protocol::keys::select;
-use urs_protocol::{
-    decode_keyed, encode, Decision, Features, Inbound, Key, MemoryCause, MessageKind, SessionError,
-    SessionManifest, ViewRef,
-};
+use urs_protocol::{Inbound, Key, MemoryCause};
 
 use crate::bins::Bins;
+use crate::shell::{serve_decided, Outcome, Shell};
 
 pub use config::ConsensusConfig;
 pub use served::Served;
@@ -78,20 +76,6 @@ pub enum ConsensusError {
     /// The record of finished sessions cannot be opened.
     #[error(transparent)]
     State(#[from] StateError),
-}
-
-/// What a decision on the blocking pool gives back: its inputs and its result.
-type Decided = (
-    SessionManifest,
-    BTreeMap<ViewRef, Features>,
-    Result<Decision, DecideError>,
-);
-
-/// A decision that finished on the blocking pool.
-struct Outcome {
-    session: String,
-    elapsed: Duration,
-    result: Result<Decided, tokio::task::JoinError>,
 }
 
 /// Runs the consensus node until `shutdown`, on the system clock.
@@ -252,273 +236,6 @@ pub async fn run_with_clock(
     shell.cancel.store(true, Ordering::Relaxed);
     info!(cell, "consensus stopped");
     Ok(())
-}
-
-/// What the event loop needs to act on the table's answers.
-struct Shell {
-    session: Session,
-    cell: String,
-    counters: Counters,
-    clock: SharedClock,
-    query_timeout: Duration,
-    recover_tx: mpsc::Sender<(Key, Inbound)>,
-    done_tx: mpsc::UnboundedSender<Outcome>,
-    cancel: Arc<AtomicBool>,
-    served: Served,
-}
-
-impl Shell {
-    /// Decodes a (key, payload) pair and feeds it to the table.
-    fn inbound(&self, table: &mut SessionTable, key: &str, payload: &[u8]) -> Vec<Action> {
-        match decode_keyed(key, payload) {
-            Ok((_, message)) => table.on_inbound(message).into_iter().collect(),
-            Err(e) => {
-                self.counters.incr(counters::MALFORMED);
-                warn!("malformed message: {e}");
-                Vec::new()
-            }
-        }
-    }
-
-    async fn act(&self, action: Action, table: &mut SessionTable, bins: &mut Bins) {
-        match action {
-            Action::Decide(ready) if bins.enabled => {
-                self.decide_with_memory(table, bins, ready).await
-            }
-            Action::Decide(ready) => self.spawn_decision(ready),
-            Action::Fail(error) | Action::Refuse(error) => self.publish_error(error).await,
-            Action::Requery { session } => {
-                info!(
-                    session,
-                    "inputs stopped; asking camera-edge for the session's state"
-                );
-                self.query_state(select::session_state(&self.cell, &session));
-            }
-        }
-    }
-
-    /// Decides on the blocking pool; the outcome comes back to the event loop on `done_tx`.
-    fn spawn_decision(&self, ready: Ready) {
-        self.spawn_decide(ready, |ready, cancel| {
-            decide_cancellable(&ready.manifest, &ready.features, cancel)
-        });
-    }
-
-    /// Runs `decide` on the blocking pool (with the node's cancel flag); the outcome comes back
-    /// to the event loop on `done_tx`.
-    fn spawn_decide(
-        &self,
-        ready: Ready,
-        decide: impl FnOnce(&Ready, &AtomicBool) -> Result<Decision, DecideError> + Send + 'static,
-    ) {
-        let (tx, cancel, clock) = (
-            self.done_tx.clone(),
-            self.cancel.clone(),
-            self.clock.clone(),
-        );
-        let session = ready.manifest.session.clone();
-        tokio::spawn(async move {
-            let started = clock.monotonic();
-            let result = tokio::task::spawn_blocking(move || {
-                let decision = decide(&ready, &cancel);
-                (ready.manifest, ready.features, decision)
-            })
-            .await;
-            let elapsed = clock.monotonic().saturating_sub(started);
-            // The loop is gone only when the node stops; the outcome is not needed then.
-            let _ = tx.send(Outcome {
-                session,
-                elapsed,
-                result,
-            });
-        });
-    }
-
-    /// Publishes what a decision came to.
-    async fn finish(&self, table: &mut SessionTable, bins: &mut Bins, outcome: Outcome) {
-        let Outcome {
-            session,
-            elapsed,
-            result,
-        } = outcome;
-        let (code, reason) = match result {
-            Ok((manifest, features, Ok(decision))) => {
-                if decision.memory.is_some() {
-                    if let Err(reason) = self.remember(bins, &manifest, &features, &decision).await
-                    {
-                        let reason = format!("cannot remember the decision: {reason}");
-                        let code = urs_protocol::ErrorCode::InvalidInput;
-                        self.fail_session(table, &session, code, reason).await;
-                        return;
-                    }
-                }
-                self.counters.incr(counters::DECIDED);
-                info!(
-                    session,
-                    method = %decision.method,
-                    memory = decision.memory.as_ref().map(|m| m.version),
-                    ms = elapsed.as_millis() as u64,
-                    "decided"
-                );
-                self.publish_decision(&manifest, &decision).await;
-                return;
-            }
-            Ok((_, _, Err(e))) if e.is_cancelled() => return,
-            Ok((_, _, Err(e))) => (e.code(), e.to_string()),
-            Err(e) => (
-                urs_protocol::ErrorCode::ClusteringFailed,
-                format!("decision task failed: {e}"),
-            ),
-        };
-        let reason = format!("cannot decide: {reason}");
-        self.fail_session(table, &session, code, reason).await;
-    }
-
-    /// Fails a session this node cannot decide: counted, closed in the table, and published.
-    async fn fail_session(
-        &self,
-        table: &mut SessionTable,
-        session: &str,
-        code: urs_protocol::ErrorCode,
-        reason: String,
-    ) {
-        self.counters.incr(counters::FAILED);
-        table.decision_failed(session);
-        warn!(session, "{reason}");
-        self.publish_error(SessionError {
-            session: session.to_string(),
-            cell: self.cell.clone(),
-            stage: "consensus".into(),
-            code,
-            reason: urs_protocol::limits::clip_text(reason),
-            missing: Vec::new(),
-        })
-        .await;
-    }
-
-    async fn publish_error(&self, error: SessionError) {
-        let key = Key::SessionError {
-            cell: self.cell.clone(),
-            session: error.session.clone(),
-        };
-        self.publish_or_warn(&key, &error, "").await;
-    }
-
-    /// Publishes `message` on `key` (with retries); says so when it cannot (`served`: what still
-    /// reaches whoever asks).
-    async fn publish_or_warn<M: urs_protocol::Message>(
-        &self,
-        key: &Key,
-        message: &M,
-        served: &str,
-    ) -> bool {
-        let ok = publish_with_retry(&self.session, key, message, &self.counters)
-            .await
-            .is_ok();
-        if !ok {
-            warn!("{key}: could not be published{served}");
-        }
-        ok
-    }
-
-    /// Publishes a decision and serves it (with its manifest) to whoever asks later.
-    async fn publish_decision(&self, manifest: &SessionManifest, decision: &Decision) {
-        let key = Key::Decision {
-            cell: self.cell.clone(),
-            session: decision.session.clone(),
-        };
-        let served = "; it is still served to whoever asks";
-        self.publish_or_warn(&key, decision, served).await;
-        self.keep_decided(manifest, decision);
-    }
-
-    fn keep_decided(&self, manifest: &SessionManifest, decision: &Decision) {
-        let (cell, session) = (self.cell.clone(), manifest.session.clone());
-        let manifest_key = Key::Manifest {
-            cell: cell.clone(),
-            session: session.clone(),
-        };
-        let decision_key = Key::Decision {
-            cell,
-            session: session.clone(),
-        };
-        match (encode(manifest), encode(decision)) {
-            (Ok(m), Ok(d)) => self.served.insert(
-                &session,
-                (manifest_key.to_string(), m),
-                (decision_key.to_string(), d),
-            ),
-            (Err(e), _) | (_, Err(e)) => warn!(session, "not served: {e}"),
-        }
-    }
-
-    /// Asks camera-edge for the state of the sessions `selector` names; the answers come back on
-    /// `recover_tx` as (key, encoded message), to go through the same checks as live messages.
-    fn query_state(&self, selector: String) {
-        self.counters.incr(counters::STATE_QUERIES);
-        let (session, counters, tx) = (
-            self.session.clone(),
-            self.counters.clone(),
-            self.recover_tx.clone(),
-        );
-        let bounds = urs_bus::QueryBounds {
-            timeout: self.query_timeout,
-            // Not our own decided sessions: they are finished here already.
-            remote_only: true,
-            ..urs_bus::QueryBounds::default()
-        };
-        tokio::spawn(async move {
-            let got = urs_bus::query_remote(
-                &session,
-                &selector,
-                &[
-                    MessageKind::Manifest,
-                    MessageKind::Features,
-                    MessageKind::FrameRejected,
-                    MessageKind::Decision,
-                ],
-                bounds,
-                &counters,
-            )
-            .await;
-            let n = got.replies.len();
-            for item in got.replies {
-                if tx.send(item).await.is_err() {
-                    return;
-                }
-            }
-            if n > 0 {
-                info!(selector, messages = n, "session state recovered");
-            }
-        });
-    }
-}
-
-/// Serves the manifest and the decision of recently decided sessions on
-/// `urs/<cell>/session/*/{manifest,decision}`, to whoever asks but this node itself.
-async fn serve_decided(
-    session: &Session,
-    cell: &str,
-    served: Served,
-) -> Result<urs_bus::zenoh::query::Queryable<()>, BusError> {
-    use urs_bus::zenoh::key_expr::KeyExpr;
-    use urs_bus::zenoh::sample::Locality;
-    let key = select::open_sessions(cell);
-    session
-        .declare_queryable(&key)
-        .allowed_origin(Locality::Remote)
-        .callback(move |query| {
-            let asked = query.key_expr().clone();
-            let matches = |k: &str| KeyExpr::try_from(k).is_ok_and(|k| asked.intersects(&k));
-            for (key, bytes) in served.matching(matches) {
-                // Replies go out from Zenoh's own thread; nothing here blocks for long.
-                if let Err(e) = urs_bus::zenoh::Wait::wait(query.reply(&key, bytes)) {
-                    warn!("serving {key}: {e}");
-                }
-            }
-        })
-        .await
-        .map_err(BusError::zenoh("declare queryable", key))
 }
 
 /// Opens a Zenoh session and runs consensus until `shutdown` (`urs node consensus`).
