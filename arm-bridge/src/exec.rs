@@ -383,7 +383,8 @@ impl Bridge {
             format!(" before command {} (object {})", c.seq, c.object)
         });
         let detail = urs_protocol::limits::clip_text(format!(
-            "session failed: {why}; stopped{at}, {finished}, the rest not executed"
+            "{}{why}; stopped{at}, {finished}, the rest not executed",
+            urs_protocol::ABANDONED_PREFIX
         ));
         let d = detail.clone();
         let s = sid.to_string();

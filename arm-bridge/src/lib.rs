@@ -76,8 +76,17 @@
 //! commands done before stay done, exactly once; the rest are never commanded. Errors published
 //! by an arm-bridge itself (stage `arm-bridge`: a halt or a failed command it reports, after
 //! which it resumes the session at a reset or a restart) do not stop a session. An error served
-//! to a recovery query, not heard live, does not stop one either (a recovery reply names its
-//! session only).
+//! to a recovery query (consensus serves the first error of each session it has decided, with
+//! the decision) counts as heard: a restarted bridge whose journal holds unfinished sessions
+//! waits for its first recovery answer (up to the query's bound and a second) before it resumes
+//! them, so a session that failed while the bridge was down (camera-edge gave up on it, say) is
+//! given up (`failed`, below), not moved on.
+//!
+//! camera-edge treats such a `failed` status (detail starting
+//! [`urs_protocol::ABANDONED_PREFIX`]) as the session's end once the arm has executed any of it:
+//! from its first command's status on, only the arm's word ends a session (an error of another
+//! node is held until the arm stops or completes), so camera-edge never reports failed a session
+//! the arm placed whole, nor executed one it gave up.
 //!
 //! # The session's end, on query
 //!

@@ -273,10 +273,46 @@ pub async fn run(
     let mut failed = FailedSessions::new(FAILED_SESSIONS);
     let mut tick = tokio::time::interval(Duration::from_millis(100));
     info!(cell, arm = arm_id, "arm-bridge ready");
+    let mut ready: Vec<Decision> = Vec::new();
+    if bridge.config.journal.is_some() && !bridge.journal.get().unfinished().is_empty() {
+        // Before a session the journal holds moves again, what the cell says of it: an error
+        // published while this bridge was down (consensus serves it with the decided session)
+        // gives it up, as camera-edge already reported it failed.
+        match tokio::time::timeout(STARTUP_RECOVERY_WAIT, recovered.recv()).await {
+            Ok(Some(b)) => {
+                for e in b.errors.values() {
+                    bridge
+                        .on_session_error(e, &mut failed, &mut awaiting)
+                        .await?;
+                }
+                let now = clock.monotonic();
+                for c in bridge.take_recovered(
+                    b,
+                    &mut known,
+                    &mut waiting,
+                    &mut awaiting,
+                    &mut failed,
+                    &asker,
+                    now,
+                    &mut ready,
+                ) {
+                    bridge.report_conflict(c).await;
+                }
+            }
+            Ok(None) => {}
+            Err(_) => warn!(
+                arm = arm_id,
+                "no answer from the cell within {STARTUP_RECOVERY_WAIT:?}; resuming the journal's sessions"
+            ),
+        }
+    }
     // Sessions a previous run accepted and did not finish: resumed now, from the journal, without
     // waiting for their decision again (consensus decides once); held while stopped.
     bridge
         .resume_unfinished(&mut known, "resuming a session accepted before a restart")
+        .await?;
+    bridge
+        .run_ready(std::mem::take(&mut ready), &mut known, &failed)
         .await?;
     loop {
         // Errors drained while a session executed: taken in as if heard here.
@@ -285,7 +321,6 @@ pub async fn run(
                 .on_session_error(&e, &mut failed, &mut awaiting)
                 .await?;
         }
-        let mut ready: Vec<Decision> = Vec::new();
         tokio::select! {
             _ = shutdown.wait() => break,
             changed = bridge.stop.changed() => {
@@ -323,8 +358,9 @@ pub async fn run(
             }
             b = recovered.recv() => {
                 let Some(b) = b else { break };
-                for sid in &b.errors {
-                    failed.insert(sid);
+                // Served errors count as heard: a session held in the journal is given up.
+                for e in b.errors.values() {
+                    bridge.on_session_error(e, &mut failed, &mut awaiting).await?;
                 }
                 for c in bridge.take_recovered(b, &mut known, &mut waiting, &mut awaiting, &mut failed, &asker, clock.monotonic(), &mut ready) {
                     bridge.report_conflict(c).await;
@@ -351,21 +387,42 @@ pub async fn run(
                 }
             }
         }
+        bridge
+            .run_ready(std::mem::take(&mut ready), &mut known, &failed)
+            .await?;
+    }
+    info!(arm = arm_id, "arm-bridge stopped");
+    Ok(())
+}
+
+/// How long a restarted bridge whose journal holds unfinished sessions waits for the cell's
+/// answer to its first recovery query before it resumes them (the query's own bound, and a
+/// margin).
+const STARTUP_RECOVERY_WAIT: Duration =
+    Duration::from_millis(crate::recover::QUERY_TIMEOUT.as_millis() as u64 + 1000);
+
+impl Bridge {
+    /// Executes the decisions made ready, in order, unless their session failed meanwhile.
+    async fn run_ready(
+        &mut self,
+        ready: Vec<Decision>,
+        known: &mut Manifests,
+        failed: &FailedSessions,
+    ) -> Result<(), BridgeError> {
         for decision in ready {
             let Some(manifest) = known.get(&decision.session).cloned() else {
                 continue;
             };
-            if bridge.refuses_failed(&decision.session, &failed) {
+            if self.refuses_failed(&decision.session, failed) {
                 continue;
             }
-            bridge.last_session = decision.session.clone();
-            bridge.execute(&decision, &manifest).await?;
+            self.last_session = decision.session.clone();
+            self.execute(&decision, &manifest).await?;
             // An emergency stop seen mid-motion was consumed there; record the event here too.
-            bridge.settle_estop(&mut known).await?;
+            self.settle_estop(known).await?;
         }
+        Ok(())
     }
-    info!(arm = arm_id, "arm-bridge stopped");
-    Ok(())
 }
 
 impl Bridge {
@@ -559,7 +616,7 @@ impl Bridge {
         ready: &mut Vec<Decision>,
     ) -> Vec<Conflict> {
         let mut conflicts = Vec::new();
-        for sid in &b.errors {
+        for sid in b.errors.keys() {
             awaiting.remove(sid);
         }
         for m in b.manifests {
@@ -575,7 +632,7 @@ impl Bridge {
             if j.is_finished(&d.session) || j.is_accepted(&d.session) {
                 continue;
             }
-            if b.errors.contains(&d.session) {
+            if b.errors.contains_key(&d.session) {
                 self.counters.incr(counters::RECOVERED_FAILED);
                 warn!(
                     session = d.session,

@@ -4,7 +4,7 @@
 //! and bytes; its decoded replies come back to the bridge's loop as one `Recovered` batch once
 //! the query is over, so that a session's error is seen with its decision.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -12,7 +12,7 @@ use tokio::sync::{mpsc, Semaphore};
 use tracing::info;
 use urs_bus::zenoh::Session;
 use urs_bus::Counters;
-use urs_protocol::{Decision, Inbound, MessageKind, SessionManifest};
+use urs_protocol::{Decision, Inbound, MessageKind, SessionError, SessionManifest};
 
 use crate::counters;
 
@@ -37,8 +37,10 @@ pub(crate) struct Recovered {
     /// Decisions served.
     pub decisions: Vec<Decision>,
     /// Sessions with a [`urs_protocol::SessionError`] served that fails them (reuse refusals
-    /// excluded: [`urs_protocol::SessionError::refused_reuse`]): none of them is executed.
-    pub errors: BTreeSet<String>,
+    /// excluded: [`urs_protocol::SessionError::refused_reuse`]), the first error served of each:
+    /// none of them is executed, and one the journal holds accepted and unfinished (interrupted
+    /// by a crash, or held by the emergency stop) is given up, as for an error heard live.
+    pub errors: BTreeMap<String, SessionError>,
 }
 
 /// Sends recovery queries and hands their batches to the bridge's loop.
@@ -125,7 +127,7 @@ async fn query(session: &Session, counters: &Counters, selector: String) -> Reco
             // stands, and its decision is still executed.
             Inbound::SessionError(e) if e.refused_reuse().is_some() => {}
             Inbound::SessionError(e) if batch.errors.len() < MAX_SESSIONS => {
-                batch.errors.insert(e.session);
+                batch.errors.entry(e.session.clone()).or_insert(e);
             }
             _ => counters.incr(counters::RECOVERY_DROPPED),
         }

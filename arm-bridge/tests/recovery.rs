@@ -503,3 +503,110 @@ async fn a_failed_session_is_never_executed_and_a_reuse_refusal_stops_nothing() 
     assert!(!g.complete("dead"));
     assert_eq!(c.get(counters::REFUSED_FAILED), 1);
 }
+
+/// Killed mid-session, the bridge restarts on its journal; meanwhile camera-edge gave up on the
+/// session (its error went out while the bridge was down, and consensus serves it with the
+/// decided session). The restarted bridge asks the cell before it moves: the session is given
+/// up (journalled failed, a final `failed` status that camera-edge reads as the end), not
+/// resumed, and a restart after that does not resume it either.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_failed_while_the_bridge_was_down_is_given_up_not_resumed() {
+    let dir = tempfile::tempdir().unwrap();
+    let session = open_session().await;
+    let seen = watch_arm(&session).await;
+    let a = ArmConfig {
+        journal: Some(dir.path().join("arm.journal")),
+        time_scale: 0.2,
+        ..config()
+    };
+    let n = 6;
+    let c1 = Counters::default();
+    let (_t1, first) = start(&session, &a, wall(), &c1);
+    wait_until("the first bridge ready", 10, || {
+        c1.get(counters::RECOVERY_QUERIES) >= 1
+    })
+    .await;
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    publish(&session, &manifest_key("cr1"), &manifest("cr1", n))
+        .await
+        .unwrap();
+    publish(&session, &decision_key("cr1"), &decision("cr1", n))
+        .await
+        .unwrap();
+    wait_for(&seen, "two picks", 60, |s| {
+        s.status
+            .iter()
+            .filter(|x| x.session == "cr1" && x.state == ArmState::Done)
+            .count()
+            >= 2
+    })
+    .await;
+    // kill -9: the task is dropped where it is, mid-motion or between two commands.
+    first.abort();
+    let _ = first.await;
+    let before = seen.lock().unwrap().commands_of("cr1");
+    assert!(before < n as usize, "killed before the end");
+    let error = SessionError {
+        session: "cr1".into(),
+        cell: CELL.into(),
+        stage: "camera-edge".into(),
+        code: ErrorCode::Timeout,
+        reason: "no progress from the arm-bridge within 5000 ms".into(),
+        missing: Vec::new(),
+    };
+    // Out while the bridge is down: nobody hears it live.
+    publish(&session, &error_key("cr1"), &error).await.unwrap();
+    let _served = serve(
+        &session,
+        vec![
+            item(&manifest_key("cr1"), &manifest("cr1", n)),
+            item(&decision_key("cr1"), &decision("cr1", n)),
+            item(&error_key("cr1"), &error),
+        ],
+    )
+    .await;
+    let c2 = Counters::default();
+    let (t2, second) = start(&session, &a, wall(), &c2);
+    wait_for(&seen, "the session given up", 20, |s| {
+        s.status.iter().any(|x| x.session == "cr1" && x.abandoned())
+    })
+    .await;
+    // Give a wrongly resumed session the time to move.
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    t2.trigger();
+    second.await.unwrap().unwrap();
+    {
+        let g = seen.lock().unwrap();
+        assert_eq!(
+            g.commands_of("cr1"),
+            before,
+            "nothing moved after the restart"
+        );
+        assert!(!g.complete("cr1"));
+        let gave_up = g
+            .status
+            .iter()
+            .find(|x| x.session == "cr1" && x.abandoned())
+            .unwrap();
+        assert!(gave_up.detail.contains("no progress from the arm-bridge"));
+    }
+    assert_eq!(c2.get(counters::RESUMED), 0);
+    assert_eq!(c2.get(counters::ABANDONED), 1);
+    // The status queryable says the same, and a third start resumes nothing.
+    let c3 = Counters::default();
+    let (t3, third) = start(&session, &a, wall(), &c3);
+    wait_until("the third bridge ready", 10, || {
+        c3.get(counters::RECOVERY_QUERIES) >= 1
+    })
+    .await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let status = status_of(&session, "cr1").await;
+    assert!(
+        status.iter().all(ArmStatus::abandoned) && !status.is_empty(),
+        "{status:?}"
+    );
+    t3.trigger();
+    third.await.unwrap().unwrap();
+    assert_eq!(c3.get(counters::RESUMED), 0);
+    assert_eq!(seen.lock().unwrap().commands_of("cr1"), before);
+}

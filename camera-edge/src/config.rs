@@ -195,7 +195,8 @@ pub struct CameraConfig {
     /// return at once, the session's end unknown: reported failed, timed out; default 60000).
     pub decision_wait_ms: u64,
     /// After the decision, wait this long for the arm-bridge's `session_complete` (or a
-    /// failure), still serving the session's state, milliseconds; past it the session fails as
+    /// failure), counted again from each step the arm reports of the session, still serving the
+    /// session's state, milliseconds; past it (the arm silent that long) the session fails as
     /// timed out, and a `SessionError` says so (default 600000).
     pub execution_wait_ms: u64,
     /// While waiting, ask the cell (consensus for the decision, the arm-bridges for the

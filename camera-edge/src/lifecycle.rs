@@ -14,8 +14,18 @@
 //! - `rejected` with a detail starting `refused:`: the decision was refused as a whole.
 //! - a [`urs_protocol::SessionError`] of the session, except a reuse refusal of another manifest
 //!   ([`urs_protocol::SessionError::fails`]: consensus refused a later manifest under this id;
-//!   this session stands).
-//! - camera-edge's own deadline ([`Lifecycle::time_out`]).
+//!   this session stands), heard before the arm executes the session.
+//! - once the arm executes it (a status of one of its commands was seen: the arm-bridge's
+//!   journal owns the session from then on), only the arm's word ends it. An error of another
+//!   node is *pending*: the arm stops before its next command and says so (`failed`, detail
+//!   starting [`urs_protocol::ABANDONED_PREFIX`]): failed, with the error's reason; or, when the
+//!   error came during its last command, it completes: executed, every object placed, the error
+//!   noted. An error the arm-bridge reports itself (a halt, a failed command) is a note: the arm
+//!   resumes the session after a reset or a restart. So camera-edge never reports failed a
+//!   session the arm placed whole, nor executed one it gave up.
+//! - camera-edge's own deadline ([`Lifecycle::time_out`]): the decision not seen in time, or no
+//!   progress from the arm in time ([`Lifecycle::progress`] tells the shell when it moved);
+//!   failed as timed out, or with the pending error's reason.
 //!
 //! A per-command `rejected` is not final (the arm goes on with the next command), nor are
 //! `failed` and `emergency_stop` (the arm resumes the session after a reset): they are noted
@@ -119,6 +129,12 @@ pub struct Lifecycle {
     first_rejection: Option<String>,
     /// Non-final events noted while waiting (failed commands, emergency stops).
     notes: Vec<String>,
+    /// The arm executes the session (a status of one of its commands was seen).
+    executing: bool,
+    /// The reason of a session error heard while the arm executed it: its end is the arm's.
+    pending: Option<String>,
+    /// Statuses of the session's commands seen (the arm's progress).
+    progress: u64,
     end: Option<End>,
 }
 
@@ -161,6 +177,9 @@ impl Lifecycle {
             rejected: std::collections::BTreeSet::new(),
             first_rejection: None,
             notes: Vec::new(),
+            executing: false,
+            pending: None,
+            progress: 0,
             end: None,
         }
     }
@@ -198,6 +217,22 @@ impl Lifecycle {
     /// Whether its decision was seen (also after it ended).
     pub fn decided(&self) -> bool {
         self.decided
+    }
+
+    /// Whether the arm executes it (its end is the arm's word).
+    pub fn executing(&self) -> bool {
+        self.executing
+    }
+
+    /// How many statuses of the session's commands were seen: the shell's execution deadline
+    /// counts from the last time this moved.
+    pub fn progress(&self) -> u64 {
+        self.progress
+    }
+
+    /// The reason of a session error heard while the arm executed the session, if any.
+    pub fn pending(&self) -> Option<&str> {
+        self.pending.as_deref()
     }
 
     /// Its end, once it has one.
@@ -240,11 +275,24 @@ impl Lifecycle {
         } else {
             "decision"
         };
-        let mut reason = format!("no {what} within {waited_ms} ms");
+        let mut reason = match &self.pending {
+            Some(error) => format!(
+                "{error} (the arm executed the session; its end not seen within {waited_ms} ms)"
+            ),
+            None if self.executing => {
+                format!("no progress from the arm-bridge within {waited_ms} ms")
+            }
+            None => format!("no {what} within {waited_ms} ms"),
+        };
         if !self.notes.is_empty() {
             reason.push_str(&format!(" (meanwhile: {})", self.notes.join("; ")));
         }
-        self.fail(Failure::Timeout, reason);
+        let kind = if self.pending.is_some() {
+            Failure::SessionError
+        } else {
+            Failure::Timeout
+        };
+        self.fail(kind, reason);
     }
 
     /// Applies one decoded, validated message; returns whether it moved the session on.
@@ -271,10 +319,20 @@ impl Lifecycle {
                     ));
                     return false;
                 }
-                self.fail(
-                    Failure::SessionError,
-                    format!("{} ({:?}): {}", e.stage, e.code, e.reason),
-                );
+                let reason = format!("{} ({:?}): {}", e.stage, e.code, e.reason);
+                if self.executing {
+                    if e.stage == "arm-bridge" {
+                        // A halt or a failed command: the arm resumes after a reset or a restart.
+                        self.note(reason);
+                    } else if self.pending.is_none() {
+                        // The arm stops before its next command, or completes if this was its
+                        // last: its word ends the session.
+                        self.note(format!("{reason} (while the arm executed the session)"));
+                        self.pending = Some(reason);
+                    }
+                    return false;
+                }
+                self.fail(Failure::SessionError, reason);
                 true
             }
             Inbound::ArmStatus(s) if s.session == self.session => {
@@ -290,9 +348,24 @@ impl Lifecycle {
     }
 
     fn on_arm_status(&mut self, s: &urs_protocol::ArmStatus) -> bool {
+        let refused = s.state == ArmState::Rejected && s.detail.starts_with("refused:");
+        if !refused && !matches!(s.state, ArmState::EmergencyStop | ArmState::Reset) {
+            self.executing = true;
+            self.progress += 1;
+        }
+        if s.abandoned() {
+            let reason = format!("arm {}: {}", s.arm, s.detail);
+            self.fail(Failure::SessionError, reason);
+            return true;
+        }
         match s.state {
             ArmState::SessionComplete => {
                 let k = self.rejected.len().max(rejected_in_detail(&s.detail));
+                if let Some(error) = self.pending.take() {
+                    self.note(format!(
+                        "{error}: came during the arm's last command, which it finished"
+                    ));
+                }
                 if k == 0 {
                     self.finish(End::executed());
                 } else {
@@ -474,5 +547,103 @@ mod tests {
         l.time_out(500);
         assert_eq!(l.end().unwrap().failure, Some(Failure::Timeout));
         assert_eq!(l.end().unwrap().reason, "no decision within 500 ms");
+    }
+
+    fn error(stage: &str, reason: &str) -> Inbound {
+        Inbound::SessionError(SessionError {
+            session: "s1".into(),
+            cell: "c".into(),
+            stage: stage.into(),
+            code: ErrorCode::Timeout,
+            reason: reason.into(),
+            missing: vec![],
+        })
+    }
+
+    fn with_detail(mut m: Inbound, detail: &str) -> Inbound {
+        if let Inbound::ArmStatus(s) = &mut m {
+            s.detail = detail.into();
+        }
+        m
+    }
+
+    #[test]
+    fn once_the_arm_executes_only_its_word_ends_the_session() {
+        // An error while the arm executes: the arm stops before its next command and says so.
+        let mut l = Lifecycle::announced("s1").of_manifest(5, 3);
+        assert!(l.on_message(&status("s1", ArmState::Started)));
+        assert!(l.executing() && l.progress() == 1);
+        assert!(!l.on_message(&error("camera-edge", "operator gave up")));
+        assert!(!l.is_over());
+        assert_eq!(l.pending(), Some("camera-edge (Timeout): operator gave up"));
+        let abandoned = with_detail(
+            status("s1", ArmState::Failed),
+            &format!(
+                "{}camera-edge (Timeout): operator gave up; stopped before command 2",
+                urs_protocol::ABANDONED_PREFIX
+            ),
+        );
+        assert!(l.on_message(&abandoned));
+        let end = l.end().unwrap();
+        assert_eq!(end.failure, Some(Failure::SessionError));
+        assert!(end.reason.contains("operator gave up") && end.reason.contains("stopped before"));
+
+        // The same error during the last command: the arm finishes it, every object placed.
+        let mut l = Lifecycle::announced("s1").of_manifest(5, 3);
+        l.on_message(&status("s1", ArmState::Done));
+        l.on_message(&status("s1", ArmState::Started));
+        l.on_message(&error("consensus", "late alarm"));
+        assert!(!l.is_over());
+        assert!(l.on_message(&with_detail(
+            status("s1", ArmState::SessionComplete),
+            "3 commands"
+        )));
+        assert_eq!(l.end(), Some(&End::executed()));
+        assert!(l.notes().iter().any(|n| n.contains("late alarm")));
+
+        // The arm-bridge's own error (a halt) is a note: it resumes after a reset.
+        let mut l = Lifecycle::announced("s1");
+        l.on_message(&status("s1", ArmState::Started));
+        l.on_message(&with_detail(
+            status("s1", ArmState::Failed),
+            "emergency stop: x",
+        ));
+        assert!(!l.on_message(&error("arm-bridge", "halted; resumes there after a reset")));
+        assert!(!l.is_over() && l.pending().is_none());
+        l.on_message(&with_detail(
+            status("s1", ArmState::SessionComplete),
+            "1 commands",
+        ));
+        assert_eq!(l.end(), Some(&End::executed()));
+
+        // No word from the arm: the pending error is the reason at the deadline.
+        let mut l = Lifecycle::announced("s1");
+        l.on_message(&status("s1", ArmState::Picked));
+        l.on_message(&error("consensus", "forged manifest"));
+        l.time_out(900);
+        let end = l.end().unwrap();
+        assert_eq!(end.failure, Some(Failure::SessionError));
+        assert!(end.reason.contains("forged manifest") && end.reason.contains("900 ms"));
+
+        // Executing, silent, no error: the arm made no progress.
+        let mut l = Lifecycle::announced("s1");
+        l.on_message(&status("s1", ArmState::Done));
+        l.time_out(900);
+        assert_eq!(l.end().unwrap().failure, Some(Failure::Timeout));
+        assert!(l
+            .end()
+            .unwrap()
+            .reason
+            .starts_with("no progress from the arm-bridge"));
+
+        // A refusal of the whole decision, and an e-stop status, are not execution.
+        let mut l = Lifecycle::announced("s1");
+        l.on_message(&status("s1", ArmState::EmergencyStop));
+        assert!(!l.executing() && l.progress() == 0);
+        l.on_message(&error(
+            "arm-bridge",
+            "arm is emergency-stopped; decision not executed",
+        ));
+        assert_eq!(l.end().unwrap().failure, Some(Failure::SessionError));
     }
 }

@@ -19,7 +19,13 @@
 //! goes through the same checks as live messages, so nothing is counted twice. In turn, consensus
 //! serves the manifest and the decision of each session it decided for `serve_decided_ms`, on
 //! `urs/<cell>/session/<s>/{manifest,decision}` (a get on `urs/<cell>/session/<s>/**` or on
-//! `.../decision`), for an arm-bridge that missed them.
+//! `.../decision`), for an arm-bridge that missed them, and the first error published for such
+//! a session afterwards (on `.../error`: a bridge that was down when camera-edge gave up on the
+//! session gives it up too, instead of resuming it from its journal). A get for the decision of
+//! a session it neither decided nor holds the manifest of (camera-edge asking while it waits:
+//! the manifest was lost, shed from a flooded inbox, or pushed out of a full table) makes it ask
+//! camera-edge for that session's state ([`urs_decide::SessionTable::on_asked`]: once per
+//! session per 2 s, at most 16 sessions per 2 s in all).
 //!
 //! Session ids are unique per cell. The same manifest again (camera-edge re-announcing it, a
 //! state query's answer) is a harmless duplicate. A different manifest under the id of a session
@@ -57,7 +63,7 @@ use urs_protocol::keys::select;
 use urs_protocol::{Inbound, Key, MemoryCause};
 
 use crate::bins::Bins;
-use crate::shell::{serve_decided, Outcome, Shell};
+use crate::shell::{keep_errors, serve_decided, Outcome, Shell};
 
 pub use config::ConsensusConfig;
 pub use served::Served;
@@ -128,8 +134,13 @@ pub async fn run_with_clock(
         clock.clone(),
         Duration::from_millis(config.serve_decided_ms),
     );
+    // Decisions asked for and not served (a session whose manifest this node may lack).
+    let (asked_tx, mut asked_rx) = mpsc::channel::<String>(64);
     let _serving = if config.serve_decided_ms > 0 {
-        Some(serve_decided(&session, &cell, served.clone()).await?)
+        Some((
+            serve_decided(&session, &cell, served.clone(), asked_tx).await?,
+            keep_errors(&session, &cell, served.clone(), counters.clone()).await?,
+        ))
     } else {
         None
     };
@@ -201,6 +212,7 @@ pub async fn run_with_clock(
                     _ => Vec::new(),
                 }
             }
+            Some(sid) = asked_rx.recv() => table.on_asked(&sid).into_iter().collect(),
             s = emptied.recv_async() => match s {
                 Ok(s) => {
                     shell.on_emptied(&mut bins, s.key_expr().as_str(), &s.payload().to_bytes()).await;

@@ -1,6 +1,8 @@
 //! Decided sessions served for a while: an arm-bridge that was down when a decision went out
 //! asks `urs/<cell>/session/<s>/**` (or just `.../decision`) and gets the session's manifest and
-//! decision from here, as camera-edge serves the sessions it still runs.
+//! decision from here, as camera-edge serves the sessions it still runs; and the first error
+//! published for such a session afterwards (camera-edge gave up on it, a conflicting manifest),
+//! so that a bridge that was down then gives the session up instead of resuming it.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::sync::{Arc, Mutex};
@@ -11,11 +13,12 @@ use urs_core::SharedClock;
 /// Most decided sessions kept, whatever their age.
 pub const SERVED_LIMIT: usize = 1024;
 
-/// One decided session, encoded as it went out: (key, bytes) of its manifest and its decision.
+/// One decided session, encoded as it went out: (key, bytes) of its manifest and its decision,
+/// then of the first error heard for it, if any.
 #[derive(Debug, Clone)]
 struct Entry {
     at: Duration,
-    items: [(String, Vec<u8>); 2],
+    items: Vec<(String, Vec<u8>)>,
 }
 
 /// The decided sessions of the last `retention`, shared with the queryable's callback.
@@ -57,7 +60,7 @@ impl Served {
                 session.to_string(),
                 Entry {
                     at: now,
-                    items: [manifest, decision],
+                    items: vec![manifest, decision],
                 },
             )
             .is_none()
@@ -65,6 +68,21 @@ impl Served {
             inner.order.push_back(session.to_string());
         }
         self.prune(&mut inner, now);
+    }
+
+    /// Keeps the first error heard for a session still served (key and encoded bytes);
+    /// returns whether it was kept. An error of a session not served, or a second one, is not.
+    pub fn insert_error(&self, session: &str, error: (String, Vec<u8>)) -> bool {
+        let now = self.clock.monotonic();
+        let mut inner = self.lock();
+        self.prune(&mut inner, now);
+        match inner.entries.get_mut(session) {
+            Some(e) if e.items.len() == 2 => {
+                e.items.push(error);
+                true
+            }
+            _ => false,
+        }
     }
 
     fn prune(&self, inner: &mut Inner, now: Duration) {
@@ -124,6 +142,23 @@ mod tests {
             vec![item("b/manifest"), item("b/decision")]
         );
         clock.advance(Duration::from_secs(6));
+        assert!(served.matching(|_| true).is_empty());
+    }
+
+    #[test]
+    fn the_first_error_of_a_served_session_is_served_with_it() {
+        let clock = Arc::new(ManualClock::new(0));
+        let served = Served::new(clock.clone(), Duration::from_secs(10));
+        assert!(!served.insert_error("a", item("a/error")));
+        served.insert("a", item("a/manifest"), item("a/decision"));
+        assert!(served.insert_error("a", item("a/error")));
+        assert!(!served.insert_error("a", item("a/error2")));
+        assert_eq!(
+            served.matching(|k| k.starts_with("a/")),
+            vec![item("a/manifest"), item("a/decision"), item("a/error")]
+        );
+        clock.advance(Duration::from_secs(11));
+        assert!(!served.insert_error("a", item("a/error")));
         assert!(served.matching(|_| true).is_empty());
     }
 }

@@ -76,7 +76,7 @@ impl Shell {
             Action::Requery { session } => {
                 info!(
                     session,
-                    "inputs stopped; asking camera-edge for the session's state"
+                    "inputs stopped, or its decision asked for and its manifest missing; asking camera-edge for the session's state"
                 );
                 self.query_state(select::session_state(&self.cell, &session));
             }
@@ -280,12 +280,42 @@ impl Shell {
     }
 }
 
+/// Keeps, for each session [`Served`] still serves, the first error published for it that fails
+/// it (a reuse refusal fails nothing: [`SessionError::refused_reuse`]); served with the session
+/// from then on. A callback subscriber: it decodes, checks and stores, nothing more.
+pub(crate) async fn keep_errors(
+    session: &Session,
+    cell: &str,
+    served: Served,
+    counters: Counters,
+) -> Result<urs_bus::zenoh::pubsub::Subscriber<()>, BusError> {
+    let key = select::session_errors(cell);
+    session
+        .declare_subscriber(&key)
+        .callback(move |sample| {
+            let key = sample.key_expr().as_str().to_string();
+            let bytes = sample.payload().to_bytes().to_vec();
+            match decode_keyed(&key, &bytes) {
+                Ok((_, Inbound::SessionError(e))) if e.refused_reuse().is_none() => {
+                    if served.insert_error(&e.session, (key, bytes)) {
+                        counters.incr(counters::ERRORS_SERVED);
+                    }
+                }
+                Ok(_) => {}
+                Err(_) => counters.incr(counters::MALFORMED),
+            }
+        })
+        .await
+        .map_err(BusError::zenoh("declare subscriber", key))
+}
+
 /// Serves the manifest and the decision of recently decided sessions on
 /// `urs/<cell>/session/*/{manifest,decision}`, to whoever asks but this node itself.
 pub(crate) async fn serve_decided(
     session: &Session,
     cell: &str,
     served: Served,
+    asked: mpsc::Sender<String>,
 ) -> Result<urs_bus::zenoh::query::Queryable<()>, BusError> {
     use urs_bus::zenoh::key_expr::KeyExpr;
     use urs_bus::zenoh::sample::Locality;
@@ -294,12 +324,21 @@ pub(crate) async fn serve_decided(
         .declare_queryable(&key)
         .allowed_origin(Locality::Remote)
         .callback(move |query| {
-            let asked = query.key_expr().clone();
-            let matches = |k: &str| KeyExpr::try_from(k).is_ok_and(|k| asked.intersects(&k));
+            let asked_key = query.key_expr().clone();
+            let matches = |k: &str| KeyExpr::try_from(k).is_ok_and(|k| asked_key.intersects(&k));
+            let mut answered = false;
             for (key, bytes) in served.matching(matches) {
+                answered = true;
                 // Replies go out from Zenoh's own thread; nothing here blocks for long.
                 if let Err(e) = urs_bus::zenoh::Wait::wait(query.reply(&key, bytes)) {
                     warn!("serving {key}: {e}");
+                }
+            }
+            // The decision of one session, not served: the event loop checks whether the table
+            // lacks its manifest (and then asks camera-edge for the session's state).
+            if !answered {
+                if let Ok(Key::Decision { session, .. }) = Key::parse(asked_key.as_str()) {
+                    let _ = asked.try_send(session);
                 }
             }
         })

@@ -148,6 +148,75 @@ async fn a_heavy_session_does_not_hold_up_a_light_one_and_a_stop_is_prompt() {
     want.sort();
     assert_eq!(kinds, want);
 
+    // An error published for a decided session afterwards (camera-edge gave up on it) is served
+    // with it from then on; a reuse refusal (it fails nothing) is not.
+    let error = |sid: &str, reason: String| urs_protocol::SessionError {
+        session: sid.into(),
+        cell: CELL.into(),
+        stage: if reason.starts_with(urs_protocol::REUSED_ID_PREFIX) {
+            "consensus".into()
+        } else {
+            "camera-edge".into()
+        },
+        code: if reason.starts_with(urs_protocol::REUSED_ID_PREFIX) {
+            urs_protocol::ErrorCode::InvalidInput
+        } else {
+            urs_protocol::ErrorCode::Timeout
+        },
+        reason,
+        missing: Vec::new(),
+    };
+    for (sid, reason) in [
+        (
+            "light2",
+            format!("{}7 (source x): taken", urs_protocol::REUSED_ID_PREFIX),
+        ),
+        (
+            "light",
+            "no progress from the arm-bridge within 10 ms".to_string(),
+        ),
+    ] {
+        let key = urs_protocol::Key::SessionError {
+            cell: CELL.into(),
+            session: sid.into(),
+        };
+        urs_bus::publish(&hub, &key, &error(sid, reason))
+            .await
+            .unwrap();
+    }
+    let served_errors = |sid: &'static str| {
+        let hub = hub.clone();
+        async move {
+            let replies = hub
+                .get(select::session_state(CELL, sid))
+                .target(QueryTarget::All)
+                .consolidation(ConsolidationMode::None)
+                .timeout(Duration::from_secs(2))
+                .await
+                .unwrap();
+            let mut errors = Vec::new();
+            while let Ok(reply) = replies.recv_async().await {
+                let sample = reply.result().unwrap();
+                if let (_, Inbound::SessionError(e)) =
+                    decode_keyed(sample.key_expr().as_str(), &sample.payload().to_bytes()).unwrap()
+                {
+                    errors.push(e);
+                }
+            }
+            errors
+        }
+    };
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while counters.get(counters::ERRORS_SERVED) < 1 {
+        assert!(Instant::now() < deadline, "the error was not kept");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let served = served_errors("light").await;
+    assert_eq!(served.len(), 1, "{served:?}");
+    assert!(served[0].reason.contains("no progress"));
+    assert!(served_errors("light2").await.is_empty());
+    assert_eq!(counters.get(counters::ERRORS_SERVED), 1);
+
     let asked = Instant::now();
     trigger.trigger();
     tokio::time::timeout(Duration::from_secs(5), task)

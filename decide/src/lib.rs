@@ -25,6 +25,7 @@ pub use decision::{decide, decide_cancellable, DecideError, InvalidInput};
 pub use limits::{DecisionCost, OverLimit, SessionLimits};
 pub use table::{
     counters, feature_bytes, manifest_digest, refused_reuse, Action, Finished, Outcome, Ready,
-    SessionTable, TableConfig, DEFAULT_MAX_FEATURE_BYTES, DEFAULT_MAX_ORPHAN_BYTES,
-    FINISHED_MEMORY, MAX_SPACES, ORPHAN_FEATURES_LIMIT, REUSED_ID_PREFIX,
+    SessionTable, TableConfig, ASKED_INTERVAL, ASKED_PER_INTERVAL, DEFAULT_MAX_FEATURE_BYTES,
+    DEFAULT_MAX_ORPHAN_BYTES, FINISHED_MEMORY, IDLE_MANIFEST_GRACE, MAX_SPACES,
+    ORPHAN_FEATURES_LIMIT, REUSED_ID_PREFIX,
 };

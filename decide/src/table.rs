@@ -39,6 +39,9 @@ pub mod counters {
     pub const SHED: &str = "features_shed";
     /// Sessions without a manifest dropped whole to make room (bytes or session count).
     pub const ORPHANS_SHED: &str = "orphan_sessions_shed";
+    /// Sessions with a manifest and no input at all since, for longer than
+    /// [`super::IDLE_MANIFEST_GRACE`], dropped whole to make room for a new manifest.
+    pub const IDLE_SHED: &str = "idle_sessions_shed";
     /// Features received twice (a retried frame); the first is kept.
     pub const DUPLICATE: &str = "features_duplicate";
     /// Messages for a session already decided or failed.
@@ -57,10 +60,19 @@ pub mod counters {
     pub const OVER_LIMITS: &str = "sessions_over_limits";
     /// Finished sessions that could not be written to the node's crash-safe record.
     pub const RECORD_FAILURES: &str = "record_write_failures";
+    /// Errors published for a decided session, kept to be served with it (the node shell's).
+    pub const ERRORS_SERVED: &str = "session_errors_served";
 }
 
 /// Decided or failed sessions remembered, to drop their late messages.
 pub const FINISHED_MEMORY: usize = 4096;
+
+/// How long a session with a manifest and no feature or rejection yet is safe from being shed
+/// for a new manifest when the table is full: a real session's first answer comes well within
+/// it (a worker's first frame), a forged manifest (a stolen camera certificate's flood) never
+/// gets one, so a flood of them cannot keep a real session out for long (the oldest idle one
+/// makes room), nor push out a real session that has started.
+pub const IDLE_MANIFEST_GRACE: Duration = Duration::from_secs(1);
 /// Features kept for a session whose manifest has not come yet.
 pub const ORPHAN_FEATURES_LIMIT: usize = 4096;
 /// Feature spaces (model id, model hash, dimension) one session keeps features of at once:
@@ -456,7 +468,18 @@ pub struct SessionTable {
     finished: BTreeMap<String, Finished>,
     finished_order: VecDeque<String>,
     new_finished: Vec<Finished>,
+    /// Sessions asked for by their camera-edge ([`SessionTable::on_asked`]) and when, within
+    /// the last [`ASKED_INTERVAL`].
+    asked: BTreeMap<String, Duration>,
 }
+
+/// A session its camera-edge asks the decision of, unknown here, is asked for (its state
+/// queried) at most once per this interval.
+pub const ASKED_INTERVAL: Duration = Duration::from_secs(2);
+
+/// Sessions asked for that way at most per [`ASKED_INTERVAL`], all together: a peer that asks
+/// for ever new session ids costs at most this many state queries per interval.
+pub const ASKED_PER_INTERVAL: usize = 16;
 
 impl SessionTable {
     /// An empty table for `cell`, reading time from `clock` and counting into `counters`.
@@ -478,6 +501,7 @@ impl SessionTable {
             finished: BTreeMap::new(),
             finished_order: VecDeque::new(),
             new_finished: Vec::new(),
+            asked: BTreeMap::new(),
         }
     }
 
@@ -515,6 +539,32 @@ impl SessionTable {
             f.at_ns = self.clock.now_ns();
             self.new_finished.push(f.clone());
         }
+    }
+
+    /// Someone (camera-edge, waiting for the decision) asked for the decision of `session`: if
+    /// this table has neither decided it nor holds its manifest (the manifest was lost, shed
+    /// under a flood, or pushed out of a full table), the session's state is asked for
+    /// ([`Action::Requery`]), at most once per [`ASKED_INTERVAL`] per session and
+    /// [`ASKED_PER_INTERVAL`] sessions in all.
+    pub fn on_asked(&mut self, session: &str) -> Option<Action> {
+        if self.finished.contains_key(session)
+            || self
+                .sessions
+                .get(session)
+                .is_some_and(|s| s.manifest.is_some())
+        {
+            return None;
+        }
+        let now = self.clock.monotonic();
+        self.asked
+            .retain(|_, at| now.saturating_sub(*at) < ASKED_INTERVAL);
+        if self.asked.contains_key(session) || self.asked.len() >= ASKED_PER_INTERVAL {
+            return None;
+        }
+        self.asked.insert(session.to_string(), now);
+        Some(Action::Requery {
+            session: session.to_string(),
+        })
     }
 
     /// Sessions open (a manifest or features received, not yet decided or failed).
@@ -740,7 +790,9 @@ impl SessionTable {
 
     /// [`SessionTable::session_mut`] for a manifest: when the table is full, the oldest
     /// session without a manifest makes room (a flood of orphan sessions cannot keep a real
-    /// session out).
+    /// session out); failing that, the session whose manifest came longest ago, past
+    /// [`IDLE_MANIFEST_GRACE`], with no feature nor rejection since (a flood of forged
+    /// manifests cannot hold the table).
     fn session_mut_for_manifest(&mut self, id: &str) -> Option<&mut SessionState> {
         if !self.sessions.contains_key(id) && self.sessions.len() >= self.config.max_sessions {
             let oldest = self
@@ -751,9 +803,37 @@ impl SessionTable {
                 .map(|(k, _)| k.clone());
             if let Some(old) = oldest {
                 self.shed_orphan(&old, "too many open sessions for a manifest");
+            } else {
+                self.shed_idle();
             }
         }
         self.session_mut(id)
+    }
+
+    /// Drops the session whose manifest came longest ago, past [`IDLE_MANIFEST_GRACE`], that
+    /// had no input since (no feature, no rejection; not one open again to serve a decision).
+    fn shed_idle(&mut self) {
+        let now = self.clock.monotonic();
+        let idle = self
+            .sessions
+            .iter()
+            .filter(|(_, s)| {
+                s.redecide.is_none()
+                    && s.spaces.is_empty()
+                    && s.rejected.is_empty()
+                    && s.manifest_at
+                        .is_some_and(|t| now.saturating_sub(t) > IDLE_MANIFEST_GRACE)
+            })
+            .min_by_key(|(_, s)| s.manifest_at)
+            .map(|(k, _)| k.clone());
+        if let Some(id) = idle {
+            self.sessions.remove(&id);
+            self.counters.incr(counters::IDLE_SHED);
+            warn!(
+                session = id,
+                "too many open sessions for a manifest; the session with no input since its manifest was dropped"
+            );
+        }
     }
 
     /// A frame a worker rejected: the view counts as in, without features.

@@ -575,6 +575,44 @@ fn too_many_sessions_are_refused() {
 }
 
 #[test]
+fn forged_manifests_cannot_hold_the_table() {
+    let mut f = fixture(None);
+    // A real session that has started (a feature in), then a flood of manifests that never
+    // get any input.
+    f.table.on_manifest(manifest("real", &[2]));
+    assert_eq!(f.table.on_features(features("real", 0, 0, vec![1.0])), None);
+    for i in 0..3 {
+        f.table.on_manifest(manifest(&format!("forged{i}"), &[1]));
+    }
+    // Within the grace, a full table refuses a new manifest (a real session's first answer may
+    // still come).
+    assert_eq!(f.table.on_manifest(manifest("forged3", &[1])), None);
+    assert_eq!(f.table.open_sessions(), 4);
+    assert_eq!(f.counters.get(counters::IDLE_SHED), 0);
+    // Past it, each new manifest pushes out the idle one whose manifest is oldest, never the
+    // started session.
+    f.clock
+        .advance(urs_decide::IDLE_MANIFEST_GRACE + Duration::from_millis(1));
+    for i in 4..40 {
+        f.table.on_manifest(manifest(&format!("forged{i}"), &[1]));
+        f.clock.advance(Duration::from_millis(400));
+    }
+    assert!(f.counters.get(counters::IDLE_SHED) > 0);
+    assert_eq!(f.table.open_sessions(), 4);
+    f.clock
+        .advance(urs_decide::IDLE_MANIFEST_GRACE + Duration::from_millis(1));
+    assert_eq!(f.table.on_manifest(manifest("late_real", &[1])), None);
+    assert!(matches!(
+        f.table.on_features(features("real", 0, 1, vec![1.0])),
+        Some(Action::Decide(_))
+    ));
+    assert!(matches!(
+        f.table.on_features(features("late_real", 0, 0, vec![1.0])),
+        Some(Action::Decide(_))
+    ));
+}
+
+#[test]
 fn a_session_decided_elsewhere_is_closed_here() {
     let mut f = fixture(Some(Duration::from_secs(5)));
     f.table.on_manifest(manifest("s", &[1, 1]));
@@ -588,4 +626,32 @@ fn a_session_decided_elsewhere_is_closed_here() {
     assert_eq!(f.table.on_manifest(manifest("t", &[1])), None);
     assert_eq!(f.counters.get(counters::LATE), 1);
     assert_eq!(f.table.open_sessions(), 0);
+}
+
+#[test]
+fn a_session_asked_for_and_unknown_is_queried_boundedly() {
+    let mut f = fixture(None);
+    // Unknown here (its manifest lost): asked once per interval.
+    assert!(matches!(
+        f.table.on_asked("lost"),
+        Some(Action::Requery { session }) if session == "lost"
+    ));
+    assert_eq!(f.table.on_asked("lost"), None);
+    f.clock.advance(urs_decide::ASKED_INTERVAL);
+    assert!(f.table.on_asked("lost").is_some());
+    // Known with its manifest, or decided: nothing to ask.
+    f.table.on_manifest(manifest("open", &[2]));
+    assert_eq!(f.table.on_asked("open"), None);
+    f.table.on_decided("done");
+    assert_eq!(f.table.on_asked("done"), None);
+    // An orphan (features, no manifest) is asked for.
+    f.table.on_features(features("orphan", 0, 0, vec![1.0]));
+    assert!(f.table.on_asked("orphan").is_some());
+    // Ever new ids: at most ASKED_PER_INTERVAL per interval.
+    let asked = (0..100)
+        .filter(|i| f.table.on_asked(&format!("x{i}")).is_some())
+        .count();
+    assert_eq!(asked, urs_decide::ASKED_PER_INTERVAL - 2);
+    f.clock.advance(urs_decide::ASKED_INTERVAL);
+    assert!(f.table.on_asked("x99").is_some());
 }

@@ -823,6 +823,20 @@ pub struct ArmStatus {
     pub joints: [f64; 6],
 }
 
+/// The start of the `detail` of a `failed` [`ArmStatus`] with which an arm-bridge gives up a
+/// session it had accepted, because a [`SessionError`] failed it while it executed (stopped at
+/// rest between two commands; the rest not executed). Final for the session, unlike a `failed`
+/// command (which resumes after a reset or a restart): see [`ArmStatus::abandoned`].
+pub const ABANDONED_PREFIX: &str = "session failed: ";
+
+impl ArmStatus {
+    /// Whether this status is an arm-bridge giving up its session for good (`failed`, detail
+    /// starting with [`ABANDONED_PREFIX`]).
+    pub fn abandoned(&self) -> bool {
+        self.state == ArmState::Failed && self.detail.starts_with(ABANDONED_PREFIX)
+    }
+}
+
 impl Message for ArmStatus {
     const KIND: MessageKind = MessageKind::ArmStatus;
     fn validate(&self) -> Result<(), Invalid> {

@@ -148,7 +148,8 @@ pub struct CameraArgs {
     #[arg(long, default_value_t = 60_000)]
     pub decision_wait_ms: u64,
     /// After the decision, wait this long for the arm-bridge's `session_complete` (or a
-    /// failure), milliseconds; past it the session fails as timed out (exit 3).
+    /// failure), counted again from each step the arm reports, milliseconds; past it (the arm
+    /// silent that long) the session fails as timed out (exit 3).
     #[arg(long, default_value_t = 600_000)]
     pub execution_wait_ms: u64,
     /// While waiting, ask consensus for the decision and the arm-bridges for the session's end
