@@ -13,7 +13,15 @@
 //! - a worker whose frames time out [`MAX_STRIKES`] times without an answer in between is taken
 //!   out of dispatch (benched) and its frames go to the others (when no other is left, the
 //!   benched come back on probation); a late answer from it puts it
-//!   back.
+//!   back;
+//! - a worker is known by its id, and may hold several tokens (one per announced capacity, at
+//!   most [`MAX_TOKENS_PER_WORKER`]): it leaves only when its last token goes, so a forged token
+//!   under a real worker's id that comes and goes does not take the worker's frames away;
+//! - a frame lost to a worker that leaves is not charged as an attempt (up to `max_attempts`
+//!   such refunds per frame), but the worker is charged a strike; strikes and the bench outlive
+//!   a worker's departure ([`MAX_WORKERS`] gone workers remembered), so a token that comes and
+//!   goes cannot wash them away, and a benched worker that comes back stays out until it
+//!   answers.
 
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::time::Duration;
@@ -43,6 +51,10 @@ pub const MAX_STRIKES: u32 = 2;
 
 /// Workers (live and benched) the dispatcher keeps at most; more tokens are refused.
 pub const MAX_WORKERS: usize = 256;
+
+/// Liveliness tokens (distinct announced capacities) one worker id may hold at once; more are
+/// refused.
+pub const MAX_TOKENS_PER_WORKER: usize = 16;
 
 /// What an acknowledgement did.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -110,8 +122,10 @@ struct WorkerSlot {
     in_flight: BTreeSet<ViewRef>,
     /// Frames it answered.
     answered: u32,
-    /// Timed-out frames since its last answer.
+    /// Timed-out frames (and departures with frames in flight) since its last answer.
     strikes: u32,
+    /// The capacities its live tokens announce (raw, as announced).
+    tokens: BTreeSet<u32>,
 }
 
 impl WorkerSlot {
@@ -121,6 +135,7 @@ impl WorkerSlot {
             in_flight: BTreeSet::new(),
             answered: 0,
             strikes: 0,
+            tokens: BTreeSet::from([capacity]),
         }
     }
 
@@ -129,6 +144,14 @@ impl WorkerSlot {
         self.capacity
             .min(PROBATION_FRAMES.saturating_add(self.answered))
     }
+}
+
+/// A worker out of dispatch: its capacity kept, for a late answer to restore it, and its live
+/// tokens (none: it is gone, remembered so that its return does not clear the bench).
+#[derive(Debug)]
+struct Benched {
+    capacity: u32,
+    tokens: BTreeSet<u32>,
 }
 
 #[derive(Debug)]
@@ -144,8 +167,10 @@ pub struct Dispatcher {
     limits: DispatchLimits,
     total: usize,
     workers: BTreeMap<String, WorkerSlot>,
-    /// Workers taken out of dispatch (their capacity kept, for a late answer to restore them).
-    benched: BTreeMap<String, u32>,
+    /// Workers taken out of dispatch.
+    benched: BTreeMap<String, Benched>,
+    /// Strikes of workers that left, not benched (at most [`MAX_WORKERS`]).
+    gone: BTreeMap<String, u32>,
     /// The session's views.
     known: BTreeSet<ViewRef>,
     /// The workers each frame was sent to.
@@ -153,6 +178,8 @@ pub struct Dispatcher {
     pending: VecDeque<ViewRef>,
     in_flight: BTreeMap<ViewRef, InFlight>,
     attempts: BTreeMap<ViewRef, u32>,
+    /// Dispatches not charged, per frame: lost to a worker that left.
+    refunded: BTreeMap<ViewRef, u32>,
     done: BTreeSet<ViewRef>,
     no_worker_since: Option<Duration>,
 }
@@ -187,11 +214,13 @@ impl Dispatcher {
             total: pending.len(),
             workers: BTreeMap::new(),
             benched: BTreeMap::new(),
+            gone: BTreeMap::new(),
             known,
             sent_to: BTreeMap::new(),
             pending,
             in_flight: BTreeMap::new(),
             attempts: BTreeMap::new(),
+            refunded: BTreeMap::new(),
             done: BTreeSet::new(),
             no_worker_since: Some(now),
         }
@@ -217,50 +246,136 @@ impl Dispatcher {
         self.in_flight.get(&view).map(|f| f.worker.as_str())
     }
 
+    /// Whether worker `id` is in dispatch now (a token of it is up; not benched).
+    pub fn is_dispatching(&self, id: &str) -> bool {
+        self.workers.contains_key(id)
+    }
+
     /// Workers taken out of dispatch for not answering.
     pub fn benched(&self) -> Vec<String> {
         self.benched.keys().cloned().collect()
     }
 
-    /// A worker's liveliness token appeared (a known worker keeps its frames and capacity; a
-    /// benched one stays out until it answers). Its capacity is clamped to
-    /// [`MAX_WORKER_CAPACITY`].
-    /// Returns false when the token is refused: a benched worker, or a new one beyond
-    /// [`MAX_WORKERS`].
+    /// A worker's liveliness token appeared, announcing `capacity` (a known worker keeps its
+    /// frames and its first token's capacity, clamped to [`MAX_WORKER_CAPACITY`]; a benched one
+    /// stays out until it answers; one that left comes back with its strikes).
+    /// Returns false when the token is refused: a benched worker, a new one beyond
+    /// [`MAX_WORKERS`], or one token more than [`MAX_TOKENS_PER_WORKER`].
     pub fn worker_joined(&mut self, id: &str, capacity: u32) -> bool {
-        if self.benched.contains_key(id) {
+        if let Some(b) = self.benched.get_mut(id) {
+            if b.tokens.len() < MAX_TOKENS_PER_WORKER {
+                b.tokens.insert(capacity);
+            }
             return false;
         }
-        if !self.workers.contains_key(id) && self.workers.len() + self.benched.len() >= MAX_WORKERS
-        {
+        if let Some(w) = self.workers.get_mut(id) {
+            if w.tokens.len() >= MAX_TOKENS_PER_WORKER && !w.tokens.contains(&capacity) {
+                return false;
+            }
+            w.tokens.insert(capacity);
+            self.no_worker_since = None;
+            return true;
+        }
+        if self.workers.len() + self.benched.len() >= MAX_WORKERS && !self.forget_a_gone_benched() {
             return false;
         }
-        self.workers
-            .entry(id.to_string())
-            .or_insert_with(|| WorkerSlot::new(capacity));
+        let mut slot = WorkerSlot::new(capacity);
+        slot.strikes = self.gone.remove(id).unwrap_or(0);
+        self.workers.insert(id.to_string(), slot);
         self.no_worker_since = None;
         true
     }
 
-    /// A worker's token disappeared: its frames go back to the front of the queue, in their
-    /// order. Returns them.
-    pub fn worker_left(&mut self, id: &str) -> Vec<ViewRef> {
-        let lost: Vec<ViewRef> = self
-            .workers
-            .remove(id)
-            .map(|w| w.in_flight.into_iter().collect())
-            .unwrap_or_default();
-        self.benched.remove(id);
-        for v in lost.iter().rev() {
-            self.in_flight.remove(v);
-            if !self.done.contains(v) {
-                self.pending.push_front(*v);
+    /// Makes room for a new worker by forgetting a benched one that is gone (the lowest id).
+    fn forget_a_gone_benched(&mut self) -> bool {
+        let gone = self
+            .benched
+            .iter()
+            .find(|(_, b)| b.tokens.is_empty())
+            .map(|(id, _)| id.clone());
+        gone.is_some_and(|id| self.benched.remove(&id).is_some())
+    }
+
+    /// The token of worker `id` announcing `capacity` disappeared. When it was the worker's last,
+    /// the worker leaves: its frames go back to the front of the queue, in their order, without
+    /// being charged as attempts, and it is charged one strike (benched at [`MAX_STRIKES`]) if it
+    /// had any. Returns the frames it lost.
+    pub fn worker_left(&mut self, id: &str, capacity: u32) -> Vec<ViewRef> {
+        if let Some(b) = self.benched.get_mut(id) {
+            b.tokens.remove(&capacity);
+            return Vec::new();
+        }
+        let Some(w) = self.workers.get_mut(id) else {
+            return Vec::new();
+        };
+        w.tokens.remove(&capacity);
+        if !w.tokens.is_empty() {
+            return Vec::new();
+        }
+        let Some(w) = self.workers.remove(id) else {
+            return Vec::new();
+        };
+        let lost: Vec<ViewRef> = w.in_flight.iter().copied().collect();
+        self.give_back(&lost, true);
+        let strikes = w.strikes + u32::from(!lost.is_empty());
+        if strikes >= MAX_STRIKES {
+            self.gone.remove(id);
+            self.benched.insert(
+                id.to_string(),
+                Benched {
+                    capacity: w.capacity,
+                    tokens: BTreeSet::new(),
+                },
+            );
+        } else if strikes > 0 {
+            if self.gone.len() >= MAX_WORKERS && !self.gone.contains_key(id) {
+                self.gone.pop_first();
             }
+            self.gone.insert(id.to_string(), strikes);
         }
         if self.workers.is_empty() {
             self.no_worker_since = Some(self.clock.monotonic());
         }
         lost
+    }
+
+    /// Frames in flight to a worker taken out of dispatch go back to the front of the queue, in
+    /// their order; `refund`: their dispatch is not charged (up to `max_attempts` per frame).
+    fn give_back(&mut self, lost: &[ViewRef], refund: bool) {
+        for v in lost.iter().rev() {
+            self.in_flight.remove(v);
+            if self.done.contains(v) {
+                continue;
+            }
+            if !self.pending.contains(v) {
+                self.pending.push_front(*v);
+            }
+            if refund {
+                let r = self.refunded.entry(*v).or_insert(0);
+                if *r < self.limits.max_attempts {
+                    *r += 1;
+                }
+            }
+        }
+    }
+
+    /// Takes worker `id` out of dispatch (its frames go to the others), keeping its tokens.
+    fn bench(&mut self, id: &str) {
+        let Some(w) = self.workers.remove(id) else {
+            return;
+        };
+        let lost: Vec<ViewRef> = w.in_flight.iter().copied().collect();
+        self.give_back(&lost, false);
+        self.benched.insert(
+            id.to_string(),
+            Benched {
+                capacity: w.capacity,
+                tokens: w.tokens,
+            },
+        );
+        if self.workers.is_empty() {
+            self.no_worker_since = Some(self.clock.monotonic());
+        }
     }
 
     /// The worker with the most free capacity (ties: the lowest id), if any has room.
@@ -285,7 +400,8 @@ impl Dispatcher {
         let attempts = self.attempts.entry(view).or_insert(0);
         *attempts += 1;
         let attempt = *attempts;
-        if attempt > self.limits.max_attempts {
+        let charged = attempt - self.refunded.get(&view).copied().unwrap_or(0).min(attempt);
+        if charged > self.limits.max_attempts {
             return Some(Err(DispatchError::GaveUp {
                 view,
                 attempts: self.limits.max_attempts,
@@ -320,11 +436,16 @@ impl Dispatcher {
         if !self.sent_to.get(&view).is_some_and(|w| w.contains(worker)) {
             return Ack::NotSent;
         }
-        if let Some(capacity) = self.benched.remove(worker) {
-            self.workers
-                .insert(worker.to_string(), WorkerSlot::new(capacity));
-            self.no_worker_since = None;
+        if let Some(b) = self.benched.remove(worker) {
+            // Back into dispatch if its tokens are up; a gone one is just forgiven.
+            if !b.tokens.is_empty() {
+                let mut slot = WorkerSlot::new(b.capacity);
+                slot.tokens = b.tokens;
+                self.workers.insert(worker.to_string(), slot);
+                self.no_worker_since = None;
+            }
         }
+        self.gone.remove(worker);
         if let Some(w) = self.workers.get_mut(worker) {
             w.strikes = 0;
             w.answered = w.answered.saturating_add(1);
@@ -375,21 +496,29 @@ impl Dispatcher {
             };
             w.strikes += 1;
             if w.strikes >= MAX_STRIKES {
-                let capacity = w.capacity;
                 // Out of dispatch: its other frames go to the others too.
-                self.worker_left(&l.worker);
-                self.benched.insert(l.worker.clone(), capacity);
+                self.bench(&l.worker);
                 l.benched = true;
             }
         }
         // Benching only prefers the workers that answer: with none of them left (every worker
-        // slow behind a flood, say), the benched ones come back on probation rather than the
-        // session waiting for a worker that is there.
-        if self.workers.is_empty() && !self.benched.is_empty() {
-            for (id, capacity) in std::mem::take(&mut self.benched) {
-                self.workers.insert(id, WorkerSlot::new(capacity));
+        // slow behind a flood, say), the benched ones whose tokens are up come back on
+        // probation rather than the session waiting for a worker that is there.
+        if self.workers.is_empty() {
+            let alive: Vec<String> = self
+                .benched
+                .iter()
+                .filter(|(_, b)| !b.tokens.is_empty())
+                .map(|(id, _)| id.clone())
+                .collect();
+            for id in alive {
+                if let Some(b) = self.benched.remove(&id) {
+                    let mut slot = WorkerSlot::new(b.capacity);
+                    slot.tokens = b.tokens;
+                    self.workers.insert(id, slot);
+                    self.no_worker_since = None;
+                }
             }
-            self.no_worker_since = None;
         }
         if let Some(since) = self.no_worker_since {
             let waited = now.saturating_sub(since);
@@ -456,7 +585,7 @@ mod tests {
         let views: Vec<ViewRef> = (0..4).map(|i| v(i, 0)).chain([v(9, 0)]).collect();
         let (mut d, _) = dispatcher(&views, &[("a", 2), ("b", 2)]);
         assert_eq!(drain(&mut d).len(), 4);
-        let lost = d.worker_left("a");
+        let lost = d.worker_left("a", 2);
         assert_eq!(lost, vec![v(0, 0), v(2, 0)]);
         assert_eq!(d.pending(), vec![v(0, 0), v(2, 0), v(9, 0)]);
         assert!(d.assign().is_none(), "b is full");
@@ -476,7 +605,7 @@ mod tests {
         clock.advance(Duration::from_secs(5));
         d.worker_joined("a", 1);
         assert!(d.tick().unwrap().is_empty());
-        d.worker_left("a");
+        d.worker_left("a", 1);
         assert!(d.pending().is_empty());
         assert!(d.is_done());
     }
@@ -627,7 +756,7 @@ mod tests {
         d.worker_joined("a", 1);
         clock.advance(Duration::from_millis(900));
         assert!(d.tick().is_ok(), "a worker is alive");
-        d.worker_left("a");
+        d.worker_left("a", 1);
         clock.advance(Duration::from_millis(1000));
         assert!(d.tick().is_ok());
         clock.advance(Duration::from_millis(1));
@@ -639,5 +768,81 @@ mod tests {
                 ..
             })
         ));
+    }
+
+    #[test]
+    fn a_worker_leaves_with_its_last_token_only() {
+        let views: Vec<ViewRef> = (0..4).map(|i| v(i, 0)).collect();
+        let (mut d, _) = dispatcher(&views, &[("w", 2)]);
+        // A second token under the same id (a forged one, say) that comes and goes.
+        assert!(d.worker_joined("w", 4_000_000_000));
+        let first = drain(&mut d);
+        assert_eq!(first.len(), 2, "the first token's capacity stands");
+        for _ in 0..50 {
+            assert!(d.worker_left("w", 4_000_000_000).is_empty());
+            assert!(d.worker_joined("w", 4_000_000_000));
+        }
+        assert_eq!(d.worker_of(v(0, 0)), Some("w"), "its frames stay with it");
+        assert!(d.pending() == vec![v(2, 0), v(3, 0)]);
+        // More distinct tokens than a worker may hold are refused.
+        let refused = (0..100u32)
+            .filter(|c| !d.worker_joined("w", 10 + c))
+            .count();
+        assert_eq!(refused, 100 - (MAX_TOKENS_PER_WORKER - 2));
+        // Its last token going takes it away.
+        for c in (10..).take(MAX_TOKENS_PER_WORKER - 2) {
+            assert!(d.worker_left("w", c).is_empty());
+        }
+        assert!(d.worker_left("w", 4_000_000_000).is_empty());
+        assert_eq!(d.worker_left("w", 2), vec![v(0, 0), v(1, 0)]);
+        assert_eq!(d.pending(), vec![v(0, 0), v(1, 0), v(2, 0), v(3, 0)]);
+    }
+
+    #[test]
+    fn a_token_that_comes_and_goes_costs_no_attempts_then_is_benched() {
+        let (mut d, _) = dispatcher(&[v(0, 0), v(1, 0)], &[("churn", 1), ("w", 1)]);
+        // "churn" takes frame 0/0 (ties go to the lowest id) and leaves with it, twice.
+        assert_eq!(
+            drain(&mut d),
+            vec![(v(0, 0), "churn".into()), (v(1, 0), "w".into())]
+        );
+        assert_eq!(d.worker_left("churn", 1), vec![v(0, 0)]);
+        assert_eq!(d.ack(v(1, 0), "w"), Ack::Accepted);
+        assert!(d.worker_joined("churn", 1), "one strike: back in dispatch");
+        assert_eq!(drain(&mut d), vec![(v(0, 0), "churn".into())]);
+        assert_eq!(d.worker_left("churn", 1), vec![v(0, 0)]);
+        // Two departures with frames in flight: benched, and coming back keeps it out.
+        assert_eq!(d.benched(), vec!["churn".to_string()]);
+        assert!(
+            !d.worker_joined("churn", 1),
+            "the bench outlives its departure"
+        );
+        // The frame goes to w, its third dispatch, the departures not charged (max 3).
+        let a = d.assign().unwrap().unwrap();
+        assert_eq!((a.view, a.worker.as_str(), a.attempt), (v(0, 0), "w", 3));
+        assert_eq!(d.ack(a.view, "w"), Ack::Accepted);
+        assert!(d.is_done());
+    }
+
+    #[test]
+    fn churning_the_only_worker_ends_in_give_up_not_a_loop() {
+        // Refunds are bounded: a frame lost to departures again and again still gives up.
+        let (mut d, _) = dispatcher(&[v(0, 0)], &[("w", 1)]);
+        let mut dispatches = 0;
+        let outcome = loop {
+            match d.assign() {
+                Some(Ok(a)) => {
+                    dispatches += 1;
+                    assert_eq!(d.worker_left(&a.worker, 1), vec![v(0, 0)]);
+                    d.worker_joined("w", 1);
+                    d.tick().unwrap();
+                }
+                Some(Err(e)) => break e,
+                None => d.tick().map(|_| ()).unwrap(),
+            }
+            assert!(dispatches < 100, "no end");
+        };
+        assert!(matches!(outcome, DispatchError::GaveUp { .. }));
+        assert_eq!(dispatches, 2 * LIMITS.max_attempts);
     }
 }

@@ -120,14 +120,13 @@ fn msg_of(sample: &Sample) -> Msg {
     }
 }
 
-/// Subscriptions to `keys` (`liveliness`: to their tokens, with their history) into one inbox
-/// of `bounds`; `accept(key, payload_len)` is the cheap check a sample passes before it is
-/// queued.
+/// Subscriptions to `keys` into one inbox of `bounds`; `accept(key, payload_len)` is the cheap
+/// check a sample passes before it is queued (worker tokens have their own:
+/// [`subscribe_tokens`]).
 pub async fn subscribe(
     session: &Session,
     name: &'static str,
     keys: &[String],
-    liveliness: bool,
     bounds: Bounds,
     counters: &Counters,
     accept: impl Fn(&str, usize) -> bool + Send + Sync + 'static,
@@ -148,25 +147,13 @@ pub async fn subscribe(
             let size = len + k.len();
             feed.offer(msg_of(&sample), size);
         };
-        if liveliness {
-            sources.push(Box::new(
-                session
-                    .liveliness()
-                    .declare_subscriber(key)
-                    .history(true)
-                    .callback(callback)
-                    .await
-                    .map_err(BusError::zenoh("liveliness subscribe", key.as_str()))?,
-            ));
-        } else {
-            sources.push(Box::new(
-                session
-                    .declare_subscriber(key)
-                    .callback(callback)
-                    .await
-                    .map_err(BusError::zenoh("subscribe", key.as_str()))?,
-            ));
-        }
+        sources.push(Box::new(
+            session
+                .declare_subscriber(key)
+                .callback(callback)
+                .await
+                .map_err(BusError::zenoh("subscribe", key.as_str()))?,
+        ));
     }
     Ok(Inbox {
         rx,
@@ -197,4 +184,153 @@ pub async fn queryable(
         bytes,
         _source: Box::new(q),
     })
+}
+
+/// Bounds of a [`TokenInbox`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TokenBounds {
+    /// Token keys of one worker id waiting at most: more are shed (that id's only).
+    pub per_worker: usize,
+    /// Worker ids with tokens waiting at most: a new id beyond is shed.
+    pub workers: usize,
+}
+
+/// The latest state (put or delete) of each worker token key not yet taken, grouped by worker
+/// id, so a token that comes and goes costs one entry however often it flips.
+#[derive(Default)]
+struct Board {
+    pending: std::collections::BTreeMap<String, std::collections::BTreeMap<String, SampleKind>>,
+    /// The id the next [`Board::pop`] starts from (ids take turns).
+    cursor: String,
+}
+
+impl Board {
+    /// Takes the state of one token key, the worker ids in turn.
+    fn pop(&mut self) -> Option<Msg> {
+        let id = self
+            .pending
+            .range::<String, _>((
+                std::ops::Bound::Excluded(&self.cursor),
+                std::ops::Bound::Unbounded,
+            ))
+            .next()
+            .or_else(|| self.pending.iter().next())
+            .map(|(id, _)| id.clone())?;
+        let keys = self.pending.get_mut(&id)?;
+        let (key, kind) = keys.pop_first()?;
+        if keys.is_empty() {
+            self.pending.remove(&id);
+        }
+        self.cursor = id;
+        Some(Msg {
+            key,
+            bytes: Vec::new(),
+            kind,
+        })
+    }
+}
+
+/// The worker liveliness tokens of a cell, as the latest state of each token key (a
+/// [`Board`]): unlike a queue, a flood of tokens of one worker id (declared and dropped again
+/// and again, or under ever new capacities) fills only that id's share, and never sheds
+/// another worker's token (a shed token was a worker camera-edge never saw, or never saw go).
+pub struct TokenInbox {
+    board: Arc<std::sync::Mutex<Board>>,
+    ready: Arc<tokio::sync::Notify>,
+    _source: Box<dyn std::any::Any + Send + Sync>,
+}
+
+impl TokenInbox {
+    /// The next token change (never `None`: the subscription lives as long as the inbox).
+    pub async fn recv(&mut self) -> Option<Msg> {
+        loop {
+            let next = self
+                .board
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner)
+                .pop();
+            if next.is_some() {
+                return next;
+            }
+            self.ready.notified().await;
+        }
+    }
+}
+
+/// A liveliness subscription (with history) to the worker tokens on `key` into a
+/// [`TokenInbox`] of `bounds`; keys that do not parse as a worker token are refused.
+pub async fn subscribe_tokens(
+    session: &Session,
+    name: &'static str,
+    key: &str,
+    bounds: TokenBounds,
+    counters: &Counters,
+) -> Result<TokenInbox, EdgeError> {
+    let board = Arc::new(std::sync::Mutex::new(Board::default()));
+    let ready = Arc::new(tokio::sync::Notify::new());
+    // Counting and logging as for the other inboxes.
+    let (feed, _rx, _bytes) = channel::<()>(name, Bounds { items: 1, bytes: 0 }, counters);
+    let (b, r) = (board.clone(), ready.clone());
+    let subscriber = session
+        .liveliness()
+        .declare_subscriber(key)
+        .history(true)
+        .callback(move |sample: Sample| {
+            let k = sample.key_expr().as_str();
+            let Ok(urs_protocol::Key::Worker { worker, .. }) = urs_protocol::Key::parse(k) else {
+                feed.drop_one("refused");
+                return;
+            };
+            let mut board = b.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+            let known = board.pending.contains_key(&worker);
+            if !known && board.pending.len() >= bounds.workers {
+                drop(board);
+                feed.drop_one("full");
+                return;
+            }
+            let keys = board.pending.entry(worker).or_default();
+            if !keys.contains_key(k) && keys.len() >= bounds.per_worker {
+                drop(board);
+                feed.drop_one("full");
+                return;
+            }
+            keys.insert(k.to_string(), sample.kind());
+            drop(board);
+            r.notify_one();
+        })
+        .await
+        .map_err(BusError::zenoh("liveliness subscribe", key))?;
+    Ok(TokenInbox {
+        board,
+        ready,
+        _source: Box::new(subscriber),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    #[test]
+    fn the_board_keeps_the_latest_state_per_key_and_ids_take_turns() {
+        let mut b = Board::default();
+        let mut put = |id: &str, key: &str, kind| {
+            b.pending
+                .entry(id.to_string())
+                .or_default()
+                .insert(key.to_string(), kind);
+        };
+        for c in 0..5 {
+            put("w2", &format!("w2/{c}"), SampleKind::Put);
+            put("w2", &format!("w2/{c}"), SampleKind::Delete);
+        }
+        put("w1", "w1/4", SampleKind::Put);
+        let order: Vec<(String, SampleKind)> = std::iter::from_fn(|| b.pop())
+            .map(|m| (m.key, m.kind))
+            .collect();
+        assert_eq!(order.len(), 6, "one entry per key");
+        assert_eq!(order[0], ("w1/4".to_string(), SampleKind::Put));
+        assert!(order[1..].iter().all(|(_, k)| *k == SampleKind::Delete));
+    }
 }

@@ -152,16 +152,7 @@ pub(crate) async fn subscribe_outcomes(
     let [decision_key, error_key] = select::session_outcome(cell, sid);
     let small = |_: &str, len: usize| len <= urs_protocol::limits::MAX_SMALL_MESSAGE_BYTES;
     let one = |name: &'static str, key: String| async move {
-        inbox::subscribe(
-            session,
-            name,
-            &[key],
-            false,
-            OUTCOME_BOUNDS,
-            counters,
-            small,
-        )
-        .await
+        inbox::subscribe(session, name, &[key], OUTCOME_BOUNDS, counters, small).await
     };
     Ok(Outcomes {
         decisions: one("decisions", decision_key).await?,

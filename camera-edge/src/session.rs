@@ -32,7 +32,7 @@ use urs_protocol::{decode_keyed, limits, ErrorCode, Inbound, Key, ViewRef};
 use crate::config::CameraConfig;
 use crate::counters;
 use crate::dispatch::{Ack, DispatchLimits, Dispatcher};
-use crate::inbox::{self, Bounds, Inbox, Msg};
+use crate::inbox::{self, Bounds, Inbox, Msg, TokenBounds, TokenInbox};
 use crate::lifecycle::{Failure, Lifecycle, Outcome, Phase};
 use crate::outcome::{
     on_message, on_outcome, publish_error, subscribe_outcomes, Asker, Outcomes, Waits, TICK,
@@ -61,10 +61,11 @@ pub const MANIFEST_BOUNDS: Bounds = Bounds {
     items: 16,
     bytes: 16 << 20,
 };
-/// Worker liveliness tokens held at most.
-pub const TOKEN_BOUNDS: Bounds = Bounds {
-    items: 256,
-    bytes: 1 << 20,
+/// Worker liveliness token changes waiting at most: per worker id (a few more than a worker may
+/// hold, [`crate::dispatch::MAX_TOKENS_PER_WORKER`]), and worker ids.
+pub const TOKEN_BOUNDS: TokenBounds = TokenBounds {
+    per_worker: 2 * crate::dispatch::MAX_TOKENS_PER_WORKER,
+    workers: 2 * crate::dispatch::MAX_WORKERS,
 };
 /// State queries (a consensus catching up, a worker asking for a frame again) held at most.
 pub const QUERY_BOUNDS: Bounds = Bounds {
@@ -145,7 +146,7 @@ struct Subscriptions {
     errors: Inbox<Msg>,
     arm: Inbox<Msg>,
     manifests: Inbox<Msg>,
-    workers: Inbox<Msg>,
+    workers: TokenInbox,
     state: Inbox<Query>,
 }
 
@@ -177,7 +178,6 @@ async fn subscribe(
         session,
         "results",
         &[features_key, rejected_key],
-        false,
         RESULT_BOUNDS,
         counters,
         known,
@@ -206,20 +206,17 @@ async fn subscribe(
             session,
             "manifests",
             &[manifest_key],
-            false,
             MANIFEST_BOUNDS,
             counters,
             |_, len| len <= limits::MAX_FRAME_MESSAGE_BYTES,
         )
         .await?,
-        workers: inbox::subscribe(
+        workers: inbox::subscribe_tokens(
             session,
             "worker tokens",
-            &[select::workers(cell)],
-            true,
+            &select::workers(cell),
             TOKEN_BOUNDS,
             counters,
-            |key, _| matches!(Key::parse(key), Ok(Key::Worker { .. })),
         )
         .await?,
     })
@@ -341,8 +338,13 @@ impl Run<'_> {
                 worker, capacity, ..
             }) => match token.kind {
                 SampleKind::Put => {
+                    let new = !self.dispatcher.is_dispatching(&worker);
                     if self.dispatcher.worker_joined(&worker, capacity) {
-                        info!(worker, capacity, "worker joined");
+                        if new {
+                            info!(worker, capacity, "worker joined");
+                        } else {
+                            debug!(worker, capacity, "another token of a worker in dispatch");
+                        }
                     } else {
                         self.counters.incr(counters::WORKERS_REFUSED);
                         warn!(
@@ -352,12 +354,18 @@ impl Run<'_> {
                     }
                 }
                 SampleKind::Delete => {
-                    let lost = self.dispatcher.worker_left(&worker);
-                    warn!(
-                        worker,
-                        lost = lost.len(),
-                        "worker left; re-dispatching its frames"
-                    );
+                    let was = self.dispatcher.is_dispatching(&worker);
+                    let lost = self.dispatcher.worker_left(&worker, capacity);
+                    if was && !self.dispatcher.is_dispatching(&worker) {
+                        warn!(
+                            worker,
+                            capacity,
+                            lost = lost.len(),
+                            "worker left (its last token went); re-dispatching its frames"
+                        );
+                    } else {
+                        debug!(worker, capacity, "a worker token went; the worker stays");
+                    }
                 }
             },
             _ => debug!("ignoring liveliness token {}", token.key),
@@ -513,7 +521,8 @@ impl Run<'_> {
     }
 
     /// Follows the session to its end, serving its state meanwhile: up to `decision_wait` for
-    /// the decision, then up to `execution_wait` (from the decision) for the arm's end, asking
+    /// the decision, then up to `execution_wait` (from the decision, and from the arm's last
+    /// reported step) for the arm's end, asking
     /// the cell every `query_interval`, on `clock`'s monotonic time.
     async fn await_end(&mut self, subs: &mut Subscriptions, waits: &Waits, clock: &SharedClock) {
         let mut tick = tokio::time::interval(TICK);
@@ -521,12 +530,19 @@ impl Run<'_> {
         let start = clock.monotonic();
         let decision_deadline = start + waits.decision;
         let mut execution_deadline = None;
+        let mut progress = 0;
         let mut next_ask = start + waits.query_interval;
         while !self.lifecycle.is_over() {
             match self.next_event(subs, &mut tick).await {
                 Event::Tick => {
                     let now = clock.monotonic();
                     if self.lifecycle.decided() {
+                        // From the decision, and again from each step the arm reports: a long
+                        // session is waited for as long as the arm moves it on.
+                        if self.lifecycle.progress() != progress {
+                            progress = self.lifecycle.progress();
+                            execution_deadline = Some(now + waits.execution);
+                        }
                         let deadline = *execution_deadline.get_or_insert(now + waits.execution);
                         if now >= deadline {
                             self.lifecycle.time_out(waits.execution.as_millis() as u64);
