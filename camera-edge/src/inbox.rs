@@ -268,8 +268,21 @@ pub async fn subscribe_tokens(
 ) -> Result<TokenInbox, EdgeError> {
     let board = Arc::new(std::sync::Mutex::new(Board::default()));
     let ready = Arc::new(tokio::sync::Notify::new());
-    // Counting and logging as for the other inboxes.
-    let (feed, _rx, _bytes) = channel::<()>(name, Bounds { items: 1, bytes: 0 }, counters);
+    let shed = AtomicU64::new(0);
+    let tally = counters.clone();
+    let drop_one = move |why: &str| {
+        tally.incr(counters::SHED);
+        let n = shed.fetch_add(1, Ordering::Relaxed);
+        if n.is_multiple_of(1000) {
+            warn!(
+                inbox = name,
+                shed = n + 1,
+                per_worker = bounds.per_worker,
+                workers = bounds.workers,
+                "worker token change shed: {why}"
+            );
+        }
+    };
     let (b, r) = (board.clone(), ready.clone());
     let subscriber = session
         .liveliness()
@@ -278,20 +291,20 @@ pub async fn subscribe_tokens(
         .callback(move |sample: Sample| {
             let k = sample.key_expr().as_str();
             let Ok(urs_protocol::Key::Worker { worker, .. }) = urs_protocol::Key::parse(k) else {
-                feed.drop_one("refused");
+                drop_one("not a worker token key");
                 return;
             };
             let mut board = b.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
             let known = board.pending.contains_key(&worker);
             if !known && board.pending.len() >= bounds.workers {
                 drop(board);
-                feed.drop_one("full");
+                drop_one("too many worker ids waiting");
                 return;
             }
             let keys = board.pending.entry(worker).or_default();
             if !keys.contains_key(k) && keys.len() >= bounds.per_worker {
                 drop(board);
-                feed.drop_one("full");
+                drop_one("too many token keys of one worker waiting");
                 return;
             }
             keys.insert(k.to_string(), sample.kind());
