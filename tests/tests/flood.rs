@@ -51,30 +51,35 @@
 //!   22 -> 29 MiB, arm-bridge 21 -> 22, consensus 22 -> 24, worker 21 -> 22, camera-edge 24 ->
 //!   27; SIGINT: worker, consensus, arm-bridge, router each stopped in 52 ms (the fixture polls
 //!   every 50 ms); the test 1.8 s (4.9 s with cargo).
-//! - **The cell gives way beyond that** (what the lead must fix before the default goes up):
-//!   - 100 000 per kind (`URS_FLOOD_MESSAGES=100000`): sessions `fl1` (2.7 s) and `fl2` (7.9 s)
-//!     executed, then camera-edge failed `fl3` after 11.2 s with "frame 1/1 was dispatched 5
-//!     times without an answer" (428 194 of 2 200 000 messages sent by then): camera-edge logged
-//!     "worker left" for worker-2 again and again (the test drops none of its tokens; why they
-//!     went is not diagnosed), each return cleared its bench (`worker_left`) and drew the frame
-//!     again with a fresh probation slot, and every draw counted as an attempt (`camera-edge/src/dispatch.rs`, `worker_left` / `worker_joined` / `assign`'s
-//!     `max_attempts`). No memory figures: the test stops at the failed session.
-//!   - worker tokens that come and go (`URS_FLOOD_TOKENS_ALIVE=8`, 5 000 per kind): the same
-//!     failure 0.4 s after the manifest (frame 0/0 dispatched 5 times).
+//! - Beyond the default (2026-12-23, same machine, `dev` profile; before, `fl3` failed at 100 000
+//!   per kind after 11 s with "frame 1/1 was dispatched 5 times"):
+//!   - 100 000 per kind (`URS_FLOOD_MESSAGES=100000`): sessions `fl1` to `fl31` executed (0.3 to
+//!     17.6 s each, 1 973 447 of 2 200 000 messages sent by then, 149 s), then camera-edge failed
+//!     `fl32` with "frame 3/1 was dispatched 5 times without an answer": worker-1's intake was
+//!     saturated by the camera certificate's frames on worker-1's own frame keys (valid-looking,
+//!     the same certificate as the real camera's), and the real frames were shed with them. Two
+//!     causes of the earlier failure are fixed: camera-edge's token inbox shed worker-1's own
+//!     token under worker-2's token flood (it now keeps the latest state per token key, per
+//!     worker id: `camera-edge/src/inbox.rs` `TokenInbox`), and every churn of a token cleared a
+//!     bench and charged the frames an attempt (`camera-edge/src/dispatch.rs`: a worker leaves
+//!     with its last token, a departure costs it a strike and its frames no attempt, the bench
+//!     outlives a departure). In one of four runs a TLS transmit thread (`tx-0`) died with an
+//!     invalid-opcode trap (`dmesg`), once in the worker process and once in this test's
+//!     attacker process: not diagnosed (addr2line points into `zenoh_link_tls`).
+//!   - worker tokens that come and go (`URS_FLOOD_TOKENS_ALIVE=8`, 5 000 per kind): sessions
+//!     `fl1` to `fl4` executed (before: `fl1` failed 0.4 s after its manifest); the run then
+//!     failed the delivery check (the observer saw 2 899 of 5 000 features, 2 255 of 5 000
+//!     rejections: the attacker's worker-2 link, not the cell).
 //!   - valid manifests of unknown sessions (`URS_FLOOD_UNKNOWN_MANIFESTS=1`, 5 000 per kind):
-//!     consensus's table (`max_sessions` 256) fills with forged sessions that have a manifest,
-//!     so the real session's manifest and features are refused ("too many open sessions;
-//!     dropping input", `decide/src/table.rs` `session_mut` / `session_mut_for_manifest`: only
-//!     sessions *without* a manifest are shed for a new one), and the session times out with
-//!     no decision after 30 s.
-//!   - 5 000 per kind (unknown manifests off): camera-edge benched both workers after two
-//!     timeouts each (worker-1's answers late behind the flood) and failed "no inference
-//!     worker alive for 30000 ms (0 of 8 frames done)": a benched worker gets no frame, so it
-//!     can only come back with a late answer.
-//!   - 2 500 per kind: both sessions executed, but the observer counted fewer forwarded
-//!     messages than were put with `Block` on the camera's certificate (frames 1 172 of 2 500,
-//!     manifests 1 410, session errors 1 408; worker-2's rejections 2 056): not diagnosed
-//!     (the router shedding, or the observer's egress).
+//!     consensus no longer lets forged manifests hold its table (a session idle past 1 s since
+//!     its manifest is shed for a new one, and a decision asked for of a session whose manifest
+//!     it lacks makes it ask camera-edge for the state); but with the camera and worker
+//!     certificates together the attacker runs whole forged sessions, which are decided and
+//!     enter the bin memory: one forged with 1 bin fixed the memory at 1 bin, and `fl1` (2 bins)
+//!     was refused ("cannot decide with the bin memory ... empty every bin") (docs/security.md).
+//!   - the default run (1 000 per kind) failed its delivery check in 1 of 5 runs (the router
+//!     forwarded 76 of the camera certificate's 1 000 frames: that attacker's transport was
+//!     closed at the router 0.5 s in, "Error syncing transport"), not diagnosed.
 #![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
 
 use std::collections::{BTreeMap, HashSet, VecDeque};
