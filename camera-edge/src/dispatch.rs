@@ -343,20 +343,27 @@ impl Dispatcher {
     /// their order; `refund`: their dispatch is not charged (up to `max_attempts` per frame).
     fn give_back(&mut self, lost: &[ViewRef], refund: bool) {
         for v in lost.iter().rev() {
-            self.in_flight.remove(v);
-            if self.done.contains(v) {
-                continue;
-            }
-            if !self.pending.contains(v) {
-                self.pending.push_front(*v);
-            }
-            if refund {
+            self.requeue(*v);
+            if refund && !self.done.contains(v) {
                 let r = self.refunded.entry(*v).or_insert(0);
                 if *r < self.limits.max_attempts {
                     *r += 1;
                 }
             }
         }
+    }
+
+    /// Puts a benched worker back into dispatch, with its tokens and a fresh probation slot
+    /// (none if it is gone: no token up). Returns whether it is back.
+    fn unbench(&mut self, id: &str, b: Benched) -> bool {
+        if b.tokens.is_empty() {
+            return false;
+        }
+        let mut slot = WorkerSlot::new(b.capacity);
+        slot.tokens = b.tokens;
+        self.workers.insert(id.to_string(), slot);
+        self.no_worker_since = None;
+        true
     }
 
     /// Takes worker `id` out of dispatch (its frames go to the others), keeping its tokens.
@@ -438,12 +445,7 @@ impl Dispatcher {
         }
         if let Some(b) = self.benched.remove(worker) {
             // Back into dispatch if its tokens are up; a gone one is just forgiven.
-            if !b.tokens.is_empty() {
-                let mut slot = WorkerSlot::new(b.capacity);
-                slot.tokens = b.tokens;
-                self.workers.insert(worker.to_string(), slot);
-                self.no_worker_since = None;
-            }
+            self.unbench(worker, b);
         }
         self.gone.remove(worker);
         if let Some(w) = self.workers.get_mut(worker) {
@@ -513,10 +515,7 @@ impl Dispatcher {
                 .collect();
             for id in alive {
                 if let Some(b) = self.benched.remove(&id) {
-                    let mut slot = WorkerSlot::new(b.capacity);
-                    slot.tokens = b.tokens;
-                    self.workers.insert(id, slot);
-                    self.no_worker_since = None;
+                    self.unbench(&id, b);
                 }
             }
         }
