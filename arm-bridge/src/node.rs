@@ -280,24 +280,19 @@ pub async fn run(
         // gives it up, as camera-edge already reported it failed.
         match tokio::time::timeout(STARTUP_RECOVERY_WAIT, recovered.recv()).await {
             Ok(Some(b)) => {
-                for e in b.errors.values() {
-                    bridge
-                        .on_session_error(e, &mut failed, &mut awaiting)
-                        .await?;
-                }
                 let now = clock.monotonic();
-                for c in bridge.take_recovered(
-                    b,
-                    &mut known,
-                    &mut waiting,
-                    &mut awaiting,
-                    &mut failed,
-                    &asker,
-                    now,
-                    &mut ready,
-                ) {
-                    bridge.report_conflict(c).await;
-                }
+                bridge
+                    .apply_recovered(
+                        b,
+                        &mut known,
+                        &mut waiting,
+                        &mut awaiting,
+                        &mut failed,
+                        &asker,
+                        now,
+                        &mut ready,
+                    )
+                    .await?;
             }
             Ok(None) => {}
             Err(_) => warn!(
@@ -358,13 +353,7 @@ pub async fn run(
             }
             b = recovered.recv() => {
                 let Some(b) = b else { break };
-                // Served errors count as heard: a session held in the journal is given up.
-                for e in b.errors.values() {
-                    bridge.on_session_error(e, &mut failed, &mut awaiting).await?;
-                }
-                for c in bridge.take_recovered(b, &mut known, &mut waiting, &mut awaiting, &mut failed, &asker, clock.monotonic(), &mut ready) {
-                    bridge.report_conflict(c).await;
-                }
+                bridge.apply_recovered(b, &mut known, &mut waiting, &mut awaiting, &mut failed, &asker, clock.monotonic(), &mut ready).await?;
             }
             _ = tick.tick() => {
                 for sid in awaiting.due(clock.monotonic(), ASK_PER_TICK) {
@@ -420,6 +409,30 @@ impl Bridge {
             self.execute(&decision, &manifest).await?;
             // An emergency stop seen mid-motion was consumed there; record the event here too.
             self.settle_estop(known).await?;
+        }
+        Ok(())
+    }
+
+    /// A recovery batch taken in: its errors count as heard (a session held in the journal is
+    /// given up), then its manifests and decisions ([`Bridge::take_recovered`]), conflicts
+    /// reported.
+    #[allow(clippy::too_many_arguments)]
+    async fn apply_recovered(
+        &mut self,
+        b: Recovered,
+        known: &mut Manifests,
+        waiting: &mut Pending,
+        awaiting: &mut Awaiting,
+        failed: &mut FailedSessions,
+        asker: &Asker,
+        now: Duration,
+        ready: &mut Vec<Decision>,
+    ) -> Result<(), BridgeError> {
+        for e in b.errors.values() {
+            self.on_session_error(e, failed, awaiting).await?;
+        }
+        for c in self.take_recovered(b, known, waiting, awaiting, failed, asker, now, ready) {
+            self.report_conflict(c).await;
         }
         Ok(())
     }
