@@ -41,14 +41,36 @@ pub struct Bounds {
     pub bytes: usize,
 }
 
+/// Samples shed by one receiving path: counted ([`crate::counters::SHED`]), and logged by the
+/// caller the first time, then every 1000th.
+struct Shedding {
+    shed: AtomicU64,
+    counters: Counters,
+}
+
+impl Shedding {
+    fn new(counters: &Counters) -> Self {
+        Shedding {
+            shed: AtomicU64::new(0),
+            counters: counters.clone(),
+        }
+    }
+
+    /// Counts one shed sample; the number shed so far when this one is to be logged.
+    fn count(&self) -> Option<u64> {
+        self.counters.incr(counters::SHED);
+        let n = self.shed.fetch_add(1, Ordering::Relaxed);
+        n.is_multiple_of(1000).then_some(n + 1)
+    }
+}
+
 /// The sending side of an inbox (lives in the Zenoh callback).
 struct Feed<T> {
     name: &'static str,
     tx: mpsc::Sender<(T, usize)>,
     bytes: Arc<AtomicUsize>,
     max_bytes: usize,
-    shed: AtomicU64,
-    counters: Counters,
+    shed: Shedding,
 }
 
 impl<T> Feed<T> {
@@ -62,12 +84,10 @@ impl<T> Feed<T> {
     }
 
     fn drop_one(&self, why: &str) {
-        self.counters.incr(counters::SHED);
-        let n = self.shed.fetch_add(1, Ordering::Relaxed);
-        if n.is_multiple_of(1000) {
+        if let Some(shed) = self.shed.count() {
             warn!(
                 inbox = self.name,
-                shed = n + 1,
+                shed,
                 max_bytes = self.max_bytes,
                 "inbox {why}: sample shed"
             );
@@ -104,8 +124,7 @@ fn channel<T>(
             tx,
             bytes: bytes.clone(),
             max_bytes: bounds.bytes,
-            shed: AtomicU64::new(0),
-            counters: counters.clone(),
+            shed: Shedding::new(counters),
         },
         rx,
         bytes,
@@ -268,15 +287,12 @@ pub async fn subscribe_tokens(
 ) -> Result<TokenInbox, EdgeError> {
     let board = Arc::new(std::sync::Mutex::new(Board::default()));
     let ready = Arc::new(tokio::sync::Notify::new());
-    let shed = AtomicU64::new(0);
-    let tally = counters.clone();
+    let shedding = Shedding::new(counters);
     let drop_one = move |why: &str| {
-        tally.incr(counters::SHED);
-        let n = shed.fetch_add(1, Ordering::Relaxed);
-        if n.is_multiple_of(1000) {
+        if let Some(shed) = shedding.count() {
             warn!(
                 inbox = name,
-                shed = n + 1,
+                shed,
                 per_worker = bounds.per_worker,
                 workers = bounds.workers,
                 "worker token change shed: {why}"
