@@ -131,24 +131,18 @@ fn channel<T>(
     )
 }
 
-fn msg_of(sample: &Sample) -> Msg {
-    Msg {
-        key: sample.key_expr().as_str().to_string(),
-        bytes: sample.payload().to_bytes().to_vec(),
-        kind: sample.kind(),
-    }
-}
-
-/// Subscriptions to `keys` into one inbox of `bounds`; `accept(key, payload_len)` is the cheap
-/// check a sample passes before it is queued (worker tokens have their own:
-/// [`subscribe_tokens`]).
+/// Subscriptions to `keys` into one inbox of `bounds`; `accept(key, payload)` is the check a
+/// sample passes before it is queued, on Zenoh's receive path (worker tokens have their own:
+/// [`subscribe_tokens`]). What it refuses is counted as shed and never takes a place in the
+/// queue, so garbage cannot push a real message out of a full inbox: it should decode what a
+/// small message claims to be (a few microseconds) rather than leave that to the loop.
 pub async fn subscribe(
     session: &Session,
     name: &'static str,
     keys: &[String],
     bounds: Bounds,
     counters: &Counters,
-    accept: impl Fn(&str, usize) -> bool + Send + Sync + 'static,
+    accept: impl Fn(&str, &[u8]) -> bool + Send + Sync + 'static,
 ) -> Result<Inbox<Msg>, EdgeError> {
     let (feed, rx, bytes) = channel(name, bounds, counters);
     let feed = Arc::new(feed);
@@ -158,13 +152,20 @@ pub async fn subscribe(
         let (feed, accept) = (feed.clone(), accept.clone());
         let callback = move |sample: Sample| {
             let k = sample.key_expr().as_str();
-            let len = sample.payload().len();
-            if !accept(k, len) {
+            let payload = sample.payload().to_bytes();
+            if !accept(k, &payload) {
                 feed.drop_one("refused");
                 return;
             }
-            let size = len + k.len();
-            feed.offer(msg_of(&sample), size);
+            let size = payload.len() + k.len();
+            feed.offer(
+                Msg {
+                    key: k.to_string(),
+                    bytes: payload.into_owned(),
+                    kind: sample.kind(),
+                },
+                size,
+            );
         };
         sources.push(Box::new(
             session

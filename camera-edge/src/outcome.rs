@@ -141,8 +141,11 @@ pub(crate) struct Outcomes {
     pub arm: Inbox<Msg>,
 }
 
-/// Subscribes to a session's outcome channels, each into an inbox of [`OUTCOME_BOUNDS`] that
-/// takes only small messages (in this order: decisions, errors, arm statuses).
+/// Subscribes to a session's outcome channels, each into an inbox of [`OUTCOME_BOUNDS`] (in
+/// this order: decisions, errors, arm statuses). Only what [`is_about`] the session is queued:
+/// a flood of garbage, or of arm statuses of other sessions, on these keys cannot shed the
+/// session's own decision from a full inbox (it did, once in a dozen runs of `tests/tests/flood.rs`:
+/// the decision came while 256 forged ones were waiting).
 pub(crate) async fn subscribe_outcomes(
     session: &Session,
     cell: &str,
@@ -150,14 +153,38 @@ pub(crate) async fn subscribe_outcomes(
     counters: &Counters,
 ) -> Result<Outcomes, EdgeError> {
     let [decision_key, error_key] = select::session_outcome(cell, sid);
-    let small = |_: &str, len: usize| len <= urs_protocol::limits::MAX_SMALL_MESSAGE_BYTES;
-    let one = |name: &'static str, key: String| async move {
-        inbox::subscribe(session, name, &[key], OUTCOME_BOUNDS, counters, small).await
+    let one = |name: &'static str, key: String| {
+        let (sid, bad) = (sid.to_string(), counters.clone());
+        async move {
+            let accept = move |key: &str, bytes: &[u8]| {
+                let about = is_about(&sid, key, bytes);
+                if about.is_none() {
+                    bad.incr(counters::BAD_OUTCOMES);
+                }
+                about == Some(true)
+            };
+            inbox::subscribe(session, name, &[key], OUTCOME_BOUNDS, counters, accept).await
+        }
     };
     Ok(Outcomes {
         decisions: one("decisions", decision_key).await?,
         errors: one("errors", error_key).await?,
         arm: one("arm status", select::arm_status(cell)).await?,
+    })
+}
+
+/// Whether `(key, bytes)` is a decision, session error or arm status of session `sid`
+/// (anything else on the outcome keys moves no [`Lifecycle`] of it); `None` when it is not a
+/// small, well-formed message of its key.
+pub(crate) fn is_about(sid: &str, key: &str, bytes: &[u8]) -> Option<bool> {
+    if bytes.len() > urs_protocol::limits::MAX_SMALL_MESSAGE_BYTES {
+        return None;
+    }
+    Some(match decode_keyed(key, bytes).ok()? {
+        (_, Inbound::Decision(d)) => d.session == sid,
+        (_, Inbound::SessionError(e)) => e.session == sid,
+        (_, Inbound::ArmStatus(s)) => s.session == sid,
+        _ => false,
     })
 }
 
@@ -202,5 +229,57 @@ pub(crate) async fn publish_error(
             );
             false
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use urs_protocol::{encode, ArmState, ArmStatus};
+
+    fn status(session: &str) -> Vec<u8> {
+        encode(&ArmStatus {
+            session: session.into(),
+            arm: "arm0".into(),
+            seq: 1,
+            object: 0,
+            state: ArmState::Done,
+            sim_time_ms: 0,
+            detail: String::new(),
+            joints: [0.0; 6],
+        })
+        .unwrap()
+    }
+
+    fn error(session: &str) -> Vec<u8> {
+        encode(&SessionError {
+            session: session.into(),
+            cell: "c".into(),
+            stage: "consensus".into(),
+            code: ErrorCode::Timeout,
+            reason: "late".into(),
+            missing: vec![],
+        })
+        .unwrap()
+    }
+
+    #[test]
+    fn only_well_formed_outcomes_of_the_session_are_queued() {
+        let arm = "urs/c/arm/arm0/status";
+        let err = "urs/c/session/s1/error";
+        assert_eq!(is_about("s1", arm, &status("s1")), Some(true));
+        // Another session's arm status is well formed, and not about s1.
+        assert_eq!(is_about("s1", arm, &status("s2")), Some(false));
+        assert_eq!(is_about("s1", err, &error("s1")), Some(true));
+        // An error of s2 on s1's key fails the key's identity check.
+        assert_eq!(is_about("s1", err, &error("s2")), None);
+        // Garbage, a truncated message, another kind, an oversized payload.
+        assert_eq!(is_about("s1", err, &[0xde, 0xad, 0xbe, 0xef, 0, 1]), None);
+        let whole = error("s1");
+        assert_eq!(is_about("s1", err, &whole[..whole.len() - 1]), None);
+        assert_eq!(is_about("s1", err, &status("s1")), None);
+        let mut big = whole.clone();
+        big.resize(urs_protocol::limits::MAX_SMALL_MESSAGE_BYTES + 1, 0);
+        assert_eq!(is_about("s1", err, &big), None);
     }
 }

@@ -163,16 +163,25 @@ async fn subscribe(
         session: sid.to_string(),
     }
     .to_string();
-    // An answer for a view the session lacks is dropped before it is queued.
+    // Only a well-formed answer for a view of the session is queued: garbage on these keys
+    // cannot shed a real answer from a full inbox.
     let views = Arc::new(views);
-    let known = move |key: &str, len: usize| {
-        len <= limits::MAX_SMALL_MESSAGE_BYTES
-            && match Key::parse(key) {
-                Ok(
-                    Key::Features { object, view, .. } | Key::FrameRejected { object, view, .. },
-                ) => views.contains(&ViewRef { object, view }),
-                _ => false,
+    let bad = counters.clone();
+    let known = move |key: &str, bytes: &[u8]| {
+        if bytes.len() > limits::MAX_SMALL_MESSAGE_BYTES {
+            return false;
+        }
+        match decode_keyed(key, bytes) {
+            Ok((
+                Key::Features { object, view, .. } | Key::FrameRejected { object, view, .. },
+                Inbound::Features(_) | Inbound::Rejected(_),
+            )) => views.contains(&ViewRef { object, view }),
+            Ok(_) => false,
+            Err(_) => {
+                bad.incr(counters::BAD_OUTCOMES);
+                false
             }
+        }
     };
     let results = inbox::subscribe(
         session,
@@ -208,7 +217,10 @@ async fn subscribe(
             &[manifest_key],
             MANIFEST_BOUNDS,
             counters,
-            |_, len| len <= limits::MAX_FRAME_MESSAGE_BYTES,
+            |key, bytes| {
+                bytes.len() <= limits::MAX_FRAME_MESSAGE_BYTES
+                    && matches!(decode_keyed(key, bytes), Ok((_, Inbound::Manifest(_))))
+            },
         )
         .await?,
         workers: inbox::subscribe_tokens(

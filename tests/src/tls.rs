@@ -308,7 +308,8 @@ impl TlsRouter {
     }
 
     /// Starts `urs <args>` as process `name`: stderr appended to `<dir>/<name>.log` (`RUST_LOG`
-    /// `info,zenoh=warn`; the router also logs the ACL's subject matching), stdout to
+    /// `info,zenoh=warn`; the router also logs the ACL's subject matching and its links'
+    /// failures), stdout to
     /// `<dir>/<name>.out`.
     pub fn spawn(&self, name: &str, args: &[String]) {
         self.spawn_with(name, args, false);
@@ -334,16 +335,22 @@ impl TlsRouter {
         } else {
             Stdio::from(open("out"))
         };
-        let filter = if name == "router" {
-            "info,zenoh=warn,zenoh::net::routing::interceptor::access_control=info"
-        } else {
-            "info,zenoh=warn"
+        // The router also logs why a link failed (debug in zenoh: a few lines per link);
+        // `URS_TEST_ROUTER_LOG` replaces its filter.
+        let filter = match std::env::var("URS_TEST_ROUTER_LOG") {
+            Ok(f) if name == "router" => f,
+            _ if name == "router" => concat!(
+                "info,zenoh=warn,zenoh::net::routing::interceptor::access_control=info,",
+                "zenoh_transport::unicast::universal::link=debug"
+            )
+            .into(),
+            _ => "info,zenoh=warn".to_string(),
         };
         // In a Proc at once: killed and reaped when dropped, whatever happens next.
         let proc = Proc::new(
             Command::new(urs_bin())
                 .args(args)
-                .env("RUST_LOG", filter)
+                .env("RUST_LOG", &filter)
                 .stdin(Stdio::null())
                 .stdout(stdout)
                 .stderr(log)
