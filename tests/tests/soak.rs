@@ -1,8 +1,12 @@
 //! Soak: many sessions back to back through the multi-process pipeline (a router, consensus, the
 //! arm-bridge and two real inference workers as long-running OS processes, one camera-edge process
 //! per session), checking that nothing is lost and that the long-running processes' memory stays
-//! flat. `URS_SOAK_SESSIONS` sets the number of sessions (CI's short form: 40; the figures in the
-//! README come from a longer run).
+//! flat. Consensus runs with the bin memory on (the default) and saved (`--state-dir`): every
+//! session is the sample's 28 objects into the same 7 bins, so the bins' counts grow with the
+//! shift while what the memory keeps (at most 64 items per bin), its file and consensus's
+//! resident memory stay bounded; its version counts every session once. `URS_SOAK_SESSIONS` sets
+//! the number of sessions (CI's short form: 40; the figures in `docs/figures.md` come from a
+//! longer run).
 #![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
 
 use std::collections::BTreeMap;
@@ -60,10 +64,15 @@ async fn sessions_back_to_back_lose_nothing_and_keep_memory_flat() {
         &logs.path().join("router.log"),
     );
     let journal = logs.path().join("arm.journal").display().to_string();
+    let state = logs.path().join("consensus-state");
+    let state_arg = state.display().to_string();
     let mut long_running: BTreeMap<&str, Proc> = BTreeMap::new();
     long_running.insert(
         "consensus",
-        spawn(&node("consensus", &[]), &logs.path().join("consensus.log")),
+        spawn(
+            &node("consensus", &["--state-dir", &state_arg]),
+            &logs.path().join("consensus.log"),
+        ),
     );
     long_running.insert(
         "arm-bridge",
@@ -83,6 +92,7 @@ async fn sessions_back_to_back_lose_nothing_and_keep_memory_flat() {
         ..BusConfig::loopback_peer(port)
     };
     let mut rss: Vec<BTreeMap<&str, u64>> = Vec::new();
+    let mut memory_file: Vec<u64> = Vec::new();
     let started = Instant::now();
     let mut redispatched = 0u64;
     for i in 0..sessions {
@@ -133,6 +143,17 @@ async fn sessions_back_to_back_lose_nothing_and_keep_memory_flat() {
         let decision = seen.decision.unwrap().1;
         assert_eq!(decision.assignments.len(), 28);
         assert_eq!(decision.features_used, 28, "{sid}: no frame lost");
+        let used = decision.memory.as_ref().map(|m| m.version);
+        assert_eq!(
+            used,
+            Some(i as u64),
+            "{sid}: decided with the memory every session before it made"
+        );
+        memory_file.push(
+            std::fs::metadata(state.join("bin-memory.bin"))
+                .map(|m| m.len())
+                .unwrap_or(0),
+        );
         rss.push(
             long_running
                 .iter()
@@ -141,6 +162,38 @@ async fn sessions_back_to_back_lose_nothing_and_keep_memory_flat() {
         );
     }
     let secs = started.elapsed().as_secs_f64();
+    // The memory after the shift: every session once, every object counted, what it keeps bounded.
+    let out = std::process::Command::new(urs_bin())
+        .args(["bins", "--cell", cell, "--json", "--mode", "client", "--connect"])
+        .arg(&endpoint)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "urs bins: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let bins: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(bins["version"].as_u64(), Some(sessions as u64), "{bins}");
+    let capacity = bins["capacity"].as_u64().unwrap();
+    let per_bin = bins["bins"].as_array().unwrap();
+    let placed: u64 = per_bin.iter().map(|b| b["placed"].as_u64().unwrap()).sum();
+    let items: u64 = per_bin.iter().map(|b| b["items"].as_u64().unwrap()).sum();
+    assert_eq!(placed, 28 * sessions as u64, "every object counted once: {bins}");
+    assert!(
+        per_bin
+            .iter()
+            .all(|b| b["items"].as_u64().unwrap() <= capacity),
+        "{bins}"
+    );
+    let (file_first, file_last) = (memory_file[0], memory_file[memory_file.len() - 1]);
+    let file_max = memory_file.iter().copied().max().unwrap_or(0);
+    eprintln!(
+        "soak: bin memory version {sessions}, {placed} objects placed, {items} items kept ({capacity} per bin at most); its file {file_first} B after session 1, {file_max} B at most, {file_last} B at the end"
+    );
+    // Full reservoirs: the file stops growing once every bin holds `capacity` items.
+    let full = (capacity * per_bin.len() as u64 * 1280 * 4 * 2).max(1 << 20);
+    assert!(file_max <= full, "the memory file grew to {file_max} B");
     // Warm-up (allocator pools, ONNX Runtime arenas) is over after the first sessions.
     let warm = &rss[1];
     let last = &rss[rss.len() - 1];
