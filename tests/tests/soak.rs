@@ -164,7 +164,15 @@ async fn sessions_back_to_back_lose_nothing_and_keep_memory_flat() {
     let secs = started.elapsed().as_secs_f64();
     // The memory after the shift: every session once, every object counted, what it keeps bounded.
     let out = std::process::Command::new(urs_bin())
-        .args(["bins", "--cell", cell, "--json", "--mode", "client", "--connect"])
+        .args([
+            "bins",
+            "--cell",
+            cell,
+            "--json",
+            "--mode",
+            "client",
+            "--connect",
+        ])
         .arg(&endpoint)
         .output()
         .unwrap();
@@ -179,7 +187,11 @@ async fn sessions_back_to_back_lose_nothing_and_keep_memory_flat() {
     let per_bin = bins["bins"].as_array().unwrap();
     let placed: u64 = per_bin.iter().map(|b| b["placed"].as_u64().unwrap()).sum();
     let items: u64 = per_bin.iter().map(|b| b["items"].as_u64().unwrap()).sum();
-    assert_eq!(placed, 28 * sessions as u64, "every object counted once: {bins}");
+    assert_eq!(
+        placed,
+        28 * sessions as u64,
+        "every object counted once: {bins}"
+    );
     assert!(
         per_bin
             .iter()
