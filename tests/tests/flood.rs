@@ -95,6 +95,12 @@
 //!     decisions filled the inbox when the real one came, and `fl1` timed out with the arm done.
 //!     Only well-formed messages about the session are queued now (`outcome::is_about`, and the
 //!     same for results and manifests): 0 of 13 since.
+//!   - After both (2026-12-23, a helper's evaluation running beside it): worker tokens that come
+//!     and go (`URS_FLOOD_TOKENS_ALIVE=8`, 5 000 per kind): `fl1` to `fl4` executed and the
+//!     delivery check passed, but the router took 2.9 s to stop on SIGINT (the 1 s bound
+//!     failed; its log showed two links closed by the TLS race). 100 000 per kind: `fl1` to
+//!     `fl13` executed, then `fl14` failed as `fl32` did before (worker-1's intake saturated by
+//!     the camera certificate's frames), and one more `tx-0` invalid-opcode trap in `dmesg`.
 #![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
 
 use std::collections::{BTreeMap, HashSet, VecDeque};
