@@ -18,7 +18,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
 
 use tracing::{info, warn};
 use urs_bus::zenoh::Session;
@@ -27,8 +27,8 @@ use urs_decide::shift::{decide_with_anchors, MemorySettings, Shift};
 use urs_decide::{Ready, SessionTable};
 use urs_protocol::keys::select;
 use urs_protocol::{
-    decode_keyed, encode, BinMemoryState, Decision, ErrorCode, Features, Inbound, Key, MemoryCause,
-    SessionManifest, ViewRef,
+    decode_keyed, encode, ArmState, BinMemoryState, Decision, ErrorCode, Features, Inbound, Key,
+    MemoryCause, SessionManifest, ViewRef,
 };
 
 use crate::shell::Shell;
@@ -100,13 +100,22 @@ impl MemoryStore {
 /// The latest published version, encoded, served to whoever asks (`urs bins`).
 pub type Latest = Arc<Mutex<Option<(String, Vec<u8>)>>>;
 
-/// The memory, its store, and the decisions and events waiting for it.
+/// Sessions this node remembered whose end it waits for, with the objects the arm reported
+/// placed so far ([`PLACEMENTS`] at most, the oldest forgotten first).
+pub const PLACEMENTS: usize = 256;
+
+/// The memory, its store, and the sessions it waits to hear the end of.
 pub(crate) struct Bins {
     pub(crate) enabled: bool,
     pub(crate) shift: Shift,
     store: Option<MemoryStore>,
     pub(crate) latest: Latest,
     cell: String,
+    /// Per session remembered by this process: the objects the arm reported done. Only the
+    /// sessions this process remembered are followed: a restarted node did not hear the arm
+    /// from the start of the ones before, and forgets nothing of them.
+    placements: BTreeMap<String, BTreeSet<u32>>,
+    placement_order: VecDeque<String>,
 }
 
 impl Bins {
@@ -150,7 +159,32 @@ impl Bins {
             store,
             latest: Arc::new(Mutex::new(None)),
             cell: cell.to_string(),
+            placements: BTreeMap::new(),
+            placement_order: VecDeque::new(),
         })
+    }
+
+    /// Follows the arm's progress on a session just remembered.
+    fn follow(&mut self, session: &str) {
+        if self
+            .placements
+            .insert(session.to_string(), BTreeSet::new())
+            .is_none()
+        {
+            self.placement_order.push_back(session.to_string());
+        }
+        while self.placement_order.len() > PLACEMENTS {
+            if let Some(old) = self.placement_order.pop_front() {
+                self.placements.remove(&old);
+            }
+        }
+    }
+
+    /// Stops following a session; the objects the arm placed of it.
+    fn unfollow(&mut self, session: &str) -> Option<BTreeSet<u32>> {
+        let placed = self.placements.remove(session)?;
+        self.placement_order.retain(|s| s != session);
+        Some(placed)
     }
 
     /// Saves the memory (when it has a store).
@@ -281,16 +315,74 @@ impl Shell {
             Ok(None) => return Ok(()),
             Err(e) => return Err(e.to_string()),
         };
-        if let Err(e) = bins.save() {
-            // Not saved: not remembered either, so that this node and its next start agree.
-            bins.shift = before;
-            self.counters.incr(counters::RECORD_FAILURES);
+        if let Err(e) = self.save_or_revert(bins, before) {
             return Err(format!("the bin memory could not be saved: {e}"));
         }
+        bins.follow(&decision.session);
         if let Some(state) = bins.publishable(cause) {
             self.publish_memory(&state).await;
         }
         Ok(())
+    }
+
+    /// An arm status of the cell: for a session this node remembered, an object placed is noted,
+    /// and at the session's end (complete, or given up by the arm) the objects the arm did not
+    /// place (rejected, or never reached) are forgotten: a new version.
+    pub(crate) async fn on_arm_status(&self, bins: &mut Bins, key: &str, payload: &[u8]) {
+        if !bins.enabled {
+            return;
+        }
+        let status = match decode_keyed(key, payload) {
+            Ok((_, Inbound::ArmStatus(status))) => status,
+            Ok(_) => return,
+            Err(e) => {
+                self.counters.incr(counters::MALFORMED);
+                warn!("malformed message: {e}");
+                return;
+            }
+        };
+        let Some(placed) = bins.placements.get_mut(&status.session) else {
+            return;
+        };
+        if status.state == ArmState::Done {
+            placed.insert(status.object);
+            return;
+        }
+        if status.state != ArmState::SessionComplete && !status.abandoned() {
+            return;
+        }
+        let Some(placed) = bins.unfollow(&status.session) else {
+            return;
+        };
+        let objects = bins.shift.unplaced(&status.session, &placed);
+        let before = bins.shift.clone();
+        let Some(cause) = bins.shift.forget_unplaced(&status.session, &objects) else {
+            return;
+        };
+        if let Err(e) = self.save_or_revert(bins, before) {
+            warn!(
+                session = status.session,
+                "the bin memory could not be saved; the unplaced objects stay remembered: {e}"
+            );
+            return;
+        }
+        info!(
+            session = status.session,
+            objects = ?objects,
+            "objects the arm did not place are forgotten"
+        );
+        if let Some(state) = bins.publishable(cause) {
+            self.publish_memory(&state).await;
+        }
+    }
+
+    /// Saves the memory after a change made to `before`. When it cannot be saved the change is
+    /// undone (counted): what this node holds and what its next start reads stay the same.
+    fn save_or_revert(&self, bins: &mut Bins, before: Shift) -> Result<(), StateError> {
+        bins.save().inspect_err(|_| {
+            bins.shift = before;
+            self.counters.incr(counters::RECORD_FAILURES);
+        })
     }
 
     /// Publishes a version of the memory.
@@ -330,9 +422,7 @@ impl Shell {
                 return;
             }
         };
-        if let Err(e) = bins.save() {
-            bins.shift = before;
-            self.counters.incr(counters::RECORD_FAILURES);
+        if let Err(e) = self.save_or_revert(bins, before) {
             warn!(bin = ?event.bin, "the bin memory could not be saved; the event is not applied: {e}");
             return;
         }

@@ -128,6 +128,7 @@ pub async fn run_with_clock(
     )?;
     let manifests = subscribe(select::manifests(&cell)).await?;
     let emptied = subscribe(select::bins_emptied(&cell)).await?;
+    let arm_status = subscribe(select::arm_status(&cell)).await?;
     let features = subscribe(select::features(&cell)).await?;
     let rejections = subscribe(select::rejections(&cell)).await?;
     let served = Served::new(
@@ -216,6 +217,13 @@ pub async fn run_with_clock(
             s = emptied.recv_async() => match s {
                 Ok(s) => {
                     shell.on_emptied(&mut bins, s.key_expr().as_str(), &s.payload().to_bytes()).await;
+                    Vec::new()
+                }
+                Err(_) => break,
+            },
+            s = arm_status.recv_async() => match s {
+                Ok(s) => {
+                    shell.on_arm_status(&mut bins, s.key_expr().as_str(), &s.payload().to_bytes()).await;
                     Vec::new()
                 }
                 Err(_) => break,

@@ -1,6 +1,7 @@
 //! The consensus node on a real (in-process, loopback) Zenoh bus: a heavy decision runs beside
 //! the event loop, decided sessions are served, a stop is prompt, a reused session id is refused
-//! at once (and still after a restart on the same state), a session over the limits up front.
+//! at once (and still after a restart on the same state), a session over the limits up front,
+//! and the bin memory forgets what the arm did not place.
 
 use std::time::{Duration, Instant};
 
@@ -10,7 +11,8 @@ use urs_consensus::{counters, ConsensusConfig};
 use urs_decide::refused_reuse;
 use urs_protocol::keys::select;
 use urs_protocol::{
-    decode_keyed, ClusteringSpec, Features, Inbound, Key, Method, ObjectSpec, Pose, SessionManifest,
+    decode_keyed, ArmState, ArmStatus, ClusteringSpec, Features, Inbound, Key, MemoryCause, Method,
+    ObjectSpec, Pose, SessionManifest, ABANDONED_PREFIX,
 };
 
 const CELL: &str = "node-test";
@@ -259,17 +261,49 @@ async fn next_error(
     Some(error)
 }
 
+/// The test cell's consensus, its state saved in `dir`.
+fn saving_to(dir: &std::path::Path) -> ConsensusConfig {
+    ConsensusConfig {
+        cell: CELL.into(),
+        requery_ms: 0,
+        state_dir: Some(dir.to_path_buf()),
+        ..ConsensusConfig::default()
+    }
+}
+
+/// A consensus node on the loopback bus of `port`, running `config`; returns once the hub sees it.
+async fn start(
+    hub: &urs_bus::zenoh::Session,
+    port: u16,
+    config: ConsensusConfig,
+) -> (
+    urs_bus::ShutdownTrigger,
+    tokio::task::JoinHandle<Result<(), urs_consensus::ConsensusError>>,
+    Counters,
+) {
+    let node = urs_bus::open(&BusConfig::loopback_peer(port))
+        .await
+        .expect("the node's session");
+    let (trigger, shutdown) = urs_bus::shutdown_pair();
+    let counters = Counters::default();
+    let task = tokio::spawn(urs_consensus::run(node, config, counters.clone(), shutdown));
+    urs_bus::wait_for_roles(
+        hub,
+        CELL,
+        &["consensus".to_string()],
+        Duration::from_secs(20),
+    )
+    .await
+    .expect("consensus announced");
+    (trigger, task, counters)
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_reused_id_is_refused_at_once_on_the_bus_and_still_after_a_restart() {
     let port = urs_bus::free_loopback_port().unwrap();
     let hub = urs_bus::open(&BusConfig::loopback_hub(port)).await.unwrap();
     let state = tempfile::tempdir().unwrap();
-    let config = ConsensusConfig {
-        cell: CELL.into(),
-        requery_ms: 0,
-        state_dir: Some(state.path().to_path_buf()),
-        ..ConsensusConfig::default()
-    };
+    let config = saving_to(state.path());
     let decisions = hub
         .declare_subscriber(select::decisions(CELL))
         .await
@@ -279,25 +313,7 @@ async fn a_reused_id_is_refused_at_once_on_the_bus_and_still_after_a_restart() {
         .await
         .unwrap();
 
-    let node = urs_bus::open(&BusConfig::loopback_peer(port))
-        .await
-        .unwrap();
-    let (trigger, shutdown) = urs_bus::shutdown_pair();
-    let counters = Counters::default();
-    let task = tokio::spawn(urs_consensus::run(
-        node,
-        config.clone(),
-        counters.clone(),
-        shutdown,
-    ));
-    urs_bus::wait_for_roles(
-        &hub,
-        CELL,
-        &["consensus".to_string()],
-        Duration::from_secs(20),
-    )
-    .await
-    .unwrap();
+    let (trigger, task, counters) = start(&hub, port, config.clone()).await;
     let first = manifest("batch", 4, 1, 1);
     publish_session(&hub, &first).await;
     let sample = tokio::time::timeout(Duration::from_secs(20), decisions.recv_async())
@@ -432,4 +448,115 @@ async fn a_session_over_the_limits_is_refused_up_front_with_the_numbers() {
     assert!(sample.key_expr().as_str().contains("/light/"));
     trigger.trigger();
     task.await.unwrap().unwrap();
+}
+
+/// The next memory version published, within `secs` seconds.
+async fn next_memory(
+    sub: &urs_bus::zenoh::pubsub::Subscriber<
+        urs_bus::zenoh::handlers::FifoChannelHandler<urs_bus::zenoh::sample::Sample>,
+    >,
+    secs: u64,
+) -> Option<urs_protocol::BinMemoryState> {
+    let sample = tokio::time::timeout(Duration::from_secs(secs), sub.recv_async())
+        .await
+        .ok()?
+        .ok()?;
+    match decode_keyed(sample.key_expr().as_str(), &sample.payload().to_bytes()) {
+        Ok((_, Inbound::BinMemory(state))) => Some(state),
+        other => panic!("a memory version: {other:?}"),
+    }
+}
+
+async fn arm_says(hub: &urs_bus::zenoh::Session, session: &str, object: u32, state: ArmState) {
+    let key = Key::ArmStatus {
+        cell: CELL.into(),
+        arm: "arm0".into(),
+    };
+    let detail = match state {
+        ArmState::Failed => format!("{ABANDONED_PREFIX}camera-edge gave up"),
+        _ => String::new(),
+    };
+    let status = ArmStatus {
+        session: session.into(),
+        arm: "arm0".into(),
+        seq: object,
+        object,
+        state,
+        sim_time_ms: 0,
+        detail,
+        joints: [0.0; 6],
+    };
+    publish(hub, &key, &status).await.expect("status published");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn objects_the_arm_did_not_place_leave_the_bin_memory() {
+    let port = urs_bus::free_loopback_port().unwrap();
+    let hub = urs_bus::open(&BusConfig::loopback_hub(port)).await.unwrap();
+    let state = tempfile::tempdir().unwrap();
+    let config = saving_to(state.path());
+    let memory = hub
+        .declare_subscriber(select::bin_memory(CELL))
+        .await
+        .unwrap();
+    let (trigger, task, counters) = start(&hub, port, config).await;
+    let placed = |s: &urs_protocol::BinMemoryState| s.bins.iter().map(|b| b.placed).sum::<u64>();
+
+    // s1: 4 objects remembered; the arm places 0 and 2, rejects 1, never reaches 3, completes.
+    publish_session(&hub, &manifest("s1", 4, 1, 1)).await;
+    let v1 = next_memory(&memory, 20).await.expect("s1 remembered");
+    assert_eq!((v1.version, placed(&v1)), (1, 4));
+    // A status of a session this node never decided changes nothing.
+    arm_says(&hub, "elsewhere", 0, ArmState::SessionComplete).await;
+    arm_says(&hub, "s1", 0, ArmState::Done).await;
+    arm_says(&hub, "s1", 1, ArmState::Rejected).await;
+    arm_says(&hub, "s1", 2, ArmState::Done).await;
+    arm_says(&hub, "s1", 2, ArmState::SessionComplete).await;
+    let v2 = next_memory(&memory, 10)
+        .await
+        .expect("the unplaced forgotten");
+    assert_eq!(v2.version, 2);
+    assert_eq!(
+        v2.cause,
+        MemoryCause::Unplaced {
+            session: "s1".into(),
+            objects: vec![1, 3],
+        }
+    );
+    assert_eq!(placed(&v2), 2, "{v2:?}");
+    // Heard again: applied once.
+    arm_says(&hub, "s1", 2, ArmState::SessionComplete).await;
+
+    // s2: the arm places object 0, then gives the session up.
+    publish_session(&hub, &manifest("s2", 4, 1, 1)).await;
+    let v3 = next_memory(&memory, 20).await.expect("s2 remembered");
+    assert_eq!((v3.version, placed(&v3)), (3, 6), "{v3:?}");
+    arm_says(&hub, "s2", 0, ArmState::Done).await;
+    arm_says(&hub, "s2", 1, ArmState::Failed).await;
+    let v4 = next_memory(&memory, 10)
+        .await
+        .expect("the abandoned rest forgotten");
+    assert_eq!(
+        (v4.version, &v4.cause),
+        (
+            4,
+            &MemoryCause::Unplaced {
+                session: "s2".into(),
+                objects: vec![1, 2, 3],
+            }
+        )
+    );
+    assert_eq!(placed(&v4), 3);
+    assert!(
+        next_memory(&memory, 1).await.is_none(),
+        "nothing more: the repeated completion of s1 was applied once"
+    );
+    assert_eq!(counters.get(counters::MALFORMED), 0);
+    trigger.trigger();
+    task.await.unwrap().unwrap();
+
+    // The memory file holds version 4.
+    let saved = std::fs::read(state.path().join("bin-memory.bin")).unwrap();
+    let shift = urs_decide::shift::Shift::from_bytes(&saved).unwrap();
+    assert_eq!(shift.memory.version, 4);
 }

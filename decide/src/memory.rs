@@ -241,6 +241,33 @@ impl BinMemory {
         Ok(())
     }
 
+    /// Forgets objects of `session` that were remembered and never reached their bin (the arm
+    /// rejected them, or gave the session up before them): `unplaced` is `(object, bin)` as the
+    /// session's decision gave them. A bin emptied since the session (it no longer lists it)
+    /// keeps its count; otherwise each object leaves the bin's count and, when the reservoir kept
+    /// it, the reservoir. A new version when anything changed; `false` (no new version) when
+    /// nothing did.
+    pub fn forget_unplaced(&mut self, session: &str, unplaced: &[(u32, u32)]) -> bool {
+        let mut changed = false;
+        for (object, bin) in unplaced {
+            let Some(contents) = self.bins.get_mut(*bin as usize) else {
+                continue;
+            };
+            if !contents.sessions.iter().any(|s| s == session) {
+                continue;
+            }
+            contents
+                .items
+                .retain(|item| !(item.session == session && item.object == *object));
+            contents.placed = contents.placed.saturating_sub(1);
+            changed = true;
+        }
+        if changed {
+            self.version += 1;
+        }
+        changed
+    }
+
     /// Remembered items over all bins (bounded by bins x capacity).
     pub fn items(&self) -> usize {
         self.bins.iter().map(|b| b.items.len()).sum()

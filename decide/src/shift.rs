@@ -20,7 +20,7 @@
 //! * An empty memory (version 0, or every bin emptied) decides like the constrained clustering
 //!   with no anchors: a batch with fewer kinds than bins does not split a kind to fill them.
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::sync::atomic::AtomicBool;
 
 use serde::{Deserialize, Serialize};
@@ -40,8 +40,11 @@ use crate::DecideError;
 /// Decisions made with the memory that [`Shift`] keeps, to give a session decided again the same
 /// decision.
 pub const RECENT_DECISIONS: usize = 256;
-/// Bin-emptied events remembered as applied.
+/// Bin-emptied events (and forgotten unplaced objects) remembered as applied.
 pub const EVENTS_MEMORY: usize = 1024;
+/// The prefix of the event id under which a session's unplaced objects were forgotten (`/` is
+/// not allowed in an operator's event id, so the two never meet).
+const UNPLACED_EVENT: &str = "unplaced/";
 
 /// Settings of a cell's bin memory.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -384,6 +387,51 @@ impl Shift {
         }))
     }
 
+    /// The objects of a remembered session that the arm did not place: those of its decision
+    /// outside `placed` (the objects the arm reported done). Empty when the session is not
+    /// among the decisions kept ([`RECENT_DECISIONS`]).
+    pub fn unplaced(&self, session: &str, placed: &BTreeSet<u32>) -> Vec<u32> {
+        self.decided(session).map_or_else(Vec::new, |d| {
+            let mut objects: Vec<u32> = d
+                .assignments
+                .iter()
+                .map(|a| a.object)
+                .filter(|o| !placed.contains(o))
+                .collect();
+            objects.sort_unstable();
+            objects
+        })
+    }
+
+    /// Forgets `objects` of a remembered session, which the arm did not place (see
+    /// [`BinMemory::forget_unplaced`]); applied once per session. Returns the new version's
+    /// cause, or `None` when nothing changes (no such objects, a session whose decision is no
+    /// longer kept, bins emptied since, or already applied).
+    pub fn forget_unplaced(&mut self, session: &str, objects: &[u32]) -> Option<MemoryCause> {
+        let id = format!("{UNPLACED_EVENT}{session}");
+        if objects.is_empty() || self.events.iter().any(|e| *e == id) {
+            return None;
+        }
+        let decision = self.decided(session)?;
+        let pairs: Vec<(u32, u32)> = decision
+            .assignments
+            .iter()
+            .filter(|a| objects.contains(&a.object))
+            .map(|a| (a.object, a.bin))
+            .collect();
+        if !self.memory.forget_unplaced(session, &pairs) {
+            return None;
+        }
+        self.events.push_back(id);
+        while self.events.len() > EVENTS_MEMORY {
+            self.events.pop_front();
+        }
+        Some(MemoryCause::Unplaced {
+            session: session.to_string(),
+            objects: objects.to_vec(),
+        })
+    }
+
     /// The published form of the current version (`None` before the first session: no bins).
     pub fn state(&self, cell: &str, cause: MemoryCause) -> Option<BinMemoryState> {
         (!self.memory.bins.is_empty()).then(|| state_of(cell, &self.memory, cause))
@@ -495,6 +543,58 @@ mod tests {
         .unwrap();
         assert_eq!(r1, d1);
         assert_eq!(again, d2);
+    }
+
+    #[test]
+    fn objects_the_arm_did_not_place_are_forgotten_once_and_not_from_an_emptied_bin() {
+        let mut shift = Shift::new(MemorySettings::default());
+        let m1 = manifest("s1", 4, 1, 2);
+        let d1 = run(&mut shift, &m1, &features(&m1, |o| (o % 2) as usize));
+        assert_eq!(bins(&d1), vec![0, 1, 0, 1]);
+        let m2 = manifest("s2", 2, 1, 2);
+        run(&mut shift, &m2, &features(&m2, |o| (o % 2) as usize));
+        let placed = |s: &Shift| s.memory.bins.iter().map(|b| b.placed).collect::<Vec<_>>();
+        assert_eq!(placed(&shift), vec![3, 3]);
+        // The arm placed objects 0 and 1 of s1: 2 (bin 0) and 3 (bin 1) are forgotten.
+        let unplaced = shift.unplaced("s1", &BTreeSet::from([0, 1]));
+        assert_eq!(unplaced, vec![2, 3]);
+        let cause = shift.forget_unplaced("s1", &unplaced);
+        assert_eq!(
+            cause,
+            Some(MemoryCause::Unplaced {
+                session: "s1".into(),
+                objects: vec![2, 3],
+            })
+        );
+        assert_eq!(shift.memory.version, 3);
+        assert_eq!(placed(&shift), vec![2, 2]);
+        let kept: Vec<(String, u32)> = shift
+            .memory
+            .bins
+            .iter()
+            .flat_map(|b| b.items.iter().map(|i| (i.session.clone(), i.object)))
+            .collect();
+        assert!(!kept.contains(&("s1".into(), 2)) && !kept.contains(&("s1".into(), 3)));
+        assert!(kept.contains(&("s1".into(), 0)) && kept.contains(&("s2".into(), 1)));
+        // Once per session, and replayed from the cause alone the same memory.
+        let before = shift.clone();
+        assert_eq!(shift.forget_unplaced("s1", &[2, 3]), None);
+        assert_eq!(shift, before);
+        // A bin emptied since keeps its (new) count: only bin 1 loses s2's object 1.
+        shift
+            .empty(&BinsEmptied {
+                cell: "c".into(),
+                bin: Some(0),
+                event: "e1".into(),
+                operator: "op".into(),
+                created_ns: 0,
+            })
+            .unwrap();
+        assert!(shift.forget_unplaced("s2", &[0, 1]).is_some());
+        assert_eq!(placed(&shift), vec![0, 1]);
+        // Nothing to forget, or a session not decided here: no version.
+        assert_eq!(shift.forget_unplaced("s3", &[0]), None);
+        assert!(shift.unplaced("s3", &BTreeSet::new()).is_empty());
     }
 
     #[test]

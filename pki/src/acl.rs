@@ -218,10 +218,12 @@ const CONSENSUS_INPUTS: &[&str] = &[
     "urs/{c}/session/*/features/*/*",
     "urs/{c}/session/*/rejected/*/*",
     "urs/{c}/bins/**",
+    // The arms' progress: what they did not place leaves the bin memory.
+    "urs/{c}/arm/*/status",
 ];
 
 /// Consensus: the only role that decides; reads manifests, features and rejections, live or from
-/// camera-edge's session state, and serves the sessions it decided.
+/// camera-edge's session state, and the arms' status; serves the sessions it decided.
 const CONSENSUS: &[Template] = &[
     t("inputs", IN, &["declare_subscriber"], CONSENSUS_INPUTS),
     t("inputs-receive", OUT, &["put", "reply"], CONSENSUS_INPUTS),

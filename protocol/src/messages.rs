@@ -1020,6 +1020,14 @@ pub enum MemoryCause {
     },
     /// No change: the memory as a (re)started consensus holds it, published once at start.
     Restored,
+    /// Objects of a remembered session that the arm did not place (rejected, or left when it
+    /// gave the session up) were forgotten: the bins they were given lost them.
+    Unplaced {
+        /// The session.
+        session: String,
+        /// Their object ids, ascending.
+        objects: Vec<u32>,
+    },
 }
 
 /// What one bin holds, as published: enough to decide against it (its centroid and how many
@@ -1076,6 +1084,14 @@ impl Message for BinMemoryState {
                 }
             }
             MemoryCause::Restored => {}
+            MemoryCause::Unplaced { session, objects } => {
+                check_id("session", session)?;
+                if objects.len() > MAX_OBJECTS {
+                    return Err(Invalid::ObjectCount {
+                        count: objects.len(),
+                    });
+                }
+            }
         }
         if self.bins.is_empty() || self.bins.len() > MAX_BINS as usize {
             return Err(Invalid::MemoryBins {
@@ -1130,7 +1146,7 @@ impl Message for BinMemoryState {
 
 /// The operator emptied one bin, or all of them: published on `urs/<cell>/bins/empty/<bin|all>`
 /// (`urs bins empty`, the operator's role only under the ACL). Consensus forgets what the bin
-/// held (a new memory version); the arm-bridge starts counting it from zero.
+/// held (a new memory version).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct BinsEmptied {
     /// Cell id.

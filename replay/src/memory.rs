@@ -197,6 +197,9 @@ impl MemoryTrack {
                     });
                     chain.empty(&e).map(|c| c.is_some())
                 }
+                MemoryCause::Unplaced { session, objects } => {
+                    Ok(chain.forget_unplaced(session, objects).is_some())
+                }
                 MemoryCause::Restored => {
                     // The version was recorded only as a restarted consensus republished it.
                     self.report.chain_note = Some(format!(
@@ -300,5 +303,107 @@ impl MemoryTrack {
             &AtomicBool::new(false),
         )
         .map_err(|e| format!("the replay cannot decide with the memory: {e}"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeSet;
+
+    use super::*;
+    use urs_protocol::{ClusteringSpec, ObjectSpec, Pose};
+
+    fn session(sid: &str) -> (SessionManifest, BTreeMap<ViewRef, Features>) {
+        let manifest = SessionManifest {
+            session: sid.into(),
+            cell: "c".into(),
+            created_ns: 1,
+            source: "test".into(),
+            bins: 2,
+            seed: 3,
+            clustering: ClusteringSpec::default(),
+            objects: (0..4)
+                .map(|id| ObjectSpec {
+                    id,
+                    views: 1,
+                    pose: Pose::default(),
+                    label: None,
+                })
+                .collect(),
+        };
+        let features = (0..4u32)
+            .map(|object| {
+                let mut values = vec![0.0f32; 4];
+                values[(object % 2) as usize] = 1.0;
+                values[3] = 0.01 * object as f32;
+                let f = Features {
+                    session: sid.into(),
+                    object,
+                    view: 0,
+                    model_id: "m".into(),
+                    model_sha256: "sha".into(),
+                    dim: 4,
+                    values,
+                    worker: "w".into(),
+                    capture_ns: 0,
+                    compute_us: 0,
+                };
+                (ViewRef { object, view: 0 }, f)
+            })
+            .collect();
+        (manifest, features)
+    }
+
+    /// Session `sid` decided and remembered live, its version and its inputs recorded.
+    fn decide_and_record(live: &mut Shift, track: &mut MemoryTrack, sid: &str) {
+        let (m, f) = session(sid);
+        let plan = live.plan(&m, "sha").unwrap();
+        let d = decide_with_anchors(
+            &m,
+            &f,
+            &plan.anchors,
+            plan.reference,
+            live.settings.new_kind_distance,
+            &AtomicBool::new(false),
+        )
+        .unwrap();
+        let cause = live.remember(&d, &m, &f).unwrap().unwrap();
+        track.add_state(live.state("c", cause).unwrap());
+        track.session_checked(&m, &f, &d);
+    }
+
+    #[test]
+    fn a_recorded_chain_with_forgotten_objects_is_re_computed() {
+        let settings = MemorySettings::default();
+        let mut live = Shift::new(settings);
+        let mut track = MemoryTrack::new(settings.new_kind_distance);
+        for sid in ["s1", "s2"] {
+            decide_and_record(&mut live, &mut track, sid);
+            // The arm placed object 0 only.
+            let unplaced = live.unplaced(sid, &BTreeSet::from([0]));
+            let cause = live.forget_unplaced(sid, &unplaced).unwrap();
+            track.add_state(live.state("c", cause).unwrap());
+        }
+        let report = track.finish();
+        assert_eq!(report.divergences, Vec::<String>::new());
+        assert_eq!((report.versions, report.chain_checked), (4, 4));
+    }
+
+    #[test]
+    fn a_forgotten_object_list_that_does_not_match_diverges() {
+        let settings = MemorySettings::default();
+        let mut live = Shift::new(settings);
+        let mut track = MemoryTrack::new(settings.new_kind_distance);
+        decide_and_record(&mut live, &mut track, "s1");
+        live.forget_unplaced("s1", &[1, 2, 3]).unwrap();
+        // Recorded as if only object 3 had been forgotten.
+        let forged = MemoryCause::Unplaced {
+            session: "s1".into(),
+            objects: vec![3],
+        };
+        track.add_state(live.state("c", forged).unwrap());
+        let report = track.finish();
+        assert_eq!(report.chain_checked, 1);
+        assert_eq!(report.divergences.len(), 1, "{:?}", report.divergences);
     }
 }
