@@ -176,6 +176,10 @@ pub struct EvalArgs {
     /// How `--stream` decides a session with the memory.
     #[arg(long, value_enum, default_value_t = stream::StreamMethod::Constrained)]
     pub stream_method: stream::StreamMethod,
+    /// The parameter of `--stream-method` (see `urs_eval::stream::StreamMethod`; its default when
+    /// not given).
+    #[arg(long)]
+    pub stream_param: Option<f64>,
 }
 
 /// `--crop`: one of [`Crop::ALL`], listed in the help.

@@ -204,6 +204,7 @@ fn stream_of(
         method: args.stream_method,
         linkage: args.linkage,
         consensus_linkage: args.consensus_linkage,
+        param: args.stream_param,
     };
     Ok(Some(crate::stream::stream_study(&objects, truth, k, &cfg)?))
 }

@@ -42,6 +42,31 @@ pub enum StreamMethod {
     /// matched to a bin (greedy minimum centroid distance, one cluster per bin, an empty bin
     /// costing the threshold).
     Matching,
+    /// Constrained, with the threshold calibrated from the memory: the balanced-error cut between
+    /// the leave-one-out Ward heights of remembered items to their own bin and those to the
+    /// nearest other bin (a view's spread added to both); `--new-kind-distance` while fewer than
+    /// two bins hold two items. `--stream-param`: pseudo-items of the prior (default 8).
+    Calibrated,
+    /// Constrained, with the threshold at the widest gap of the session's own constrained Ward
+    /// dendrogram (expected view distances) within `[t / w, t w]` of `--new-kind-distance` t
+    /// (`--stream-param` w, default sqrt 2).
+    Gap,
+    /// Constrained, with k as a prior: the session's constrained dendrogram is cut where the
+    /// occupied bins reach the expected number of kinds among every object seen so far
+    /// (`k (1 - (1 - 1/k)^N)`), the threshold kept within `[t / w, t w]` (`--stream-param` w,
+    /// default sqrt 2).
+    Expected,
+    /// [`StreamMethod::Expected`] that only merges more: the threshold is raised (up to `t w`,
+    /// `--stream-param` w, default sqrt 2) while the clusters outnumber the expected kinds, and
+    /// never lowered below `t`.
+    ExpectedUp,
+    /// Constrained, with every remembered item its own prototype (an anchor of one item that
+    /// never merges with another item of any bin) instead of its bin's centroid: an object joins a
+    /// bin through its nearest remembered items.
+    Prototypes,
+    /// Constrained, with the threshold `t (1 + a e)`, `e` the fraction of empty bins
+    /// (`--stream-param` a, default 0.2).
+    Kprior,
 }
 
 /// Settings of the stream study.
@@ -65,6 +90,8 @@ pub struct StreamConfig {
     pub linkage: Linkage,
     /// MVEC's consensus linkage (memory off and all at once).
     pub consensus_linkage: Linkage,
+    /// The method's parameter (see [`StreamMethod`]); `None`: its default.
+    pub param: Option<f64>,
 }
 
 /// What `--stream` reports (means over the seeds).
@@ -114,6 +141,193 @@ fn dist(a: &[f32], b: &[f32]) -> f64 {
         .sqrt()
 }
 
+fn sq(a: &[f32], b: &[f32]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (f64::from(*x) - f64::from(*y)).powi(2))
+        .sum::<f64>()
+}
+
+/// Mean squared distance of an object's views to their mean: what a random view adds to the
+/// squared distance of the mean to anything (`E|v - c|^2 = |m - c|^2 + spread`).
+fn spread(views: &[&[f32]]) -> f64 {
+    let m = centroid(views);
+    views.iter().map(|v| sq(v, &m)).sum::<f64>() / views.len().max(1) as f64
+}
+
+/// The merge heights (Ward, in order) of the session's objects clustered with the anchors, anchors
+/// never merging, as far as they go (one cluster, or one per anchor), on the expected squared distances of one random view per
+/// object (what the draws of [`assign_to_bins`] see on average).
+fn dendrogram(objects: &Views<'_>, anchors: &[urs_cluster::Anchor]) -> Vec<f64> {
+    let a = anchors.len();
+    let n = objects.len();
+    let u = a + n;
+    let means: Vec<Vec<f32>> = objects.iter().map(|v| centroid(v)).collect();
+    let spreads: Vec<f64> = objects.iter().map(|v| spread(v)).collect();
+    let mut d = vec![f64::INFINITY; u * u];
+    let mut size = vec![1.0f64; u];
+    for (x, an) in anchors.iter().enumerate() {
+        size[x] = an.items as f64;
+    }
+    for p in 0..n {
+        for (x, an) in anchors.iter().enumerate() {
+            let m = size[x];
+            let c = 2.0 * m / (m + 1.0) * (sq(&means[p], &an.centroid) + spreads[p]);
+            d[x * u + a + p] = c;
+            d[(a + p) * u + x] = c;
+        }
+        for q in p + 1..n {
+            let c = sq(&means[p], &means[q]) + spreads[p] + spreads[q];
+            d[(a + p) * u + a + q] = c;
+            d[(a + q) * u + a + p] = c;
+        }
+    }
+    let mut anchored: Vec<bool> = (0..u).map(|i| i < a).collect();
+    let mut active = vec![true; u];
+    let mut clusters = u;
+    let mut heights = Vec::new();
+    while clusters > 1 {
+        let mut best: Option<(f64, usize, usize)> = None;
+        for i in 0..u {
+            for j in i + 1..u {
+                if !active[i] || !active[j] || (anchored[i] && anchored[j]) {
+                    continue;
+                }
+                if best.is_none_or(|(b, _, _)| d[i * u + j] < b) {
+                    best = Some((d[i * u + j], i, j));
+                }
+            }
+        }
+        let Some((cost, i, j)) = best else { break };
+        heights.push(cost.max(0.0).sqrt());
+        let (ni, nj) = (size[i], size[j]);
+        for l in 0..u {
+            if active[l] && l != i && l != j {
+                let nl = size[l];
+                let v = ((ni + nl) * d[l * u + i] + (nj + nl) * d[l * u + j] - nl * d[i * u + j])
+                    / (ni + nj + nl);
+                d[l * u + i] = v;
+                d[i * u + l] = v;
+            }
+        }
+        size[i] = ni + nj;
+        anchored[i] = anchored[i] || anchored[j];
+        active[j] = false;
+        clusters -= 1;
+    }
+    heights
+}
+
+/// The middle of the widest gap between consecutive merge heights (sorted) that lies in
+/// `[lo, hi]` (the window's ends count as heights), `None` without a merge in the window.
+fn widest_gap(heights: &[f64], lo: f64, hi: f64) -> Option<f64> {
+    let mut h: Vec<f64> = heights
+        .iter()
+        .copied()
+        .filter(|x| (lo..=hi).contains(x))
+        .collect();
+    if h.is_empty() {
+        return None;
+    }
+    h.push(lo);
+    h.push(hi);
+    h.sort_by(f64::total_cmp);
+    h.windows(2)
+        .max_by(|x, y| (x[1] - x[0]).total_cmp(&(y[1] - y[0])))
+        .map(|w| 0.5 * (w[0] + w[1]))
+}
+
+/// The threshold that cuts the session's dendrogram where the clusters (occupied bins and new
+/// kinds) are the expected number of kinds among all objects seen so far, within `[t / w, t w]`.
+fn expected_cut(
+    objects: &Views<'_>,
+    memory: &BinMemory,
+    anchors: &[urs_cluster::Anchor],
+    k: usize,
+    t: f64,
+    w: f64,
+) -> f64 {
+    let seen: u64 = memory.bins.iter().map(|b| b.placed).sum::<u64>() + objects.len() as u64;
+    let kf = k.max(1) as f64;
+    let expected = kf * (1.0 - (1.0 - 1.0 / kf).powf(seen as f64));
+    let units = anchors.len() + objects.len();
+    let target = (expected.round() as usize).clamp(anchors.len().max(1), k.min(units));
+    let heights = dendrogram(objects, anchors);
+    // After j merges there are units - j clusters: stop after units - target merges.
+    let j = units - target;
+    let below = if j == 0 {
+        0.0
+    } else {
+        heights.get(j - 1).copied().unwrap_or(t)
+    };
+    let above = heights.get(j).copied().unwrap_or(f64::INFINITY);
+    let cut = if above.is_finite() {
+        0.5 * (below + above)
+    } else {
+        below.max(t)
+    };
+    cut.clamp(t / w, t * w)
+}
+
+/// The threshold from the memory's own items: the cut with the least balanced error between the
+/// leave-one-out Ward heights of remembered items to their own bin (same kind) and to the nearest
+/// other bin (another kind), a view's spread (the session's mean) added; shrunk towards `t` by
+/// `prior` pseudo-items; `t` while fewer than two bins hold two items.
+fn calibrated(objects: &Views<'_>, memory: &BinMemory, t: f64, prior: f64) -> f64 {
+    let s = objects.iter().map(|v| spread(v)).sum::<f64>() / objects.len().max(1) as f64;
+    let cents: Vec<Option<(Vec<f32>, f64)>> = memory
+        .bins
+        .iter()
+        .map(|b| b.centroid().map(|c| (c, b.items.len() as f64)))
+        .collect();
+    let mut within = Vec::new();
+    let mut between = Vec::new();
+    for (b, bin) in memory.bins.iter().enumerate() {
+        let Some((c, m)) = &cents[b] else { continue };
+        for item in &bin.items {
+            let x = &item.values;
+            if *m >= 2.0 {
+                // Centroid of the others: (m c - x) / (m - 1); |x - c_-i| = m / (m - 1) |x - c|.
+                let e = sq(x, c) * (m / (m - 1.0)).powi(2);
+                within.push((2.0 * (m - 1.0) / m * (e + s)).sqrt());
+            }
+            let nearest = cents
+                .iter()
+                .enumerate()
+                .filter(|(o, _)| *o != b)
+                .filter_map(|(_, oc)| oc.as_ref())
+                .map(|(oc, om)| (2.0 * om / (om + 1.0) * (sq(x, oc) + s)).sqrt())
+                .min_by(f64::total_cmp);
+            if let Some(h) = nearest {
+                between.push(h);
+            }
+        }
+    }
+    let bins_with_two = cents.iter().flatten().filter(|(_, m)| *m >= 2.0).count();
+    if bins_with_two < 2 || between.is_empty() {
+        return t;
+    }
+    let mut cuts: Vec<f64> = within.iter().chain(&between).copied().collect();
+    cuts.sort_by(f64::total_cmp);
+    let err = |c: f64| {
+        within.iter().filter(|&&h| h > c).count() as f64 / within.len() as f64
+            + between.iter().filter(|&&h| h <= c).count() as f64 / between.len() as f64
+    };
+    // Candidates: the midpoints between consecutive heights; the middle of the best run.
+    let mids: Vec<f64> = cuts.windows(2).map(|w| 0.5 * (w[0] + w[1])).collect();
+    let best = mids.iter().map(|&c| err(c)).fold(f64::INFINITY, f64::min);
+    let run: Vec<f64> = mids
+        .iter()
+        .copied()
+        .filter(|&c| err(c) <= best + 1e-12)
+        .collect();
+    let Some(hat) = run.get(run.len() / 2).copied() else {
+        return t;
+    };
+    let n = within.len().min(between.len()) as f64;
+    (prior * t + n * hat) / (prior + n)
+}
+
 /// Today's decision of one session alone into `min(k, n)` bins.
 fn alone(
     objects: &Views<'_>,
@@ -144,14 +358,69 @@ fn with_memory(
     seed: u64,
 ) -> Result<Vec<usize>, EvalError> {
     let k = memory.bins.len();
+    let anchors = memory.anchors();
+    let t0 = cfg.new_kind_distance;
+    let threshold = match cfg.method {
+        StreamMethod::Calibrated => calibrated(objects, memory, t0, cfg.param.unwrap_or(8.0)),
+        StreamMethod::Gap => {
+            let w = cfg.param.unwrap_or(std::f64::consts::SQRT_2);
+            widest_gap(&dendrogram(objects, &anchors), t0 / w, t0 * w).unwrap_or(t0)
+        }
+        StreamMethod::Expected => {
+            let w = cfg.param.unwrap_or(std::f64::consts::SQRT_2);
+            expected_cut(objects, memory, &anchors, k, t0, w)
+        }
+        StreamMethod::ExpectedUp => {
+            let w = cfg.param.unwrap_or(std::f64::consts::SQRT_2);
+            expected_cut(objects, memory, &anchors, k, t0, w).max(t0)
+        }
+        StreamMethod::Kprior => {
+            let a = cfg.param.unwrap_or(0.2);
+            let empty = memory.bins.iter().filter(|b| b.items.is_empty()).count();
+            t0 * (1.0 + a * empty as f64 / k.max(1) as f64)
+        }
+        _ => t0,
+    };
     let ccfg = ConstrainedConfig {
         partitions: cfg.partitions,
         seed,
-        new_kind_distance: cfg.new_kind_distance,
+        new_kind_distance: threshold,
     };
-    let anchors = memory.anchors();
     match cfg.method {
-        StreamMethod::Constrained => Ok(assign_to_bins(objects, &anchors, k, &ccfg)?.bins),
+        StreamMethod::Constrained
+        | StreamMethod::Calibrated
+        | StreamMethod::Gap
+        | StreamMethod::Expected
+        | StreamMethod::ExpectedUp
+        | StreamMethod::Kprior => Ok(assign_to_bins(objects, &anchors, k, &ccfg)?.bins),
+        StreamMethod::Prototypes => {
+            let mut protos = Vec::new();
+            let mut owner = Vec::new();
+            for (b, bin) in memory.bins.iter().enumerate() {
+                for item in &bin.items {
+                    protos.push(urs_cluster::Anchor {
+                        bin: protos.len(),
+                        centroid: item.values.clone(),
+                        items: 1,
+                    });
+                    owner.push(b);
+                }
+            }
+            let empty: Vec<usize> = (0..k)
+                .filter(|b| memory.bins[*b].items.is_empty())
+                .collect();
+            let r = assign_to_bins(objects, &protos, protos.len() + empty.len(), &ccfg)?;
+            r.bins
+                .iter()
+                .map(|&p| {
+                    owner
+                        .get(p)
+                        .or_else(|| empty.get(p - owner.len()))
+                        .copied()
+                        .ok_or_else(|| EvalError::Config(format!("no bin for prototype {p}")))
+                })
+                .collect()
+        }
         StreamMethod::Fused => {
             let means: Vec<Vec<f32>> = objects.iter().map(|v| centroid(v)).collect();
             let one: Vec<Vec<&[f32]>> = means.iter().map(|m| vec![m.as_slice()]).collect();
@@ -362,11 +631,51 @@ mod tests {
             method: StreamMethod::Constrained,
             linkage: Linkage::Ward,
             consensus_linkage: Linkage::Ward,
+            param: None,
         };
         let s = stream_study(&views, &truth, 3, &cfg).unwrap();
         assert_eq!(s.sessions, 6);
         assert_eq!(s.final_nmi, 1.0);
         assert_eq!(s.all_at_once_nmi, 1.0);
         assert!(s.memory_off_final_nmi < 0.8, "{s:?}");
+    }
+
+    #[test]
+    fn threshold_variants_keep_separated_kinds() {
+        let (objs, truth) = data();
+        let views: Vec<Vec<&[f32]>> = objs
+            .iter()
+            .map(|o| o.iter().map(Vec::as_slice).collect())
+            .collect();
+        for method in [
+            StreamMethod::Calibrated,
+            StreamMethod::Gap,
+            StreamMethod::Expected,
+            StreamMethod::ExpectedUp,
+            StreamMethod::Prototypes,
+            StreamMethod::Kprior,
+        ] {
+            let cfg = StreamConfig {
+                session_objects: 4,
+                memory_size: 8,
+                new_kind_distance: 0.5,
+                partitions: 20,
+                seeds: 2,
+                seed: 0,
+                method,
+                linkage: Linkage::Ward,
+                consensus_linkage: Linkage::Ward,
+                param: None,
+            };
+            let s = stream_study(&views, &truth, 3, &cfg).unwrap();
+            assert_eq!(s.final_nmi, 1.0, "{method:?}: {s:?}");
+        }
+    }
+
+    #[test]
+    fn widest_gap_in_the_window() {
+        let g = widest_gap(&[0.1, 0.5, 0.6, 1.2, 3.0], 0.4, 1.4).unwrap();
+        assert!((g - 0.9).abs() < 1e-12, "{g}");
+        assert_eq!(widest_gap(&[0.1, 3.0], 0.4, 1.4), None);
     }
 }
