@@ -341,11 +341,10 @@ impl Shell {
                 return;
             }
         };
-        let Some(placed) = bins.placements.get_mut(&status.session) else {
-            return;
-        };
         if status.state == ArmState::Done {
-            placed.insert(status.object);
+            if let Some(placed) = bins.placements.get_mut(&status.session) {
+                placed.insert(status.object);
+            }
             return;
         }
         if status.state != ArmState::SessionComplete && !status.abandoned() {
