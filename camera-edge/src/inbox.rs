@@ -2,7 +2,7 @@
 //! in count and in bytes.
 //!
 //! Each subscription is a callback on Zenoh's receive path that never blocks: a sample that fails
-//! the inbox's cheap check (its key, its size: no decoding) is dropped at once, and one that
+//! the inbox's check (its size, then decoding what a small message claims to be) is dropped at once, and one that
 //! does not fit is shed; both are counted ([`crate::counters::SHED`]) and logged (the first
 //! time, then every 1000th). A flood on one key therefore costs at most its inbox's bound, and
 //! never delays another inbox nor Zenoh's receive path (a blocking FIFO of 256 samples did: the
@@ -131,38 +131,50 @@ fn channel<T>(
     )
 }
 
-/// Subscriptions to `keys` into one inbox of `bounds`; `accept(key, payload)` is the check a
+/// A sample that passed its inbox's check: its key and payload, and what the check made of it.
+#[derive(Debug, Clone)]
+pub struct Received<T> {
+    /// Its key.
+    pub key: String,
+    /// Its payload, as it came.
+    pub bytes: Vec<u8>,
+    /// What `decode` made of it.
+    pub item: T,
+}
+
+/// Subscriptions to `keys` into one inbox of `bounds`; `decode(key, payload)` is the check a
 /// sample passes before it is queued, on Zenoh's receive path (worker tokens have their own:
-/// [`subscribe_tokens`]). What it refuses is counted as shed and never takes a place in the
+/// [`subscribe_tokens`]), and what it returns travels with the sample, so the loop never
+/// decodes it again. What it refuses (`None`) is counted as shed and never takes a place in the
 /// queue, so garbage cannot push a real message out of a full inbox: it should decode what a
 /// small message claims to be (a few microseconds) rather than leave that to the loop.
-pub async fn subscribe(
+pub async fn subscribe<T: Send + 'static>(
     session: &Session,
     name: &'static str,
     keys: &[String],
     bounds: Bounds,
     counters: &Counters,
-    accept: impl Fn(&str, &[u8]) -> bool + Send + Sync + 'static,
-) -> Result<Inbox<Msg>, EdgeError> {
+    decode: impl Fn(&str, &[u8]) -> Option<T> + Send + Sync + 'static,
+) -> Result<Inbox<Received<T>>, EdgeError> {
     let (feed, rx, bytes) = channel(name, bounds, counters);
     let feed = Arc::new(feed);
-    let accept = Arc::new(accept);
+    let decode = Arc::new(decode);
     let mut sources: Vec<Box<dyn std::any::Any + Send + Sync>> = Vec::new();
     for key in keys {
-        let (feed, accept) = (feed.clone(), accept.clone());
+        let (feed, decode) = (feed.clone(), decode.clone());
         let callback = move |sample: Sample| {
             let k = sample.key_expr().as_str();
             let payload = sample.payload().to_bytes();
-            if !accept(k, &payload) {
+            let Some(item) = decode(k, &payload) else {
                 feed.drop_one("refused");
                 return;
-            }
+            };
             let size = payload.len() + k.len();
             feed.offer(
-                Msg {
+                Received {
                     key: k.to_string(),
                     bytes: payload.into_owned(),
-                    kind: sample.kind(),
+                    item,
                 },
                 size,
             );

@@ -15,7 +15,7 @@ use urs_protocol::{decode_keyed, ErrorCode, Inbound, Key, MessageKind, SessionEr
 
 use crate::config::CameraConfig;
 use crate::counters;
-use crate::inbox::{self, Inbox, Msg};
+use crate::inbox::{self, Inbox, Received};
 use crate::lifecycle::{Lifecycle, Outcome};
 use crate::session::OUTCOME_BOUNDS;
 use crate::EdgeError;
@@ -134,15 +134,16 @@ pub(crate) fn on_message(lifecycle: &mut Lifecycle, message: &Inbound) {
 /// statuses.
 pub(crate) struct Outcomes {
     /// The session's decision.
-    pub decisions: Inbox<Msg>,
+    pub decisions: Inbox<Received<Inbound>>,
     /// The session's errors.
-    pub errors: Inbox<Msg>,
+    pub errors: Inbox<Received<Inbound>>,
     /// The arm statuses of the cell.
-    pub arm: Inbox<Msg>,
+    pub arm: Inbox<Received<Inbound>>,
 }
 
 /// Subscribes to a session's outcome channels, each into an inbox of [`OUTCOME_BOUNDS`] (in
-/// this order: decisions, errors, arm statuses). Only what [`is_about`] the session is queued:
+/// this order: decisions, errors, arm statuses). Only what is [`About::Session`] is queued,
+/// decoded:
 /// a flood of garbage, or of arm statuses of other sessions, on these keys cannot shed the
 /// session's own decision from a full inbox (it did, once in a dozen runs of `tests/tests/flood.rs`:
 /// the decision came while 256 forged ones were waiting).
@@ -156,14 +157,15 @@ pub(crate) async fn subscribe_outcomes(
     let one = |name: &'static str, key: String| {
         let (sid, bad) = (sid.to_string(), counters.clone());
         async move {
-            let accept = move |key: &str, bytes: &[u8]| {
-                let about = is_about(&sid, key, bytes);
-                if about.is_none() {
+            let decode = move |key: &str, bytes: &[u8]| match about(&sid, key, bytes) {
+                About::Session(message) => Some(message),
+                About::Other => None,
+                About::Malformed => {
                     bad.incr(counters::BAD_OUTCOMES);
+                    None
                 }
-                about == Some(true)
             };
-            inbox::subscribe(session, name, &[key], OUTCOME_BOUNDS, counters, accept).await
+            inbox::subscribe(session, name, &[key], OUTCOME_BOUNDS, counters, decode).await
         }
     };
     Ok(Outcomes {
@@ -173,29 +175,36 @@ pub(crate) async fn subscribe_outcomes(
     })
 }
 
-/// Whether `(key, bytes)` is a decision, session error or arm status of session `sid`
-/// (anything else on the outcome keys moves no [`Lifecycle`] of it); `None` when it is not a
-/// small, well-formed message of its key.
-pub(crate) fn is_about(sid: &str, key: &str, bytes: &[u8]) -> Option<bool> {
-    if bytes.len() > urs_protocol::limits::MAX_SMALL_MESSAGE_BYTES {
-        return None;
-    }
-    Some(match decode_keyed(key, bytes).ok()? {
-        (_, Inbound::Decision(d)) => d.session == sid,
-        (_, Inbound::SessionError(e)) => e.session == sid,
-        (_, Inbound::ArmStatus(s)) => s.session == sid,
-        _ => false,
-    })
+/// What a sample on a session's outcome keys is to that session.
+#[derive(Debug)]
+pub(crate) enum About {
+    /// A decision, session error or arm status of the session, decoded.
+    Session(Inbound),
+    /// A well-formed message that moves no [`Lifecycle`] of the session (another session's
+    /// arm status, say).
+    Other,
+    /// Not a small, well-formed message of its key.
+    Malformed,
 }
 
-/// Applies one (key, payload) of the session's outcome channels to its lifecycle.
-pub(crate) fn on_outcome(lifecycle: &mut Lifecycle, counters: &Counters, key: &str, bytes: &[u8]) {
-    match decode_keyed(key, bytes) {
-        Ok((_, message)) => on_message(lifecycle, &message),
-        Err(e) => {
-            counters.incr(counters::BAD_OUTCOMES);
-            warn!("undecodable sample on {key}, ignored: {e}");
-        }
+/// Whether `(key, bytes)` is a decision, session error or arm status of session `sid`.
+pub(crate) fn about(sid: &str, key: &str, bytes: &[u8]) -> About {
+    if bytes.len() > urs_protocol::limits::MAX_SMALL_MESSAGE_BYTES {
+        return About::Malformed;
+    }
+    let Ok((_, message)) = decode_keyed(key, bytes) else {
+        return About::Malformed;
+    };
+    let ours = match &message {
+        Inbound::Decision(d) => d.session == sid,
+        Inbound::SessionError(e) => e.session == sid,
+        Inbound::ArmStatus(s) => s.session == sid,
+        _ => false,
+    };
+    if ours {
+        About::Session(message)
+    } else {
+        About::Other
     }
 }
 
@@ -267,19 +276,24 @@ mod tests {
     fn only_well_formed_outcomes_of_the_session_are_queued() {
         let arm = "urs/c/arm/arm0/status";
         let err = "urs/c/session/s1/error";
-        assert_eq!(is_about("s1", arm, &status("s1")), Some(true));
+        let ours = |key, bytes: &[u8]| matches!(about("s1", key, bytes), About::Session(_));
+        let malformed = |key, bytes: &[u8]| matches!(about("s1", key, bytes), About::Malformed);
+        assert!(matches!(
+            about("s1", arm, &status("s1")),
+            About::Session(Inbound::ArmStatus(s)) if s.session == "s1"
+        ));
         // Another session's arm status is well formed, and not about s1.
-        assert_eq!(is_about("s1", arm, &status("s2")), Some(false));
-        assert_eq!(is_about("s1", err, &error("s1")), Some(true));
+        assert!(matches!(about("s1", arm, &status("s2")), About::Other));
+        assert!(ours(err, &error("s1")));
         // An error of s2 on s1's key fails the key's identity check.
-        assert_eq!(is_about("s1", err, &error("s2")), None);
+        assert!(malformed(err, &error("s2")));
         // Garbage, a truncated message, another kind, an oversized payload.
-        assert_eq!(is_about("s1", err, &[0xde, 0xad, 0xbe, 0xef, 0, 1]), None);
+        assert!(malformed(err, &[0xde, 0xad, 0xbe, 0xef, 0, 1]));
         let whole = error("s1");
-        assert_eq!(is_about("s1", err, &whole[..whole.len() - 1]), None);
-        assert_eq!(is_about("s1", err, &status("s1")), None);
+        assert!(malformed(err, &whole[..whole.len() - 1]));
+        assert!(malformed(err, &status("s1")));
         let mut big = whole.clone();
         big.resize(urs_protocol::limits::MAX_SMALL_MESSAGE_BYTES + 1, 0);
-        assert_eq!(is_about("s1", err, &big), None);
+        assert!(malformed(err, &big));
     }
 }

@@ -12,9 +12,7 @@ use urs_protocol::ErrorCode;
 use crate::config::CameraConfig;
 use crate::counters;
 use crate::lifecycle::{End, Failure, Lifecycle, Outcome};
-use crate::outcome::{
-    on_message, on_outcome, publish_error, subscribe_outcomes, Asker, Outcomes, Waits, TICK,
-};
+use crate::outcome::{on_message, publish_error, subscribe_outcomes, Asker, Outcomes, Waits, TICK};
 use crate::record::{OpenRecord, StateDir};
 use crate::EdgeError;
 
@@ -171,15 +169,15 @@ async fn settle(
         tokio::select! {
             s = decisions.recv() => {
                 let Some(s) = s else { break };
-                on_outcome(&mut lifecycle, counters, &s.key, &s.bytes);
+                on_message(&mut lifecycle, &s.item);
             }
             s = errors.recv() => {
                 let Some(s) = s else { break };
-                on_outcome(&mut lifecycle, counters, &s.key, &s.bytes);
+                on_message(&mut lifecycle, &s.item);
             }
             s = arm.recv() => {
                 let Some(s) = s else { break };
-                on_outcome(&mut lifecycle, counters, &s.key, &s.bytes);
+                on_message(&mut lifecycle, &s.item);
             }
             item = asker.rx.recv() => {
                 if let Some(message) = item {

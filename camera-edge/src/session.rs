@@ -17,7 +17,6 @@
 //! sessions a dead one left open ([`crate::recovery`]).
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::sync::Arc;
 use std::time::Duration;
 
 use tracing::{debug, error, info, warn};
@@ -27,16 +26,14 @@ use urs_bus::zenoh::Session;
 use urs_bus::{publish_with_retry, Counters};
 use urs_core::{SharedClock, SystemClock};
 use urs_protocol::keys::select;
-use urs_protocol::{decode_keyed, limits, ErrorCode, Inbound, Key, ViewRef};
+use urs_protocol::{decode_keyed, limits, ErrorCode, Inbound, Key, SessionManifest, ViewRef};
 
 use crate::config::CameraConfig;
 use crate::counters;
 use crate::dispatch::{Ack, DispatchLimits, Dispatcher};
-use crate::inbox::{self, Bounds, Inbox, Msg, TokenBounds, TokenInbox};
+use crate::inbox::{self, Bounds, Inbox, Msg, Received, TokenBounds, TokenInbox};
 use crate::lifecycle::{Failure, Lifecycle, Outcome, Phase};
-use crate::outcome::{
-    on_message, on_outcome, publish_error, subscribe_outcomes, Asker, Outcomes, Waits, TICK,
-};
+use crate::outcome::{on_message, publish_error, subscribe_outcomes, Asker, Outcomes, Waits, TICK};
 use crate::prepare::PreparedSession;
 use crate::record::{OpenSession, StateDir};
 use crate::recovery::{close_record, Recovered, SettledRecords};
@@ -141,13 +138,72 @@ impl DispatchReport {
 /// The session's subscriptions, declared before the manifest goes out: the decision can come
 /// right after the last frame.
 struct Subscriptions {
-    results: Inbox<Msg>,
-    decisions: Inbox<Msg>,
-    errors: Inbox<Msg>,
-    arm: Inbox<Msg>,
-    manifests: Inbox<Msg>,
+    results: Inbox<Received<Answer>>,
+    decisions: Inbox<Received<Inbound>>,
+    errors: Inbox<Received<Inbound>>,
+    arm: Inbox<Received<Inbound>>,
+    manifests: Inbox<Received<SessionManifest>>,
     workers: TokenInbox,
     state: Inbox<Query>,
+}
+
+/// A worker's answer for one frame of the session: its features, or its rejection.
+#[derive(Debug, Clone)]
+struct Answer {
+    view: ViewRef,
+    worker: String,
+    /// The reason, for a rejection.
+    rejected: Option<String>,
+}
+
+/// The answer `(key, bytes)` holds, when it is a small, well-formed features or rejection
+/// message of session `sid` about one of its `views`; counted when it is not well formed
+/// ([`counters::BAD_OUTCOMES`]) or names another session ([`counters::BAD_ACKS`]).
+fn answer(
+    sid: &str,
+    views: &BTreeSet<ViewRef>,
+    counters: &Counters,
+    key: &str,
+    bytes: &[u8],
+) -> Option<Answer> {
+    if bytes.len() > limits::MAX_SMALL_MESSAGE_BYTES {
+        counters.incr(counters::BAD_OUTCOMES);
+        return None;
+    }
+    let (session, answer) = match decode_keyed(key, bytes) {
+        Ok((_, Inbound::Features(f))) => (
+            f.session,
+            Answer {
+                view: ViewRef {
+                    object: f.object,
+                    view: f.view,
+                },
+                worker: f.worker,
+                rejected: None,
+            },
+        ),
+        Ok((_, Inbound::Rejected(r))) => (
+            r.session,
+            Answer {
+                view: ViewRef {
+                    object: r.object,
+                    view: r.view,
+                },
+                worker: r.worker,
+                rejected: Some(r.reason),
+            },
+        ),
+        Ok(_) => return None,
+        Err(_) => {
+            counters.incr(counters::BAD_OUTCOMES);
+            return None;
+        }
+    };
+    if session != sid {
+        counters.incr(counters::BAD_ACKS);
+        return None;
+    }
+    views.contains(&answer.view).then_some(answer)
 }
 
 async fn subscribe(
@@ -165,24 +221,8 @@ async fn subscribe(
     .to_string();
     // Only a well-formed answer for a view of the session is queued: garbage on these keys
     // cannot shed a real answer from a full inbox.
-    let views = Arc::new(views);
-    let bad = counters.clone();
-    let known = move |key: &str, bytes: &[u8]| {
-        if bytes.len() > limits::MAX_SMALL_MESSAGE_BYTES {
-            return false;
-        }
-        match decode_keyed(key, bytes) {
-            Ok((
-                Key::Features { object, view, .. } | Key::FrameRejected { object, view, .. },
-                Inbound::Features(_) | Inbound::Rejected(_),
-            )) => views.contains(&ViewRef { object, view }),
-            Ok(_) => false,
-            Err(_) => {
-                bad.incr(counters::BAD_OUTCOMES);
-                false
-            }
-        }
-    };
+    let (own, bad) = (sid.to_string(), counters.clone());
+    let known = move |key: &str, bytes: &[u8]| answer(&own, &views, &bad, key, bytes);
     let results = inbox::subscribe(
         session,
         "results",
@@ -218,8 +258,13 @@ async fn subscribe(
             MANIFEST_BOUNDS,
             counters,
             |key, bytes| {
-                bytes.len() <= limits::MAX_FRAME_MESSAGE_BYTES
-                    && matches!(decode_keyed(key, bytes), Ok((_, Inbound::Manifest(_))))
+                if bytes.len() > limits::MAX_FRAME_MESSAGE_BYTES {
+                    return None;
+                }
+                match decode_keyed(key, bytes) {
+                    Ok((_, Inbound::Manifest(m))) => Some(m),
+                    _ => None,
+                }
             },
         )
         .await?,
@@ -237,13 +282,18 @@ async fn subscribe(
 /// What the session loop heard next.
 enum Event {
     Token(Msg),
-    Result(Msg),
-    Outcome(Msg),
+    Result(Received<Answer>),
+    Outcome(Received<Inbound>),
     Asked(Inbound),
-    Manifest(Msg),
+    Manifest(Received<SessionManifest>),
     Query(Query),
     Tick,
     Closed,
+}
+
+/// The event of an inbox's next item; [`Event::Closed`] once the inbox is gone.
+fn closed<T>(item: Option<T>, event: fn(T) -> Event) -> Event {
+    item.map(event).unwrap_or(Event::Closed)
 }
 
 /// One session being dispatched.
@@ -306,7 +356,6 @@ impl Run<'_> {
         subs: &mut Subscriptions,
         tick: &mut tokio::time::Interval,
     ) -> Event {
-        let closed = |m: Option<Msg>, f: fn(Msg) -> Event| m.map(f).unwrap_or(Event::Closed);
         tokio::select! {
             m = subs.workers.recv() => closed(m, Event::Token),
             m = subs.results.recv() => closed(m, Event::Result),
@@ -324,10 +373,10 @@ impl Run<'_> {
     async fn handle(&mut self, event: Event) -> bool {
         match event {
             Event::Token(m) => self.on_worker_token(&m),
-            Event::Result(m) => self.on_result(&m),
-            Event::Outcome(m) => on_outcome(&mut self.lifecycle, self.counters, &m.key, &m.bytes),
+            Event::Result(m) => self.on_result(m),
+            Event::Outcome(m) => on_message(&mut self.lifecycle, &m.item),
             Event::Asked(message) => on_message(&mut self.lifecycle, &message),
-            Event::Manifest(m) => self.on_manifest(&m).await,
+            Event::Manifest(m) => self.on_manifest(m).await,
             Event::Query(q) => {
                 answer_query(
                     &q,
@@ -386,35 +435,12 @@ impl Run<'_> {
 
     /// A features or rejection sample: the acknowledgement of one frame of this session, if it
     /// is about one of its views and comes from a worker that frame was sent to.
-    fn on_result(&mut self, sample: &Msg) {
-        let key = sample.key.as_str();
-        let (view, worker, rejected) = match decode_keyed(key, &sample.bytes) {
-            Ok((_, Inbound::Features(f))) if f.session == self.sid => (
-                ViewRef {
-                    object: f.object,
-                    view: f.view,
-                },
-                f.worker,
-                None,
-            ),
-            Ok((_, Inbound::Rejected(r))) if r.session == self.sid => (
-                ViewRef {
-                    object: r.object,
-                    view: r.view,
-                },
-                r.worker,
-                Some(r.reason),
-            ),
-            Ok(_) => {
-                self.counters.incr(counters::BAD_ACKS);
-                return;
-            }
-            Err(e) => {
-                self.counters.incr(counters::BAD_ACKS);
-                warn!("undecodable result on {key}: {e}");
-                return;
-            }
-        };
+    fn on_result(&mut self, sample: Received<Answer>) {
+        let Answer {
+            view,
+            worker,
+            rejected,
+        } = sample.item;
         match self.dispatcher.ack(view, &worker) {
             Ack::Accepted => {}
             Ack::Duplicate => {
@@ -436,7 +462,7 @@ impl Run<'_> {
                 return;
             }
         }
-        self.store.push(key.to_string(), sample.bytes.clone());
+        self.store.push(sample.key, sample.bytes);
         match rejected {
             None => *self.report.per_worker.entry(worker).or_default() += 1,
             Some(reason) => {
@@ -454,14 +480,8 @@ impl Run<'_> {
 
     /// A manifest on the session's own key: its own is ignored; a different one (forged by
     /// another camera certificate) fails the session loudly, in every node.
-    async fn on_manifest(&mut self, sample: &Msg) {
-        let theirs = match decode_keyed(&sample.key, &sample.bytes) {
-            Ok((_, Inbound::Manifest(m))) => m,
-            Ok(_) | Err(_) => {
-                self.counters.incr(counters::BAD_OUTCOMES);
-                return;
-            }
-        };
+    async fn on_manifest(&mut self, sample: Received<SessionManifest>) {
+        let theirs = sample.item;
         if theirs == self.prepared.manifest || self.lifecycle.is_over() {
             return;
         }
