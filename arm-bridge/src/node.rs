@@ -260,20 +260,9 @@ pub async fn run(
     if let Some(reason) = journalled_stop {
         bridge.come_up_stopped(&reason).await;
     }
-    let mut known = Manifests::new(KNOWN_MANIFESTS);
-    let manifest_wait = Duration::from_millis(bridge.config.manifest_wait_ms);
-    let mut waiting = Pending::new(manifest_wait, WAITING_DECISIONS);
-    let ms = Duration::from_millis;
-    let mut awaiting = Awaiting::new(
-        ms(bridge.config.await_first_ms),
-        ms(bridge.config.await_max_ms),
-        ms(bridge.config.await_give_up_ms),
-        KNOWN_MANIFESTS,
-    );
-    let mut failed = FailedSessions::new(FAILED_SESSIONS);
+    let mut books = Books::new(&bridge.config);
     let mut tick = tokio::time::interval(Duration::from_millis(100));
     info!(cell, arm = arm_id, "arm-bridge ready");
-    let mut ready: Vec<Decision> = Vec::new();
     if bridge.config.journal.is_some() && !bridge.journal.get().unfinished().is_empty() {
         // Before a session the journal holds moves again, what the cell says of it: an error
         // published while this bridge was down (consensus serves it with the decided session)
@@ -281,18 +270,7 @@ pub async fn run(
         match tokio::time::timeout(STARTUP_RECOVERY_WAIT, recovered.recv()).await {
             Ok(Some(b)) => {
                 let now = clock.monotonic();
-                bridge
-                    .apply_recovered(
-                        b,
-                        &mut known,
-                        &mut waiting,
-                        &mut awaiting,
-                        &mut failed,
-                        &asker,
-                        now,
-                        &mut ready,
-                    )
-                    .await?;
+                bridge.apply_recovered(b, &mut books, &asker, now).await?;
             }
             Ok(None) => {}
             Err(_) => warn!(
@@ -304,16 +282,23 @@ pub async fn run(
     // Sessions a previous run accepted and did not finish: resumed now, from the journal, without
     // waiting for their decision again (consensus decides once); held while stopped.
     bridge
-        .resume_unfinished(&mut known, "resuming a session accepted before a restart")
+        .resume_unfinished(
+            &mut books.known,
+            "resuming a session accepted before a restart",
+        )
         .await?;
     bridge
-        .run_ready(std::mem::take(&mut ready), &mut known, &failed)
+        .run_ready(
+            std::mem::take(&mut books.ready),
+            &mut books.known,
+            &books.failed,
+        )
         .await?;
     loop {
         // Errors drained while a session executed: taken in as if heard here.
         for e in std::mem::take(&mut bridge.heard) {
             bridge
-                .on_session_error(&e, &mut failed, &mut awaiting)
+                .on_session_error(&e, &mut books.failed, &mut books.awaiting)
                 .await?;
         }
         tokio::select! {
@@ -321,44 +306,44 @@ pub async fn run(
             changed = bridge.stop.changed() => {
                 if changed.is_err() { break; }
                 bridge.stop.borrow_and_update();
-                bridge.settle_estop(&mut known).await?;
+                bridge.settle_estop(&mut books.known).await?;
             }
             q = views.recv_async() => {
                 let Ok(q) = q else { break };
                 bridge.answer_view(&q, &vk).await;
                 // An emergency stop seen during the move was consumed there; record it here.
-                bridge.settle_estop(&mut known).await?;
+                bridge.settle_estop(&mut books.known).await?;
             }
             s = manifests.recv_async() => {
                 let Ok(s) = s else { break };
                 if let Some(m) = bridge.inbound_manifest(&s) {
-                    if let Some(c) = bridge.learn_manifest(m, &mut known, &mut awaiting, &mut failed, clock.monotonic()) {
+                    if let Some(c) = bridge.learn_manifest(m, &mut books.known, &mut books.awaiting, &mut books.failed, clock.monotonic()) {
                         bridge.report_conflict(c).await;
                     }
-                    ready.extend(waiting.ready(&known));
+                    books.ready.extend(books.waiting.ready(&books.known));
                 }
             }
             s = decisions.recv_async() => {
                 let Ok(s) = s else { break };
                 if let Some(d) = bridge.inbound_decision(&s) {
-                    awaiting.remove(&d.session);
-                    bridge.take_decision(d, &known, &mut waiting, &asker, clock.monotonic(), &mut ready);
+                    books.awaiting.remove(&d.session);
+                    bridge.take_decision(d, &books.known, &mut books.waiting, &asker, clock.monotonic(), &mut books.ready);
                 }
             }
             s = bridge.errors.recv_async() => {
                 let Ok(s) = s else { break };
                 if let Some(urs_protocol::Inbound::SessionError(e)) = bridge.inbound(&s) {
-                    bridge.on_session_error(&e, &mut failed, &mut awaiting).await?;
+                    bridge.on_session_error(&e, &mut books.failed, &mut books.awaiting).await?;
                 }
             }
             b = recovered.recv() => {
                 let Some(b) = b else { break };
-                bridge.apply_recovered(b, &mut known, &mut waiting, &mut awaiting, &mut failed, &asker, clock.monotonic(), &mut ready).await?;
+                bridge.apply_recovered(b, &mut books, &asker, clock.monotonic()).await?;
             }
             _ = tick.tick() => {
-                for sid in awaiting.due(clock.monotonic(), ASK_PER_TICK) {
+                for sid in books.awaiting.due(clock.monotonic(), ASK_PER_TICK) {
                     if bridge.journal.get().is_finished(&sid) || bridge.journal.get().is_accepted(&sid) {
-                        awaiting.remove(&sid);
+                        books.awaiting.remove(&sid);
                         continue;
                     }
                     for key in [
@@ -368,7 +353,7 @@ pub async fn run(
                         asker.ask(key.to_string());
                     }
                 }
-                for d in waiting.expire(clock.monotonic()) {
+                for d in books.waiting.expire(clock.monotonic()) {
                     bridge.counters.incr(counters::UNKNOWN_SESSION);
                     let reason = format!("decision for session {} whose manifest is unknown; not executed", d.session);
                     warn!("{reason}");
@@ -377,11 +362,48 @@ pub async fn run(
             }
         }
         bridge
-            .run_ready(std::mem::take(&mut ready), &mut known, &failed)
+            .run_ready(
+                std::mem::take(&mut books.ready),
+                &mut books.known,
+                &books.failed,
+            )
             .await?;
     }
     info!(arm = arm_id, "arm-bridge stopped");
     Ok(())
+}
+
+/// The session loop's books: what the bridge knows of the cell's sessions between messages.
+pub(crate) struct Books {
+    /// Manifests heard, by session.
+    pub known: Manifests,
+    /// Decisions that wait for their manifest.
+    pub waiting: Pending,
+    /// Sessions whose decision is awaited (asked again when late).
+    pub awaiting: Awaiting,
+    /// Sessions failed for this bridge: a decision for them is not executed.
+    pub failed: FailedSessions,
+    /// Decisions ready to execute, in order.
+    pub ready: Vec<Decision>,
+}
+
+impl Books {
+    /// Empty books, bounded and timed by `config`.
+    pub(crate) fn new(config: &ArmConfig) -> Self {
+        let ms = Duration::from_millis;
+        Books {
+            known: Manifests::new(KNOWN_MANIFESTS),
+            waiting: Pending::new(ms(config.manifest_wait_ms), WAITING_DECISIONS),
+            awaiting: Awaiting::new(
+                ms(config.await_first_ms),
+                ms(config.await_max_ms),
+                ms(config.await_give_up_ms),
+                KNOWN_MANIFESTS,
+            ),
+            failed: FailedSessions::new(FAILED_SESSIONS),
+            ready: Vec::new(),
+        }
+    }
 }
 
 /// How long a restarted bridge whose journal holds unfinished sessions waits for the cell's
@@ -416,22 +438,18 @@ impl Bridge {
     /// A recovery batch taken in: its errors count as heard (a session held in the journal is
     /// given up), then its manifests and decisions ([`Bridge::take_recovered`]), conflicts
     /// reported.
-    #[allow(clippy::too_many_arguments)]
     async fn apply_recovered(
         &mut self,
         b: Recovered,
-        known: &mut Manifests,
-        waiting: &mut Pending,
-        awaiting: &mut Awaiting,
-        failed: &mut FailedSessions,
+        books: &mut Books,
         asker: &Asker,
         now: Duration,
-        ready: &mut Vec<Decision>,
     ) -> Result<(), BridgeError> {
         for e in b.errors.values() {
-            self.on_session_error(e, failed, awaiting).await?;
+            self.on_session_error(e, &mut books.failed, &mut books.awaiting)
+                .await?;
         }
-        for c in self.take_recovered(b, known, waiting, awaiting, failed, asker, now, ready) {
+        for c in self.take_recovered(b, books, asker, now) {
             self.report_conflict(c).await;
         }
         Ok(())
@@ -616,18 +634,20 @@ impl Bridge {
     /// What a recovery query brought: its manifests remembered, its decisions taken unless the
     /// journal holds their session (complete, or accepted and resumed from the journal) or an
     /// error was served for it.
-    #[allow(clippy::too_many_arguments)]
     pub(crate) fn take_recovered(
         &self,
         b: Recovered,
-        known: &mut Manifests,
-        waiting: &mut Pending,
-        awaiting: &mut Awaiting,
-        failed: &mut FailedSessions,
+        books: &mut Books,
         asker: &Asker,
         now: Duration,
-        ready: &mut Vec<Decision>,
     ) -> Vec<Conflict> {
+        let Books {
+            known,
+            waiting,
+            awaiting,
+            failed,
+            ready,
+        } = books;
         let mut conflicts = Vec::new();
         for sid in b.errors.keys() {
             awaiting.remove(sid);
