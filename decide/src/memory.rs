@@ -13,7 +13,7 @@
 //! merged, two bins never merging, a distance threshold for a new kind). A session applied twice
 //! ([`BinMemory::apply`] with an id it already holds) changes nothing.
 
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
 
 use serde::{Deserialize, Serialize};
 use urs_cluster::{assign_to_bins, Anchor, BinAssignment, ClusterError, ConstrainedConfig};
@@ -248,9 +248,13 @@ impl BinMemory {
     /// it, the reservoir. A new version when anything changed; `false` (no new version) when
     /// nothing did.
     pub fn forget_unplaced(&mut self, session: &str, unplaced: &[(u32, u32)]) -> bool {
+        let mut by_bin: BTreeMap<u32, BTreeSet<u32>> = BTreeMap::new();
+        for &(object, bin) in unplaced {
+            by_bin.entry(bin).or_default().insert(object);
+        }
         let mut changed = false;
-        for (object, bin) in unplaced {
-            let Some(contents) = self.bins.get_mut(*bin as usize) else {
+        for (bin, objects) in by_bin {
+            let Some(contents) = self.bins.get_mut(bin as usize) else {
                 continue;
             };
             if !contents.sessions.iter().any(|s| s == session) {
@@ -258,8 +262,8 @@ impl BinMemory {
             }
             contents
                 .items
-                .retain(|item| !(item.session == session && item.object == *object));
-            contents.placed = contents.placed.saturating_sub(1);
+                .retain(|item| !(item.session == session && objects.contains(&item.object)));
+            contents.placed = contents.placed.saturating_sub(objects.len() as u64);
             changed = true;
         }
         if changed {

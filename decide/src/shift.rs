@@ -413,10 +413,11 @@ impl Shift {
             return None;
         }
         let decision = self.decided(session)?;
+        let wanted: std::collections::BTreeSet<u32> = objects.iter().copied().collect();
         let pairs: Vec<(u32, u32)> = decision
             .assignments
             .iter()
-            .filter(|a| objects.contains(&a.object))
+            .filter(|a| wanted.contains(&a.object))
             .map(|a| (a.object, a.bin))
             .collect();
         if !self.memory.forget_unplaced(session, &pairs) {
