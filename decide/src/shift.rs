@@ -599,6 +599,19 @@ mod tests {
     }
 
     #[test]
+    fn an_unplaced_object_named_twice_leaves_its_bin_once() {
+        let mut shift = Shift::new(MemorySettings::default());
+        let m1 = manifest("s1", 4, 1, 2);
+        run(&mut shift, &m1, &features(&m1, |o| (o % 2) as usize));
+        // Object 2 went to bin 0, object 3 to bin 1; a pair given twice counts once.
+        assert!(shift
+            .memory
+            .forget_unplaced("s1", &[(2, 0), (2, 0), (3, 1)]));
+        let placed: Vec<u64> = shift.memory.bins.iter().map(|b| b.placed).collect();
+        assert_eq!(placed, vec![1, 1]);
+    }
+
+    #[test]
     fn a_session_remembered_twice_counts_once_and_keeps_its_decision() {
         let mut shift = Shift::new(MemorySettings::default());
         let m = manifest("s1", 4, 1, 2);
