@@ -4,6 +4,10 @@
 #   - models/efficientnet_<variant>.onnx converted from the pretrained weights without torch,
 #     checked against ../shared/reference/model-probe when present, with its sha256 in
 #     models/efficientnet_<variant>.json;
+#   - only with `--int8` (or URS_SETUP_INT8=1): tools/requirements-int8.txt, then an INT8 copy of
+#     each model variant, models/efficientnet_<variant>_int8.{onnx,json} (tools/quantize.py:
+#     static QDQ with ONNX Runtime's own tools, calibrated on scikit-image's bundled pictures);
+#     measured in docs/speed.md, not the pipeline's default;
 #   - only with `--gige` (or URS_SETUP_GIGE=1): libaravis-dev and Aravis's fake GigE Vision camera
 #     (tools/aravis.sh: Debian's apt, needs root or sudo), for `cargo build --features gige` and
 #     the camera tests. The default build has no driver that needs a system library.
@@ -15,10 +19,12 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 GIGE="${URS_SETUP_GIGE:-0}"
+INT8="${URS_SETUP_INT8:-0}"
 for arg in "$@"; do
   case "$arg" in
     --gige) GIGE=1 ;;
-    *) echo "setup: unknown argument $arg (known: --gige)" >&2; exit 2 ;;
+    --int8) INT8=1 ;;
+    *) echo "setup: unknown argument $arg (known: --gige, --int8)" >&2; exit 2 ;;
   esac
 done
 
@@ -94,6 +100,26 @@ model() {
     | sed 's/^/  /'
 }
 
+INT8_STAMP=.venv/.urs-requirements-int8
+int8_requirements() {
+  if cmp -s tools/requirements-int8.txt "$INT8_STAMP" 2>/dev/null; then STEP_NOTE="  (in place)"; return 0; fi
+  .venv/bin/python -m pip install --quiet --disable-pip-version-check -r tools/requirements-int8.txt
+  cp tools/requirements-int8.txt "$INT8_STAMP"
+}
+
+# int8 SPEC: the INT8 copy of model SPEC (models/efficientnet_<name>_int8.*).
+int8() {
+  local spec=$1 v name
+  v=${spec%@*}
+  name="$v"
+  if [ "$spec" != "$v" ]; then name="${v}_${spec#*@}"; fi
+  if model_ok "${name}_int8"; then
+    STEP_NOTE="  (in place: models/efficientnet_${name}_int8.onnx)"
+    return 0
+  fi
+  .venv/bin/python tools/quantize.py --model "efficientnet_$name" --model-dir models | sed 's/^/  /'
+}
+
 ort_lib() {
   local lib
   lib=$( (ls .venv/lib/python*/site-packages/onnxruntime/capi/libonnxruntime.so* \
@@ -111,6 +137,12 @@ mkdir -p models
 for spec in $VARIANTS; do
   step "model efficientnet-$spec" model "$spec"
 done
+if [ "$INT8" = 1 ]; then
+  step "python packages (tools/requirements-int8.txt)" int8_requirements
+  for spec in $VARIANTS; do
+    step "model efficientnet-$spec, INT8" int8 "$spec"
+  done
+fi
 step "ONNX Runtime library" ort_lib
 if [ "${URS_GPU:-0}" = 1 ]; then step "GPU ONNX Runtime + CUDA/cuDNN (tools/gpu_runtime.sh)" tools/gpu_runtime.sh; fi
 awk -v a="$SETUP_T0" -v b="$(now)" 'BEGIN { printf "setup: %-44s %6.1f s\n", "total", b - a }'
