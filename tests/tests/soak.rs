@@ -4,9 +4,11 @@
 //! flat. Consensus runs with the bin memory on (the default) and saved (`--state-dir`): every
 //! session is the sample's 28 objects into the same 7 bins, so the bins' counts grow with the
 //! shift while what the memory keeps (at most 64 items per bin), its file and consensus's
-//! resident memory stay bounded; its version counts every session once. `URS_SOAK_SESSIONS` sets
-//! the number of sessions (CI's short form: 40; the figures in `docs/figures.md` come from a
-//! longer run).
+//! resident memory stay bounded; its version counts every session once. A recorder (`urs record`,
+//! one file, no split) records the whole shift beside them: its channels stay a handful (one per
+//! message kind, not per key), it drops nothing, and `urs verify` on the file finds every session
+//! identical and every memory version re-computed the same. `URS_SOAK_SESSIONS` sets the number
+//! of sessions (CI's short form: 40; the figures in `docs/figures.md` come from a longer run).
 #![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
 
 use std::collections::BTreeMap;
@@ -81,6 +83,16 @@ async fn sessions_back_to_back_lose_nothing_and_keep_memory_flat() {
             &logs.path().join("arm.log"),
         ),
     );
+    let recording = logs.path().join("soak.mcap");
+    let mut record: Vec<String> = ["record", "--cell", cell, "--keys", "urs/soak/**", "--mode"]
+        .map(String::from)
+        .to_vec();
+    record.extend(["client".into(), "--connect".into(), endpoint.clone()]);
+    record.extend(["--output".into(), recording.display().to_string()]);
+    long_running.insert(
+        "recorder",
+        spawn(&record, &logs.path().join("recorder.log")),
+    );
     for id in ["worker-1", "worker-2"] {
         let opts = worker_options(&model, id);
         let opts: Vec<&str> = opts.iter().map(String::as_str).collect();
@@ -111,7 +123,7 @@ async fn sessions_back_to_back_lose_nothing_and_keep_memory_flat() {
                     "--views",
                     "1",
                     "--require",
-                    "consensus,arm-bridge,observer",
+                    "consensus,arm-bridge,observer,recorder",
                     "--worker-wait-ms",
                     "60000",
                 ],
@@ -228,4 +240,90 @@ async fn sessions_back_to_back_lose_nothing_and_keep_memory_flat() {
             "{name}: resident memory grew from {w} kB to {kb} kB over {sessions} sessions"
         );
     }
+    check_recording(
+        long_running.remove("recorder").unwrap(),
+        &recording,
+        sessions,
+        &model,
+    );
+}
+
+/// The recorder of the whole shift: stopped (SIGINT) and its file read back with `urs info` (a
+/// handful of channels, nothing dropped, every session there and executed), then `urs verify`
+/// (every session and every memory version identical).
+fn check_recording(
+    mut recorder: Proc,
+    recording: &Path,
+    sessions: usize,
+    model: &urs::cell::ModelOptions,
+) {
+    let status = recorder.interrupt(Duration::from_secs(30));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "the recorder did not stop cleanly: {status:?}"
+    );
+    let bytes = std::fs::metadata(recording).map(|m| m.len()).unwrap_or(0);
+    let out = std::process::Command::new(urs_bin())
+        .args(["info", "--json"])
+        .arg(recording)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "urs info: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let info: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let channels = info["channels"].as_u64().unwrap();
+    assert!(
+        channels <= 32,
+        "{channels} channels: one per message kind, not per key"
+    );
+    for (why, n) in info["dropped"].as_object().unwrap() {
+        assert_eq!(n.as_u64(), Some(0), "the recorder dropped messages ({why})");
+    }
+    let recorded = info["sessions"].as_array().unwrap();
+    assert_eq!(recorded.len(), sessions, "every session recorded");
+    assert!(
+        recorded.iter().all(|s| s["end"] == "executed"),
+        "every recorded session executed"
+    );
+    let began = Instant::now();
+    let mut verify = std::process::Command::new(urs_bin());
+    verify.args(["verify", "--json"]).arg(recording);
+    if let Some(dir) = &model.model_dir {
+        verify.arg("--model-dir").arg(dir);
+    }
+    if let Some(lib) = &model.ort_lib {
+        verify.arg("--ort-lib").arg(lib);
+    }
+    let out = verify.output().unwrap();
+    let verdict: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
+    assert!(
+        out.status.success() && verdict["outcome"] == "identical",
+        "urs verify: {}\n{}",
+        verdict["outcome"],
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let identical = verdict["sessions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|s| s["outcome"] == "identical")
+        .count();
+    assert_eq!(identical, sessions, "every session re-decided the same");
+    assert_eq!(
+        verdict["memory"]["versions"].as_u64(),
+        Some(sessions as u64)
+    );
+    assert_eq!(
+        verdict["memory"]["chain_checked"].as_u64(),
+        Some(sessions as u64)
+    );
+    eprintln!(
+        "soak: recording {:.1} MB, {channels} channels, {} messages, 0 dropped; urs verify: {identical} of {sessions} sessions identical, {sessions} memory versions re-computed, {:.1} s",
+        bytes as f64 / 1e6,
+        info["messages"],
+        began.elapsed().as_secs_f64()
+    );
 }
