@@ -387,11 +387,24 @@ pub struct Recovered {
     pub was_damaged: bool,
     /// Why reading stopped, for a damaged file.
     pub stopped_at: Option<String>,
+    /// Viewable copies of frame images left out: a recording of the first layouts holds each
+    /// frame twice (the urs frame, and a `foxglove.CompressedImage` copy of its JPEG); the copy
+    /// writes each frame as its own image, so keeping the old copy showed every image twice.
+    pub image_copies_dropped: u64,
+}
+
+/// Whether `m` is a viewable copy of a frame's image as the first layouts wrote it: a
+/// `foxglove.CompressedImage` that is not itself a urs frame (in today's layout a frame is its
+/// own image and reads back as a urs message).
+fn is_frame_image_copy(m: &RecordedMessage) -> bool {
+    !m.is_urs() && m.schema.as_deref() == Some("foxglove.CompressedImage")
 }
 
 /// Rewrites the readable part of a recording (e.g. one whose recorder was killed with -9: every
 /// complete chunk, and so everything up to the writer's last flush) into a complete MCAP file
-/// with a summary, streaming (bounded memory). `dst` must not exist.
+/// with a summary, streaming (bounded memory), in today's layout (each frame its own image; the
+/// old layouts' separate image copies are left out: [`Recovered::image_copies_dropped`]). `dst`
+/// must not exist.
 pub fn recover(src: &Path, dst: &Path) -> Result<Recovered, RecordingError> {
     let mut reader = MessageReader::open_with(src, true)?;
     let options = SinkOptions {
@@ -412,6 +425,7 @@ pub fn recover(src: &Path, dst: &Path) -> Result<Recovered, RecordingError> {
     let mut report = Recovered::default();
     for m in first.into_iter().chain(reader.by_ref()) {
         match m {
+            Ok(m) if is_frame_image_copy(&m) => report.image_copies_dropped += 1,
             Ok(m) => {
                 sink.write_message(&m)?;
                 report.messages += 1;

@@ -302,14 +302,57 @@ fn a_truncated_recording_is_refused_and_recovered() {
     assert!(report.messages > 0);
     assert!(rec.metadata["urs"].contains_key("recovered_from"));
 
-    // A complete file is copied as is.
+    // A complete file is copied whole, less the first layout's image copies (28 frames, 28
+    // copies: each frame is now its own image).
     let again = dir.path().join("again.mcap");
     let report = recover(&original, &again).unwrap();
     assert!(!report.was_damaged);
+    assert_eq!(report.image_copies_dropped, 28);
     assert_eq!(
-        report.messages as usize,
+        (report.messages + report.image_copies_dropped) as usize,
         Recording::open(&original).unwrap().messages.len()
     );
+
+    // A committed recording is of the first layout (a channel per key, every frame's JPEG also
+    // as a separate foxglove.CompressedImage): recovered, each frame is its own image, once.
+    let multi = committed("multi-view.mcap");
+    let bytes = std::fs::read(&multi).unwrap();
+    let cut = dir.path().join("cut-multi.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).unwrap();
+    let fixed = dir.path().join("fixed-multi.mcap");
+    let report = recover(&cut, &fixed).unwrap();
+    let images = |path: &std::path::Path| {
+        let mut reader = urs_recording::MessageReader::open(path).unwrap();
+        let (mut frames, mut copies) = (0u64, 0u64);
+        for m in reader.by_ref() {
+            let m = m.unwrap();
+            if m.is_urs() && m.topic.contains("/frame/") {
+                frames += 1;
+            } else if m.schema.as_deref() == Some("foxglove.CompressedImage") {
+                copies += 1;
+            }
+        }
+        (frames, copies)
+    };
+    assert_eq!(images(&multi), (112, 112), "the old layout holds both");
+    let (frames, copies) = images(&fixed);
+    assert!(frames > 0, "frames recovered");
+    assert_eq!(copies, 0, "no separate copy of a frame's image");
+    // Each copy was written right after its frame: the cut leaves at most one of them alone.
+    assert!(
+        report.image_copies_dropped + 1 >= frames && report.image_copies_dropped <= frames + 1,
+        "{} copies left out for {frames} frames",
+        report.image_copies_dropped
+    );
+    let raw = std::fs::read(&fixed).unwrap();
+    let summary = mcap::Summary::read(&raw).unwrap().unwrap();
+    let camera: u64 = summary
+        .channels
+        .values()
+        .filter(|c| c.topic.ends_with("/camera"))
+        .map(|c| summary.stats.as_ref().unwrap().channel_message_counts[&c.id])
+        .sum();
+    assert_eq!(camera, frames, "one image per frame on the camera topic");
 
     let not = dir.path().join("not.mcap");
     std::fs::write(&not, b"hello, this is not an MCAP file at all").unwrap();
