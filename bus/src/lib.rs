@@ -21,6 +21,9 @@ pub use publish::{
     publish, publish_bytes, publish_bytes_with_retry, publish_with_retry, RetryPolicy,
 };
 pub use query::{query_remote, QueryBounds, QueryReplies};
-pub use signal::{ctrl_c_or_term, shutdown_pair, stop_on_signal, Shutdown, ShutdownTrigger};
+pub use signal::{
+    close_within, ctrl_c_or_term, shutdown_pair, stop_on_signal, Shutdown, ShutdownTrigger,
+    CLOSE_WITHIN,
+};
 pub use urs_core::{Clock, Counters, ManualClock, SharedClock, SystemClock};
 pub use zenoh;

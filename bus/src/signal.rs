@@ -48,6 +48,35 @@ pub fn stop_on_signal() -> Shutdown {
     shutdown
 }
 
+/// How long a node that was asked to stop waits for its Zenoh session to close its links: the
+/// process is gone within a second of SIGINT or SIGTERM even when a link's close hangs (a router
+/// took 2.9 s under a flood of liveliness tokens, its TLS links closing in the race
+/// docs/security.md describes).
+pub const CLOSE_WITHIN: std::time::Duration = std::time::Duration::from_millis(600);
+
+/// Closes `session`, waiting at most `within`, for a process about to exit: `Ok(true)` when it
+/// closed, `Ok(false)` when the wait ran out. Then the session is leaked rather than dropped (its
+/// drop would wait for the close again): the operating system closes the sockets when the
+/// process exits, and peers see the links go as they would see a crash.
+pub async fn close_within(
+    session: zenoh::Session,
+    within: std::time::Duration,
+) -> Result<bool, crate::BusError> {
+    match tokio::time::timeout(within, session.close()).await {
+        Ok(closed) => closed
+            .map(|()| true)
+            .map_err(crate::BusError::zenoh("close", "the session")),
+        Err(_) => {
+            tracing::warn!(
+                ms = within.as_millis() as u64,
+                "the Zenoh session did not close in time; stopping anyway"
+            );
+            std::mem::forget(session);
+            Ok(false)
+        }
+    }
+}
+
 /// Resolves on Ctrl-C or SIGTERM, for the binaries.
 pub async fn ctrl_c_or_term() {
     #[cfg(unix)]
@@ -68,5 +97,26 @@ pub async fn ctrl_c_or_term() {
     #[cfg(not(unix))]
     {
         let _ = tokio::signal::ctrl_c().await;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_session_with_a_peer_closes_within_the_bound() {
+        let port = crate::free_loopback_port().unwrap();
+        let a = crate::open(&crate::BusConfig::loopback_hub(port))
+            .await
+            .unwrap();
+        let b = crate::open(&crate::BusConfig::loopback_peer(port))
+            .await
+            .unwrap();
+        let started = std::time::Instant::now();
+        assert!(close_within(a, CLOSE_WITHIN).await.unwrap());
+        assert!(started.elapsed() < std::time::Duration::from_secs(1));
+        assert!(close_within(b, CLOSE_WITHIN).await.unwrap());
     }
 }

@@ -320,8 +320,7 @@ async fn main() -> anyhow::Result<()> {
                     let session = urs_bus::open(&bus).await?;
                     tracing::info!(listen = ?bus.listen, "router up");
                     urs_bus::stop_on_signal().wait().await;
-                    session
-                        .close()
+                    urs_bus::close_within(session, urs_bus::CLOSE_WITHIN)
                         .await
                         .map_err(|e| anyhow::anyhow!("closing the router: {e}"))?;
                 }
