@@ -163,6 +163,13 @@ impl Bridge {
                     .await?;
                 return Ok(());
             }
+            // A full bin takes nothing more until the operator empties it: the pick is rejected
+            // (final, like an out-of-reach one), the object stays where it is.
+            if let Some(why) = self.bin_full(cmd.bin).await? {
+                self.counters.incr(counters::BIN_FULL);
+                self.reject_before_motion(cmd, why).await?;
+                continue;
+            }
             // Where the arm really is (after a restart, a halt or a failure it is not where the
             // last plan ended).
             let current = match self.arm.read_joints().await {
@@ -175,18 +182,7 @@ impl Bridge {
             let motion = match self.planner.plan(&cmd.pick, &cmd.place, &current) {
                 Ok(m) => m,
                 Err(e) => {
-                    self.counters.incr(counters::REJECTED);
-                    warn!(
-                        session = sid,
-                        seq = cmd.seq,
-                        object = cmd.object,
-                        "command rejected: {e}"
-                    );
-                    self.publish_status(cmd, ArmState::Rejected, e.to_string())
-                        .await;
-                    // A refused command is final: journalled (with its reason) so a restart
-                    // neither tries it again nor forgets it.
-                    self.record_rejected(sid, cmd.seq, e.to_string()).await?;
+                    self.reject_before_motion(cmd, e.to_string()).await?;
                     continue;
                 }
             };
@@ -232,7 +228,7 @@ impl Bridge {
             }
             match outcome {
                 Outcome::Done => {
-                    self.record_done(sid, cmd.seq).await?;
+                    self.record_placed(sid, cmd.seq, cmd.bin).await?;
                     self.counters.incr(counters::EXECUTED);
                     self.publish_status(&cmd, ArmState::Done, format!("bin {}", cmd.bin))
                         .await;
@@ -324,9 +320,99 @@ impl Bridge {
         self.report_error(&cmd.session, reason).await;
     }
 
-    async fn record_done(&mut self, sid: &str, seq: u32) -> Result<(), BridgeError> {
+    /// A command refused before any motion (the planner, a full bin): counted, logged, reported
+    /// `rejected` with the reason, and journalled as final (with its reason) so a restart
+    /// neither tries it again nor forgets it.
+    async fn reject_before_motion(
+        &mut self,
+        cmd: &ArmCommand,
+        why: String,
+    ) -> Result<(), BridgeError> {
+        self.counters.incr(counters::REJECTED);
+        warn!(
+            session = cmd.session,
+            seq = cmd.seq,
+            object = cmd.object,
+            "command rejected: {why}"
+        );
+        self.publish_status(cmd, ArmState::Rejected, why.clone())
+            .await;
+        self.record_rejected(&cmd.session, cmd.seq, why).await
+    }
+
+    /// Journals command `seq` of `sid` done, its object placed in `bin`.
+    async fn record_placed(&mut self, sid: &str, seq: u32, bin: u32) -> Result<(), BridgeError> {
         let sid = sid.to_string();
-        self.journal.write(move |j| j.record_done(&sid, seq)).await
+        self.journal
+            .write(move |j| j.record_placed(&sid, seq, bin))
+            .await
+    }
+
+    /// A sample on the bin-emptied keys: a well-formed event of this cell empties its bin (or
+    /// every bin) in the journal, once per event id.
+    pub(crate) async fn on_emptied_sample(
+        &mut self,
+        s: &urs_bus::zenoh::sample::Sample,
+    ) -> Result<(), BridgeError> {
+        let Some(urs_protocol::Inbound::BinsEmptied(e)) = self.inbound(s) else {
+            return Ok(());
+        };
+        if e.cell != self.config.cell {
+            return Ok(());
+        }
+        if self.journal.get().has_emptied(&e.event) {
+            return Ok(()); // heard before: a re-sent put
+        }
+        let (id, bin) = (e.event.clone(), e.bin);
+        let held = bin.map(|b| self.journal.get().fill(b));
+        self.journal
+            .write(move |j| j.record_emptied(&id, bin).map(|_| ()))
+            .await?;
+        self.counters.incr(counters::BINS_EMPTIED);
+        let id = &e.event;
+        match bin {
+            Some(b) => info!(
+                bin = b,
+                event = id,
+                operator = e.operator,
+                held = held.unwrap_or(0),
+                "bin emptied: it takes objects from 0 again"
+            ),
+            None => info!(
+                event = id,
+                operator = e.operator,
+                "every bin emptied: they take objects from 0 again"
+            ),
+        }
+        Ok(())
+    }
+
+    /// Drains the bin-emptied events heard since the loop last read them (so a bin emptied
+    /// while a session runs takes objects again before its next pick).
+    async fn drain_emptied(&mut self) -> Result<(), BridgeError> {
+        while let Ok(Some(s)) = self.emptied.try_recv() {
+            self.on_emptied_sample(&s).await?;
+        }
+        Ok(())
+    }
+
+    /// Why a pick into `bin` is refused: the bin holds `--bin-capacity` objects since it was
+    /// last emptied (events heard meanwhile taken in first).
+    async fn bin_full(&mut self, bin: u32) -> Result<Option<String>, BridgeError> {
+        let Some(capacity) = self.config.bin_capacity else {
+            return Ok(None);
+        };
+        if self.journal.get().fill(bin) < capacity {
+            return Ok(None);
+        }
+        self.drain_emptied().await?;
+        let held = self.journal.get().fill(bin);
+        Ok((held >= capacity).then(|| {
+            format!(
+                "{}bin {bin} holds {held} objects since it was last emptied (capacity {capacity}): empty it and say so (urs bins empty {bin})",
+                urs_protocol::BIN_FULL_PREFIX
+            )
+        }))
     }
 
     async fn record_rejected(

@@ -230,6 +230,10 @@ pub mod counters {
     pub const ABANDONED: &str = "sessions_failed_mid_execution";
     /// Manifests forgotten to stay within the manifest memory's count and byte caps.
     pub const MANIFESTS_SHED: &str = "manifests_shed";
+    /// Picks rejected because their bin was full (`--bin-capacity`).
+    pub const BIN_FULL: &str = "commands_rejected_bin_full";
+    /// Bin-emptied events taken in (each once).
+    pub const BINS_EMPTIED: &str = "bins_emptied";
 }
 
 /// Manifests remembered for decisions that come later.

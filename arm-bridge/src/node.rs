@@ -45,9 +45,12 @@ pub(crate) struct Bridge {
     pub(crate) errors: ErrorSubscriber,
     /// Session errors drained during an execution, for the loop to take in afterwards.
     pub(crate) heard: Vec<urs_protocol::SessionError>,
+    /// The cell's bin-emptied events (`urs/<cell>/bins/empty/*`): read by the loop, and drained
+    /// before a pick into a full bin, so a bin emptied during a session takes objects again.
+    pub(crate) emptied: ErrorSubscriber,
 }
 
-/// A subscriber on the cell's session error keys.
+/// A subscriber on some of the cell's keys (session errors, bin-emptied events).
 pub(crate) type ErrorSubscriber = urs_bus::zenoh::pubsub::Subscriber<
     urs_bus::zenoh::handlers::FifoChannelHandler<urs_bus::zenoh::sample::Sample>,
 >;
@@ -155,6 +158,11 @@ pub async fn run(
         .declare_subscriber(&errk)
         .await
         .map_err(zerr("subscribe", errk.clone()))?;
+    let bk = select::bins_emptied(&cell);
+    let emptied = session
+        .declare_subscriber(&bk)
+        .await
+        .map_err(zerr("subscribe", bk.clone()))?;
     let estop_sub = session
         .declare_subscriber(&ek)
         .await
@@ -256,6 +264,7 @@ pub async fn run(
         book: book.clone(),
         errors,
         heard: Vec::new(),
+        emptied,
     };
     if let Some(reason) = journalled_stop {
         bridge.come_up_stopped(&reason).await;
@@ -329,6 +338,10 @@ pub async fn run(
                     books.awaiting.remove(&d.session);
                     bridge.take_decision(d, &books.known, &mut books.waiting, &asker, clock.monotonic(), &mut books.ready);
                 }
+            }
+            s = bridge.emptied.recv_async() => {
+                let Ok(s) = s else { break };
+                bridge.on_emptied_sample(&s).await?;
             }
             s = bridge.errors.recv_async() => {
                 let Ok(s) = s else { break };

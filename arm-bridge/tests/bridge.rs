@@ -1298,3 +1298,115 @@ async fn a_rejected_command_is_journalled_neither_retried_nor_forgotten_after_a_
         1
     );
 }
+
+async fn empty_bin(session: &Session, bin: Option<u32>, event: &str) {
+    put(
+        session,
+        Key::BinsEmptied {
+            cell: CELL.into(),
+            bin,
+        },
+        &urs_protocol::BinsEmptied {
+            cell: CELL.into(),
+            bin,
+            event: event.into(),
+            operator: "op".into(),
+            created_ns: 1,
+        },
+    )
+    .await;
+}
+
+fn bin_full_objects(seen: &Seen, sid: &str) -> Vec<u32> {
+    seen.status
+        .iter()
+        .filter(|s| s.session == sid && s.bin_full())
+        .map(|s| s.object)
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_bin_takes_nothing_until_it_is_emptied_and_its_count_survives_a_restart() {
+    let dir = tempfile::tempdir().unwrap();
+    let session = open_session().await;
+    let seen = watch_arm(&session).await;
+    let a = ArmConfig {
+        journal: Some(dir.path().join("arm.journal")),
+        bin_capacity: Some(2),
+        ..config()
+    };
+    let start = |c: &Counters| {
+        let (trigger, shutdown) = urs_bus::shutdown_pair();
+        let bridge = tokio::spawn(urs_arm_bridge::run(
+            session.clone(),
+            a.clone(),
+            Box::new(sim_arm(&a).unwrap()),
+            wall(),
+            c.clone(),
+            shutdown,
+        ));
+        (trigger, bridge)
+    };
+    let c = Counters::default();
+    let (trigger, bridge) = start(&c);
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    // 5 objects into 2 bins (object % 2): bin 0 gets 0, 2, 4 and bin 1 gets 1, 3.
+    let poses: Vec<Pose> = (0..5)
+        .map(|i| pose(0.3 + 0.04 * i as f64, -0.2, 0.0))
+        .collect();
+    start_session(&session, "f1", &poses, 2).await;
+    wait_for(&seen, "f1 complete", 30, |s| complete(s, "f1")).await;
+    {
+        let g = seen.lock().unwrap();
+        assert_eq!(done_objects(&g, "f1"), vec![0, 1, 2, 3]);
+        assert_eq!(bin_full_objects(&g, "f1"), vec![4], "bin 0 was full");
+        let why = g.status.iter().find(|s| s.bin_full()).unwrap();
+        assert!(
+            why.detail.contains("bin 0 holds 2 objects"),
+            "{}",
+            why.detail
+        );
+    }
+    assert_eq!(c.get(counters::BIN_FULL), 1);
+    // The bridge restarts: the counts are the journal's.
+    trigger.trigger();
+    bridge.await.unwrap().unwrap();
+    let c = Counters::default();
+    let (trigger, bridge) = start(&c);
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    start_session(&session, "f2", &poses[..2], 2).await;
+    wait_for(&seen, "f2 complete", 30, |s| complete(s, "f2")).await;
+    assert_eq!(
+        bin_full_objects(&seen.lock().unwrap(), "f2"),
+        vec![0, 1],
+        "both bins still full after the restart"
+    );
+    // The operator empties bin 0 (the event heard twice counts once), then every bin.
+    empty_bin(&session, Some(0), "e1").await;
+    empty_bin(&session, Some(0), "e1").await;
+    wait_until("the emptied event", 10, || {
+        c.get(counters::BINS_EMPTIED) == 1
+    })
+    .await;
+    start_session(&session, "f3", &poses[..4], 2).await;
+    wait_for(&seen, "f3 complete", 30, |s| complete(s, "f3")).await;
+    {
+        let g = seen.lock().unwrap();
+        assert_eq!(done_objects(&g, "f3"), vec![0, 2], "bin 0 takes 2 again");
+        assert_eq!(
+            bin_full_objects(&g, "f3"),
+            vec![1, 3],
+            "bin 1 is still full"
+        );
+    }
+    empty_bin(&session, None, "e2").await;
+    wait_until("the second event", 10, || {
+        c.get(counters::BINS_EMPTIED) == 2
+    })
+    .await;
+    start_session(&session, "f4", &poses[..2], 2).await;
+    wait_for(&seen, "f4 complete", 30, |s| complete(s, "f4")).await;
+    assert_eq!(done_objects(&seen.lock().unwrap(), "f4"), vec![0, 1]);
+    trigger.trigger();
+    bridge.await.unwrap().unwrap();
+}

@@ -135,6 +135,11 @@ pub struct ArmConfig {
     /// How long after its manifest the bridge stops asking for a session's decision,
     /// milliseconds (default 1 800 000, 30 min).
     pub await_give_up_ms: u64,
+    /// Objects a bin takes before it must be emptied (default none: no limit). A pick into a
+    /// full bin is rejected (the object stays where it is, and the bin memory forgets it) until
+    /// the operator says the bin was emptied (`urs bins empty <bin>`); the counts are the
+    /// journal's, so they survive a restart.
+    pub bin_capacity: Option<u64>,
 }
 
 impl Default for ArmConfig {
@@ -163,6 +168,7 @@ impl Default for ArmConfig {
             await_first_ms: 10_000,
             await_max_ms: 60_000,
             await_give_up_ms: 30 * 60 * 1000,
+            bin_capacity: None,
         }
     }
 }

@@ -13,6 +13,10 @@
 //! with the number of sessions a bridge has run; an engaged emergency stop stays too (a reset needs
 //! no line). Journals written before the emergency stop was journalled read as "not stopped".
 //!
+//! It also counts, per bin, the objects placed since the operator last emptied it (a `done` line
+//! names its bin; an `emptied` line, once per event id, starts a bin again from 0; a compaction
+//! keeps the counts in a `fill` line), for the arm-bridge's `--bin-capacity`.
+//!
 //! Compatibility: every line is an internally tagged JSON object (`"event": ...`); variants and
 //! fields are only ever added, with defaults, so a journal written by an older bridge reads as
 //! it did (`rejected` and `failed` lines came later; a `complete` line without `rejected` means
@@ -94,6 +98,26 @@ enum Entry {
     Done {
         session: String,
         seq: u32,
+        /// The bin the object was placed in; absent in older journals (and in the lines a
+        /// compaction writes again: the [`Entry::Fill`] line carries the counts).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        bin: Option<u32>,
+    },
+    /// The operator emptied a bin (`None`: all of them), as event `id` said: its count of
+    /// objects placed starts again from 0. Applied once per event id.
+    Emptied {
+        /// The [`urs_protocol::BinsEmptied`] event's id.
+        id: String,
+        #[serde(default)]
+        bin: Option<u32>,
+    },
+    /// What a compaction keeps of the bins: objects placed in each since it was last emptied,
+    /// and the ids of the last emptied events applied.
+    Fill {
+        /// `[bin, objects]` pairs (a list: JSON map keys are strings).
+        bins: Vec<(u32, u64)>,
+        #[serde(default)]
+        events: Vec<String>,
     },
     Complete {
         session: String,
@@ -116,10 +140,7 @@ enum Entry {
     },
     /// A session was given up before its end (an error was published for it mid-execution):
     /// never resumed; the commands done before it stay done.
-    Failed {
-        session: String,
-        reason: String,
-    },
+    Failed { session: String, reason: String },
 }
 
 fn is_zero(n: &u32) -> bool {
@@ -132,6 +153,10 @@ fn line_of(entry: &Entry) -> Result<String, serde_json::Error> {
     line.push('\n');
     Ok(line)
 }
+
+/// Emptied events whose ids a journal keeps, so one heard twice (a re-sent put, a recovery
+/// answer) empties its bin once.
+pub const EMPTIED_EVENTS: usize = 1024;
 
 /// How much of its history a journal keeps.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -172,6 +197,10 @@ pub struct Journal {
     failed_order: VecDeque<String>,
     /// The emergency stop's reason while it is engaged.
     estop: Option<String>,
+    /// Objects placed in each bin since it was last emptied.
+    fill: BTreeMap<u32, u64>,
+    /// Ids of the last [`EMPTIED_EVENTS`] emptied events applied, oldest first.
+    emptied: VecDeque<String>,
     limits: Limits,
     /// Lines in the file.
     lines: usize,
@@ -199,6 +228,8 @@ impl Journal {
             failed: BTreeMap::new(),
             failed_order: VecDeque::new(),
             estop: None,
+            fill: BTreeMap::new(),
+            emptied: VecDeque::new(),
             limits,
             lines: 0,
             compact_at: limits.compact_after_lines.max(1),
@@ -269,7 +300,8 @@ impl Journal {
 
     /// Lines a compacted file of the current state has.
     fn live_lines(&self) -> usize {
-        self.complete_order.len()
+        usize::from(!self.fill.is_empty() || !self.emptied.is_empty())
+            + self.complete_order.len()
             + self.failed_order.len()
             + usize::from(self.estop.is_some())
             + self.accepted.len()
@@ -304,6 +336,12 @@ impl Journal {
                 reason: reason.clone(),
             })?;
         }
+        if !self.fill.is_empty() || !self.emptied.is_empty() {
+            push(&Entry::Fill {
+                bins: self.fill.iter().map(|(&b, &n)| (b, n)).collect(),
+                events: self.emptied.iter().cloned().collect(),
+            })?;
+        }
         for session in &self.complete_order {
             push(&Entry::Complete {
                 session: session.clone(),
@@ -325,9 +363,11 @@ impl Journal {
         }
         for (session, seqs) in &self.done {
             for &seq in seqs {
+                // Without its bin: the fill line above already counts it.
                 push(&Entry::Done {
                     session: session.clone(),
                     seq,
+                    bin: None,
                 })?;
             }
         }
@@ -376,8 +416,30 @@ impl Journal {
             } => {
                 self.accepted.insert(session, (*manifest, *decision));
             }
-            Entry::Done { session, seq } => {
-                self.done.entry(session).or_default().insert(seq);
+            Entry::Done { session, seq, bin } => {
+                let new = self.done.entry(session).or_default().insert(seq);
+                if let (true, Some(bin)) = (new, bin) {
+                    *self.fill.entry(bin).or_default() += 1;
+                }
+            }
+            Entry::Emptied { id: event, bin } => {
+                if self.emptied.contains(&event) {
+                    return;
+                }
+                match bin {
+                    Some(bin) => {
+                        self.fill.remove(&bin);
+                    }
+                    None => self.fill.clear(),
+                }
+                self.emptied.push_back(event);
+                while self.emptied.len() > EMPTIED_EVENTS {
+                    self.emptied.pop_front();
+                }
+            }
+            Entry::Fill { bins, events } => {
+                self.fill = bins.into_iter().collect();
+                self.emptied = events.into();
             }
             Entry::Complete { session, rejected } => {
                 // A complete session needs no per-command record: memory stays flat over sessions.
@@ -477,12 +539,55 @@ impl Journal {
         self.accepted.values().cloned().collect()
     }
 
-    /// Records that command `seq` of a session is finished.
+    /// Records that command `seq` of a session is finished (with no bin counted: see
+    /// [`Journal::record_placed`]).
     pub fn record_done(&mut self, session: &str, seq: u32) -> Result<(), JournalError> {
         self.write(Entry::Done {
             session: session.to_string(),
             seq,
+            bin: None,
         })
+    }
+
+    /// Records that command `seq` of a session placed its object in `bin`: finished, and one
+    /// more object in that bin (once, however often it is recorded).
+    pub fn record_placed(&mut self, session: &str, seq: u32, bin: u32) -> Result<(), JournalError> {
+        if self.is_done(session, seq) {
+            return Ok(());
+        }
+        self.write(Entry::Done {
+            session: session.to_string(),
+            seq,
+            bin: Some(bin),
+        })
+    }
+
+    /// Records that the operator emptied `bin` (`None`: every bin) in event `event`; `false`
+    /// (nothing written) when that event was already applied.
+    pub fn record_emptied(&mut self, event: &str, bin: Option<u32>) -> Result<bool, JournalError> {
+        if self.has_emptied(event) {
+            return Ok(false);
+        }
+        self.write(Entry::Emptied {
+            id: event.to_string(),
+            bin,
+        })?;
+        Ok(true)
+    }
+
+    /// Whether emptied event `event` was applied (one of the last [`EMPTIED_EVENTS`]).
+    pub fn has_emptied(&self, event: &str) -> bool {
+        self.emptied.iter().any(|e| e == event)
+    }
+
+    /// Objects placed in `bin` since it was last emptied (or since the journal began).
+    pub fn fill(&self, bin: u32) -> u64 {
+        self.fill.get(&bin).copied().unwrap_or(0)
+    }
+
+    /// Objects placed in each bin since it was last emptied (bins with none are absent).
+    pub fn fills(&self) -> &BTreeMap<u32, u64> {
+        &self.fill
     }
 
     /// Records that command `seq` of a session was refused (by the planner, the reach check or
@@ -639,6 +744,52 @@ mod tests {
         let j = Journal::open(&path).unwrap();
         assert!(j.is_done("s1", 2));
         assert_eq!(j.done_count("s1"), 3);
+    }
+
+    #[test]
+    fn bin_fills_survive_a_restart_and_a_compaction_and_each_emptied_event_counts_once() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("arm.journal");
+        let limits = Limits {
+            keep_complete: 4,
+            compact_after_lines: 10,
+        };
+        {
+            let mut j = Journal::open_with(&path, limits).unwrap();
+            for seq in 0..3 {
+                j.record_placed("s1", seq, seq % 2).unwrap();
+            }
+            // Recorded twice (a resumed command): counted once.
+            j.record_placed("s1", 0, 0).unwrap();
+            assert_eq!((j.fill(0), j.fill(1), j.fill(2)), (2, 1, 0));
+            // An older line without its bin counts nothing.
+            j.record_done("s1", 3).unwrap();
+            assert_eq!(j.fill(0), 2);
+        }
+        let mut j = Journal::open_with(&path, limits).unwrap();
+        assert_eq!(j.fills(), &BTreeMap::from([(0, 2), (1, 1)]));
+        assert!(j.record_emptied("e1", Some(0)).unwrap());
+        assert!(!j.record_emptied("e1", Some(0)).unwrap(), "once per event");
+        assert_eq!((j.fill(0), j.fill(1)), (0, 1));
+        j.record_placed("s1", 4, 0).unwrap();
+        // Enough lines for compactions: the counts and the event ids are kept through them.
+        for i in 0..12 {
+            j.record_placed(&format!("t{i}"), 0, 1).unwrap();
+            j.record_complete(&format!("t{i}")).unwrap();
+        }
+        assert!(j.compactions() > 0);
+        drop(j);
+        let mut j = Journal::open_with(&path, limits).unwrap();
+        assert_eq!((j.fill(0), j.fill(1)), (1, 13));
+        assert!(j.is_done("s1", 4));
+        assert!(!j.record_emptied("e1", Some(0)).unwrap(), "still applied");
+        assert!(j.record_emptied("e2", None).unwrap());
+        assert!(j.fills().is_empty());
+        drop(j);
+        assert!(Journal::open_with(&path, limits)
+            .unwrap()
+            .fills()
+            .is_empty());
     }
 
     fn line_count(path: &Path) -> usize {

@@ -829,11 +829,22 @@ pub struct ArmStatus {
 /// command (which resumes after a reset or a restart): see [`ArmStatus::abandoned`].
 pub const ABANDONED_PREFIX: &str = "session failed: ";
 
+/// The start of the `detail` of a `rejected` [`ArmStatus`] whose pick was refused because its
+/// bin was full (the arm-bridge's `--bin-capacity`, counted in its journal since the operator
+/// last emptied the bin): see [`ArmStatus::bin_full`].
+pub const BIN_FULL_PREFIX: &str = "bin full: ";
+
 impl ArmStatus {
     /// Whether this status is an arm-bridge giving up its session for good (`failed`, detail
     /// starting with [`ABANDONED_PREFIX`]).
     pub fn abandoned(&self) -> bool {
         self.state == ArmState::Failed && self.detail.starts_with(ABANDONED_PREFIX)
+    }
+
+    /// Whether this status is a pick refused because its bin was full (`rejected`, detail
+    /// starting with [`BIN_FULL_PREFIX`]).
+    pub fn bin_full(&self) -> bool {
+        self.state == ArmState::Rejected && self.detail.starts_with(BIN_FULL_PREFIX)
     }
 }
 

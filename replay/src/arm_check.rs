@@ -249,6 +249,7 @@ pub(crate) fn check_session(
         .collect();
     let mut sent: BTreeMap<u32, usize> = BTreeMap::new();
     let mut rejected: BTreeMap<u32, Joints> = BTreeMap::new();
+    let mut bin_full: std::collections::BTreeSet<u32> = std::collections::BTreeSet::new();
     let mut complete = false;
     let mut inferred = 0usize;
     for (i, e) in events.iter().enumerate() {
@@ -257,6 +258,12 @@ pub(crate) fn check_session(
             Event::Status(s) if s.session == sid => {
                 match s.state {
                     ArmState::SessionComplete => complete = true,
+                    // A pick refused as its bin was full: the arm-bridge's count (its journal,
+                    // across sessions), not something the replay re-computes.
+                    ArmState::Rejected if s.bin_full() => {
+                        bin_full.insert(s.seq);
+                        rejected.entry(s.seq).or_insert(s.joints);
+                    }
                     ArmState::Rejected => {
                         rejected.entry(s.seq).or_insert(s.joints);
                     }
@@ -353,8 +360,15 @@ pub(crate) fn check_session(
         ));
     }
     // A command refused before motion is reported, not sent: the replay must refuse it too.
+    if !bin_full.is_empty() {
+        out.notes.push(format!(
+            "{} picks rejected as their bin was full (seq {}): the arm-bridge's count, not re-computed",
+            bin_full.len(),
+            list(&bin_full.iter().copied().collect::<Vec<_>>())
+        ));
+    }
     for (seq, joints) in &rejected {
-        if sent.contains_key(seq) {
+        if sent.contains_key(seq) || bin_full.contains(seq) {
             continue;
         }
         if let Some(p) = by_seq.get(seq) {
@@ -705,6 +719,39 @@ mod tests {
                 c.divergences
             );
         }
+    }
+
+    #[test]
+    fn a_pick_refused_as_its_bin_was_full_is_noted_not_a_divergence() {
+        let p = Planner::default();
+        let t = templates();
+        // Command 1 is refused before motion: a plannable pick the replay cannot refuse.
+        let refused = |detail: &str| -> Vec<Event> {
+            let mut events = Vec::new();
+            let c0 = send(&p, &t[0], p.home(), &mut events);
+            let at = end(&c0);
+            events.push(status(&c0, ArmState::Done, at));
+            if let Event::Status(mut s) = status(&t[1], ArmState::Rejected, at) {
+                s.detail = detail.into();
+                events.push(Event::Status(s));
+            }
+            let c2 = send(&p, &t[2], at, &mut events);
+            events.push(status(&c2, ArmState::Done, end(&c2)));
+            events.push(status(&t[2], ArmState::SessionComplete, end(&c2)));
+            events
+        };
+        let full = format!("{}bin 1 holds 2 objects", urs_protocol::BIN_FULL_PREFIX);
+        let c = check_session(&refused(&full), "s", &p, Some(&t), false);
+        assert!(c.divergences.is_empty(), "{:?}", c.divergences);
+        assert!(c.incomplete.is_empty(), "{:?}", c.incomplete);
+        assert!(
+            c.notes.iter().any(|n| n.contains("bin was full (seq 1)")),
+            "{:?}",
+            c.notes
+        );
+        // Any other refusal of a plannable pick still diverges.
+        let c = check_session(&refused("outside the workspace"), "s", &p, Some(&t), false);
+        assert_eq!(c.divergences.len(), 1, "{:?}", c.divergences);
     }
 
     #[test]

@@ -74,6 +74,10 @@ pub struct ArmArgs {
     /// Stop asking for a session's decision this long after its manifest, milliseconds.
     #[arg(long, default_value_t = 1_800_000)]
     pub await_give_up_ms: u64,
+    /// Objects a bin takes before it must be emptied (default: no limit): a pick into a full
+    /// bin is rejected until `urs bins empty <bin>` says it was emptied. Counted in the journal.
+    #[arg(long)]
+    pub bin_capacity: Option<u64>,
 }
 
 /// Which arm the bridge drives ([`Driver`] on the command line).
@@ -124,6 +128,7 @@ impl ArmArgs {
             await_first_ms: self.await_first_ms,
             await_max_ms: self.await_max_ms,
             await_give_up_ms: self.await_give_up_ms,
+            bin_capacity: self.bin_capacity,
         }
         .resolve()
         .context("arm-bridge options")?;
