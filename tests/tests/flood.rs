@@ -101,6 +101,10 @@
 //!     failed; its log showed two links closed by the TLS race). 100 000 per kind: `fl1` to
 //!     `fl13` executed, then `fl14` failed as `fl32` did before (worker-1's intake saturated by
 //!     the camera certificate's frames), and one more `tx-0` invalid-opcode trap in `dmesg`.
+//!   - With the router's close bounded at 600 ms (`urs_bus::close_within`, 2026-12-24, a clean
+//!     clone's build of b0cfca1): worker tokens that come and go (`URS_FLOOD_TOKENS_ALIVE=8`,
+//!     5 000 per kind), 4 runs: all passed, 1 to 7 sessions executed each, the router stopped
+//!     on SIGINT in 302-452 ms.
 #![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
 
 use std::collections::{BTreeMap, HashSet, VecDeque};
