@@ -397,15 +397,14 @@ impl Bridge {
     }
 
     /// Why a pick into `bin` is refused: the bin holds `--bin-capacity` objects since it was
-    /// last emptied (events heard meanwhile taken in first).
+    /// last emptied. Events heard meanwhile are taken in first, before every pick: a bin emptied
+    /// during a session counts from 0 from the next pick on, and no pick placed after the
+    /// emptying is wiped by an event taken in later.
     async fn bin_full(&mut self, bin: u32) -> Result<Option<String>, BridgeError> {
+        self.drain_emptied().await?;
         let Some(capacity) = self.config.bin_capacity else {
             return Ok(None);
         };
-        if self.journal.get().fill(bin) < capacity {
-            return Ok(None);
-        }
-        self.drain_emptied().await?;
         let held = self.journal.get().fill(bin);
         Ok((held >= capacity).then(|| {
             format!(
