@@ -165,7 +165,11 @@ impl Bridge {
             }
             // A full bin takes nothing more until the operator empties it: the pick is rejected
             // (final, like an out-of-reach one), the object stays where it is.
-            if let Some(why) = self.bin_full(cmd.bin).await? {
+            // Events heard meanwhile first, before every pick: a bin emptied during a session
+            // counts from 0 from the next pick on, and no pick placed after the emptying is
+            // wiped by an event taken in later.
+            self.drain_emptied().await?;
+            if let Some(why) = self.bin_full(cmd.bin) {
                 self.counters.incr(counters::BIN_FULL);
                 self.reject_before_motion(cmd, why).await?;
                 continue;
@@ -354,12 +358,10 @@ impl Bridge {
         &mut self,
         s: &urs_bus::zenoh::sample::Sample,
     ) -> Result<(), BridgeError> {
+        // Decoded against its key, which is this cell's (the subscription's): the event's cell.
         let Some(urs_protocol::Inbound::BinsEmptied(e)) = self.inbound(s) else {
             return Ok(());
         };
-        if e.cell != self.config.cell {
-            return Ok(());
-        }
         if self.journal.get().has_emptied(&e.event) {
             return Ok(()); // heard before: a re-sent put
         }
@@ -397,21 +399,16 @@ impl Bridge {
     }
 
     /// Why a pick into `bin` is refused: the bin holds `--bin-capacity` objects since it was
-    /// last emptied. Events heard meanwhile are taken in first, before every pick: a bin emptied
-    /// during a session counts from 0 from the next pick on, and no pick placed after the
-    /// emptying is wiped by an event taken in later.
-    async fn bin_full(&mut self, bin: u32) -> Result<Option<String>, BridgeError> {
-        self.drain_emptied().await?;
-        let Some(capacity) = self.config.bin_capacity else {
-            return Ok(None);
-        };
+    /// last emptied, as the journal counts them.
+    fn bin_full(&self, bin: u32) -> Option<String> {
+        let capacity = self.config.bin_capacity?;
         let held = self.journal.get().fill(bin);
-        Ok((held >= capacity).then(|| {
+        (held >= capacity).then(|| {
             format!(
                 "{}bin {bin} holds {held} objects since it was last emptied (capacity {capacity}): empty it and say so (urs bins empty {bin})",
                 urs_protocol::BIN_FULL_PREFIX
             )
-        }))
+        })
     }
 
     async fn record_rejected(

@@ -258,13 +258,12 @@ pub(crate) fn check_session(
             Event::Status(s) if s.session == sid => {
                 match s.state {
                     ArmState::SessionComplete => complete = true,
-                    // A pick refused as its bin was full: the arm-bridge's count (its journal,
-                    // across sessions), not something the replay re-computes.
-                    ArmState::Rejected if s.bin_full() => {
-                        bin_full.insert(s.seq);
-                        rejected.entry(s.seq).or_insert(s.joints);
-                    }
                     ArmState::Rejected => {
+                        // A pick refused as its bin was full: the arm-bridge's count (its
+                        // journal, across sessions), not something the replay re-computes.
+                        if s.bin_full() {
+                            bin_full.insert(s.seq);
+                        }
                         rejected.entry(s.seq).or_insert(s.joints);
                     }
                     _ => {}
