@@ -135,6 +135,10 @@ enum Command {
         /// Largest absolute difference allowed per feature value.
         #[arg(long, default_value_t = 1e-4)]
         tolerance: f32,
+        /// Fresh features kept by frame digest, so that a frame whose bytes come again (a shift
+        /// that sorts the same objects again) is embedded once; 0 embeds every frame.
+        #[arg(long, default_value_t = urs_replay::cache::DEFAULT_FRAME_CACHE)]
+        frame_cache: usize,
         /// One JSON object per recording instead of text.
         #[arg(long)]
         json: bool,
@@ -410,6 +414,7 @@ async fn main() -> anyhow::Result<()> {
             allow_incomplete,
             separately,
             tolerance,
+            frame_cache,
             json,
             model,
             model_dir,
@@ -418,6 +423,7 @@ async fn main() -> anyhow::Result<()> {
             urs_bus::init_tracing_with("warn");
             let opts = urs_replay::VerifyOptions {
                 tolerance,
+                frame_cache,
                 ..urs_replay::VerifyOptions::default()
             };
             let verify = || -> anyhow::Result<urs_replay::Outcome> {

@@ -4,6 +4,7 @@
 //! pure crates (`urs-embed`, `urs-decide`, `urs-arm`), never a node.
 
 mod arm_check;
+pub mod cache;
 pub mod configs;
 pub mod info;
 pub mod memory;

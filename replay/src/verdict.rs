@@ -22,6 +22,9 @@ pub struct SessionVerdict {
     pub session: String,
     /// Frames re-run.
     pub frames: usize,
+    /// Of those, frames whose bytes were embedded earlier in the same verification: their
+    /// recorded features were compared with those fresh ones (see `urs_replay::cache`).
+    pub frames_cached: usize,
     /// Largest feature difference seen.
     pub max_feature_diff: f32,
     /// Whether a decision was recorded and compared.
@@ -154,8 +157,13 @@ pub fn print(v: &Verdict) {
         } else {
             String::new()
         };
+        let cached = if s.frames_cached > 0 {
+            format!(", {} of them embedded earlier", s.frames_cached)
+        } else {
+            String::new()
+        };
         println!(
-            "{}: session {}: {} ({} frames re-run, max feature diff {:e}, decision {}, {} arm commands compared{replanned})",
+            "{}: session {}: {} ({} frames re-run{cached}, max feature diff {:e}, decision {}, {} arm commands compared{replanned})",
             v.path,
             s.session,
             s.outcome().label(),

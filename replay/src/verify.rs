@@ -44,6 +44,7 @@ use urs_protocol::{
 use urs_recording::RecordingError;
 
 use crate::arm_check::{self, Timeline};
+use crate::cache::{frame_key, FrameCache};
 use crate::configs::{arm_config_for, configs_from, non_default, RecordedConfigs, WORKER_ROLE};
 pub use crate::configs::{embedding_for, ConfigUsed};
 use crate::scan::{Source, Span};
@@ -57,6 +58,10 @@ pub struct VerifyOptions {
     pub tolerance: f32,
     /// Frames per inference batch.
     pub batch: usize,
+    /// Fresh features kept by the frame bytes they were made from, so that a frame seen again
+    /// (the same bytes, encoding and region) is not embedded twice (0: every frame is embedded;
+    /// see [`crate::cache`]).
+    pub frame_cache: usize,
 }
 
 impl Default for VerifyOptions {
@@ -64,6 +69,7 @@ impl Default for VerifyOptions {
         Self {
             tolerance: 1e-4,
             batch: 8,
+            frame_cache: crate::cache::DEFAULT_FRAME_CACHE,
         }
     }
 }
@@ -250,6 +256,14 @@ pub fn verify<S: Source>(
     verify_sources(&[rec as &dyn Source], embedder, opts)
 }
 
+/// What the sessions' checks carry from one to the next: the embedder, the features it made
+/// (by frame digest), and the chain of memory versions.
+struct Run<'a> {
+    embedder: &'a mut Embedder,
+    cache: FrameCache,
+    memory: crate::memory::MemoryTrack,
+}
+
 /// What every session's check shares.
 struct Context<'a> {
     local_sha: &'a str,
@@ -292,9 +306,13 @@ pub(crate) fn verify_sources(
                 .unwrap_or_default(),
         },
     };
-    let mut memory = crate::memory::MemoryTrack::new(crate::memory::recorded_new_kind_distance(
-        scans.iter().flat_map(|s| s.configs.iter()),
-    ));
+    let mut run = Run {
+        embedder,
+        cache: FrameCache::new(opts.frame_cache),
+        memory: crate::memory::MemoryTrack::new(crate::memory::recorded_new_kind_distance(
+            scans.iter().flat_map(|s| s.configs.iter()),
+        )),
+    };
     let mut verdict = Verdict {
         path: scans
             .first()
@@ -343,7 +361,7 @@ pub(crate) fn verify_sources(
             let m = m?;
             if m.is_urs() {
                 if let Ok((key, message)) = m.decode() {
-                    memory.observe(&message);
+                    run.memory.observe(&message);
                     timeline.push(&key, &message);
                     add(&mut open, m.log_time_ns, key, message);
                 }
@@ -352,7 +370,7 @@ pub(crate) fn verify_sources(
                 for sid in ended {
                     if let Some(r) = open.remove(sid) {
                         let first_command_ns = r.first_command_ns;
-                        let v = check_one(sid, r, embedder, opts, &ctx, &timeline, &mut memory)?;
+                        let v = check_one(sid, r, &mut run, opts, &ctx, &timeline)?;
                         checked.push((first_command_ns, sid.to_string(), v));
                     }
                 }
@@ -368,7 +386,7 @@ pub(crate) fn verify_sources(
     // Sessions the first pass did not see end (the file grew between the passes).
     for (sid, r) in std::mem::take(&mut open) {
         let first_command_ns = r.first_command_ns;
-        let v = check_one(&sid, r, embedder, opts, &ctx, &timeline, &mut memory)?;
+        let v = check_one(&sid, r, &mut run, opts, &ctx, &timeline)?;
         checked.push((first_command_ns, sid, v));
     }
     // Sessions in the order they reached the arm (the others after them, by id). Each command
@@ -376,7 +394,7 @@ pub(crate) fn verify_sources(
     // order.
     checked.sort_by(|a, b| (a.0.unwrap_or(u64::MAX), &a.1).cmp(&(b.0.unwrap_or(u64::MAX), &b.1)));
     verdict.sessions = checked.into_iter().map(|(_, _, v)| v).collect();
-    verdict.memory = memory.finish();
+    verdict.memory = run.memory.finish();
     Ok(verdict)
 }
 
@@ -385,12 +403,16 @@ pub(crate) fn verify_sources(
 fn check_one(
     sid: &str,
     r: Recorded,
-    embedder: &mut Embedder,
+    run: &mut Run<'_>,
     opts: &VerifyOptions,
     ctx: &Context<'_>,
     timeline: &Timeline,
-    memory: &mut crate::memory::MemoryTrack,
 ) -> Result<SessionVerdict, VerifyError> {
+    let Run {
+        embedder,
+        cache,
+        memory,
+    } = run;
     let mut v = SessionVerdict {
         session: sid.to_string(),
         ..SessionVerdict::default()
@@ -424,7 +446,37 @@ fn check_one(
                 roi: f.roi,
             })
             .collect();
-        for ((view, frame), result) in chunk.iter().zip(embedder.embed(&images)) {
+        // Frames whose bytes were embedded earlier in this verification take those features.
+        // Which were, decided before any of this chunk is embedded (two equal frames in one
+        // chunk are both embedded).
+        let keys: Vec<[u8; 32]> = images.iter().map(frame_key).collect();
+        let kept: Vec<Option<Vec<f32>>> = keys.iter().map(|k| cache.get(k).cloned()).collect();
+        let to_embed: Vec<EmbedInput<'_>> = images
+            .iter()
+            .zip(&kept)
+            .filter(|(_, kept)| kept.is_none())
+            .map(|(i, _)| *i)
+            .collect();
+        let mut embedded = embedder.embed(&to_embed).into_iter();
+        let mut results = Vec::with_capacity(images.len());
+        for (key, kept) in keys.iter().zip(kept) {
+            match kept {
+                Some(values) => {
+                    v.frames_cached += 1;
+                    results.push(Ok(values));
+                }
+                None => {
+                    let Some(result) = embedded.next() else {
+                        break;
+                    };
+                    if let Ok(values) = &result {
+                        cache.insert(*key, values);
+                    }
+                    results.push(result);
+                }
+            }
+        }
+        for ((view, frame), result) in chunk.iter().zip(results) {
             v.frames += 1;
             match (result, r.features.get(view)) {
                 (Ok(values), recorded) => {

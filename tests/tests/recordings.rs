@@ -870,3 +870,98 @@ fn verify_knows_what_a_shift_records() {
     assert_eq!(verify_cli(&[&second, &first], &[]), Some(0));
     assert_eq!(verify_cli(&[&first, &second], &["--separately"]), Some(3));
 }
+
+/// A frame whose bytes come again is embedded once (the soak re-sorts the same sample), and the
+/// features recorded for it are still compared, each against the fresh ones.
+#[test]
+fn a_repeated_frame_is_embedded_once_and_its_features_still_compared() {
+    use urs_protocol::{Features, Frame};
+    let original = workspace_root().join("recordings/single-view.mcap");
+    let Some(mut emb) = embedder_for(&Recording::open(&original).unwrap()) else {
+        return;
+    };
+    let rec = Recording::open(&original).unwrap();
+    // Object 0's message of a kind, decoded.
+    fn of_object_0<T: urs_protocol::Message>(
+        rec: &Recording,
+        schema: &str,
+        object: impl Fn(&T) -> u32,
+    ) -> T {
+        rec.messages
+            .iter()
+            .filter(|m| m.schema.as_deref() == Some(schema))
+            .map(|m| decode::<T>(&m.data).unwrap())
+            .find(|m| object(m) == 0)
+            .unwrap()
+    }
+    let first_frame: Frame = of_object_0(&rec, "urs.Frame", |f: &Frame| f.object);
+    let first_features: Features = of_object_0(&rec, "urs.Features", |f: &Features| f.object);
+    // Object 27 (in a later batch than object 0) shows object 0's image, and its features are
+    // object 0's, plus `shift` on one value.
+    let copy_with = |dst: &Path, shift: f32| {
+        let metadata = rec.metadata.get("urs").cloned().unwrap_or_default();
+        let mut sink = McapSink::create(dst, metadata).unwrap();
+        for m in &rec.messages {
+            let mut m = m.clone();
+            match m.schema.as_deref() {
+                Some("urs.Frame") => {
+                    let mut f: Frame = decode(&m.data).unwrap();
+                    if f.object == 27 {
+                        f.data = first_frame.data.clone();
+                        f.encoding = first_frame.encoding;
+                        f.roi = first_frame.roi;
+                        m.data = encode(&f).unwrap();
+                    }
+                }
+                Some("urs.Features") => {
+                    let mut f: Features = decode(&m.data).unwrap();
+                    if f.object == 27 {
+                        f.values = first_features.values.clone();
+                        f.values[3] += shift;
+                        m.data = encode(&f).unwrap();
+                    }
+                }
+                _ => {}
+            }
+            sink.write_message(&m).unwrap();
+        }
+        sink.finish().unwrap();
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let verify = |path: &Path, emb: &mut Embedder, frame_cache: usize| {
+        let opts = urs_replay::VerifyOptions {
+            frame_cache,
+            ..Default::default()
+        };
+        urs_replay::verify(&Recording::open(path).unwrap(), emb, &opts).unwrap()
+    };
+    let feature_divergences = |v: &urs_replay::Verdict| -> Vec<String> {
+        v.sessions[0]
+            .divergences
+            .iter()
+            .filter(|d| d.starts_with("features"))
+            .cloned()
+            .collect()
+    };
+
+    let same = dir.path().join("same.mcap");
+    copy_with(&same, 0.0);
+    let v = verify(&same, &mut emb, urs_replay::cache::DEFAULT_FRAME_CACHE);
+    assert_eq!((v.sessions[0].frames, v.sessions[0].frames_cached), (28, 1));
+    assert!(feature_divergences(&v).is_empty(), "{:?}", v.sessions);
+    assert_eq!(v.sessions[0].max_feature_diff, 0.0);
+
+    let shifted = dir.path().join("shifted.mcap");
+    copy_with(&shifted, 0.01);
+    for cache in [urs_replay::cache::DEFAULT_FRAME_CACHE, 0] {
+        let v = verify(&shifted, &mut emb, cache);
+        assert_eq!(v.sessions[0].frames_cached, usize::from(cache > 0));
+        assert_eq!(
+            feature_divergences(&v).len(),
+            1,
+            "cache {cache}: {:?}",
+            v.sessions
+        );
+        assert!(feature_divergences(&v)[0].starts_with("features 27/0: max abs difference"));
+    }
+}
