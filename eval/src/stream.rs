@@ -67,6 +67,12 @@ pub enum StreamMethod {
     /// Constrained, with the threshold `t (1 + a e)`, `e` the fraction of empty bins
     /// (`--stream-param` a, default 0.2).
     Kprior,
+    /// Everything remembered (one vector per object) and the session's objects clustered together,
+    /// with no anchors (the threshold cut, at most k clusters); each cluster goes to the bin most
+    /// of its remembered items are in, a cluster with none to an empty bin (else the nearest
+    /// bin). `--stream-param` 1: a cluster whose majority bin is another, larger cluster's also
+    /// takes an empty bin (a past merge repaired for what comes next).
+    Recluster,
 }
 
 /// Settings of the stream study.
@@ -421,6 +427,7 @@ fn with_memory(
                 })
                 .collect()
         }
+        StreamMethod::Recluster => recluster(objects, memory, k, &ccfg, cfg.param.unwrap_or(0.0)),
         StreamMethod::Fused => {
             let means: Vec<Vec<f32>> = objects.iter().map(|v| centroid(v)).collect();
             let one: Vec<Vec<&[f32]>> = means.iter().map(|m| vec![m.as_slice()]).collect();
@@ -504,6 +511,91 @@ fn with_memory(
             Ok(labels.iter().map(|&l| to_bin[l]).collect())
         }
     }
+}
+
+/// See [`StreamMethod::Recluster`].
+fn recluster(
+    objects: &Views<'_>,
+    memory: &BinMemory,
+    k: usize,
+    ccfg: &ConstrainedConfig,
+    repair: f64,
+) -> Result<Vec<usize>, EvalError> {
+    let mut all: Vec<Vec<&[f32]>> = Vec::new();
+    let mut owner = Vec::new();
+    for (b, bin) in memory.bins.iter().enumerate() {
+        for item in &bin.items {
+            all.push(vec![item.values.as_slice()]);
+            owner.push(b);
+        }
+    }
+    let m = all.len();
+    all.extend(objects.iter().cloned());
+    let r = assign_to_bins(&all, &[], k, ccfg)?;
+    let clusters = r.bins.iter().max().map_or(0, |c| c + 1);
+    let mut votes = vec![vec![0usize; k]; clusters];
+    for (i, &b) in owner.iter().enumerate() {
+        votes[r.bins[i]][b] += 1;
+    }
+    let mut to_bin: Vec<Option<usize>> = votes
+        .iter()
+        .map(|v| {
+            let (b, n) = v
+                .iter()
+                .enumerate()
+                .max_by(|x, y| x.1.cmp(y.1).then(y.0.cmp(&x.0)))?;
+            (*n > 0).then_some(b)
+        })
+        .collect();
+    let mut empty: std::collections::VecDeque<usize> = (0..k)
+        .filter(|&b| memory.bins[b].items.is_empty())
+        .collect();
+    let has_new = |c: usize| r.bins[m..].contains(&c);
+    if repair > 0.0 {
+        // A bin claimed by several clusters stays with the one with most items in it.
+        for c in 0..clusters {
+            let Some(b) = to_bin[c] else { continue };
+            let stronger =
+                (0..clusters).any(|o| o != c && to_bin[o] == Some(b) && votes[o][b] > votes[c][b]);
+            if stronger && has_new(c) {
+                if let Some(e) = empty.pop_front() {
+                    to_bin[c] = Some(e);
+                }
+            }
+        }
+    }
+    // Then the bins no cluster claims (what they hold is of a kind another bin holds more of),
+    // fewest items first.
+    let mut unclaimed: Vec<usize> = (0..k)
+        .filter(|&b| !memory.bins[b].items.is_empty() && !to_bin.contains(&Some(b)))
+        .collect();
+    unclaimed.sort_by_key(|&b| (memory.bins[b].items.len(), b));
+    empty.extend(unclaimed);
+    let cents: Vec<Option<Vec<f32>>> = memory.bins.iter().map(|b| b.centroid()).collect();
+    for c in 0..clusters {
+        if to_bin[c].is_some() || !has_new(c) {
+            continue;
+        }
+        to_bin[c] = empty.pop_front().or_else(|| {
+            let vs: Vec<&[f32]> = all[m..]
+                .iter()
+                .zip(&r.bins[m..])
+                .filter(|(_, &l)| l == c)
+                .flat_map(|(v, _)| v.iter().copied())
+                .collect();
+            let mean = centroid(&vs);
+            cents
+                .iter()
+                .enumerate()
+                .filter_map(|(b, bc)| bc.as_ref().map(|bc| (dist(&mean, bc), b)))
+                .min_by(|x, y| x.0.total_cmp(&y.0))
+                .map(|(_, b)| b)
+        });
+    }
+    r.bins[m..]
+        .iter()
+        .map(|&c| to_bin[c].ok_or_else(|| EvalError::Config(format!("no bin for cluster {c}"))))
+        .collect()
 }
 
 /// One shuffle: (final NMI, final purity, mean session NMI, memory-off final NMI, sessions).
