@@ -572,11 +572,11 @@ fn recluster(
     unclaimed.sort_by_key(|&b| (memory.bins[b].items.len(), b));
     empty.extend(unclaimed);
     let cents: Vec<Option<Vec<f32>>> = memory.bins.iter().map(|b| b.centroid()).collect();
-    for c in 0..clusters {
-        if to_bin[c].is_some() || !has_new(c) {
+    for (c, bin) in to_bin.iter_mut().enumerate() {
+        if bin.is_some() || !has_new(c) {
             continue;
         }
-        to_bin[c] = empty.pop_front().or_else(|| {
+        *bin = empty.pop_front().or_else(|| {
             let vs: Vec<&[f32]> = all[m..]
                 .iter()
                 .zip(&r.bins[m..])
