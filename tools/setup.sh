@@ -8,6 +8,8 @@
 #     each model variant, models/efficientnet_<variant>_int8.{onnx,json} (tools/quantize.py:
 #     static QDQ with ONNX Runtime's own tools, calibrated on scikit-image's bundled pictures);
 #     measured in docs/speed.md, not the pipeline's default;
+#   - where npm is, tools/foxglove/node_modules (Foxglove's @mcap/core, @mcap/support and
+#     @foxglove/ws-protocol, pinned by tools/foxglove/package-lock.json) for check.mjs;
 #   - only with `--gige` (or URS_SETUP_GIGE=1): libaravis-dev and Aravis's fake GigE Vision camera
 #     (tools/aravis.sh: Debian's apt, needs root or sudo), for `cargo build --features gige` and
 #     the camera tests. The default build has no driver that needs a system library.
@@ -63,6 +65,14 @@ gige() {
 venv() {
   if [ -x .venv/bin/python ]; then STEP_NOTE="  (in place)"; return 0; fi
   "$PY" -m venv .venv
+}
+
+# Foxglove's own libraries for tools/foxglove/check.mjs (npm registry, pinned by its lock file).
+foxglove_libs() {
+  local stamp=tools/foxglove/node_modules/.urs-lock
+  if cmp -s tools/foxglove/package-lock.json "$stamp" 2>/dev/null; then STEP_NOTE="  (in place)"; return 0; fi
+  npm ci --prefix tools/foxglove --no-audit --no-fund --loglevel=error >/dev/null
+  cp tools/foxglove/package-lock.json "$stamp"
 }
 
 requirements() {
@@ -144,5 +154,10 @@ if [ "$INT8" = 1 ]; then
   done
 fi
 step "ONNX Runtime library" ort_lib
+if command -v npm >/dev/null 2>&1; then
+  step "Foxglove's libraries (tools/foxglove, npm)" foxglove_libs
+else
+  echo "setup: npm not found: the Foxglove library checks of tests/tests/viewers.rs will be skipped"
+fi
 if [ "${URS_GPU:-0}" = 1 ]; then step "GPU ONNX Runtime + CUDA/cuDNN (tools/gpu_runtime.sh)" tools/gpu_runtime.sh; fi
 awk -v a="$SETUP_T0" -v b="$(now)" 'BEGIN { printf "setup: %-44s %6.1f s\n", "total", b - a }'

@@ -350,6 +350,53 @@ fn python() -> Option<PathBuf> {
     None
 }
 
+/// `node tools/foxglove/check.mjs` (Foxglove's own libraries: @mcap/core, @mcap/support,
+/// @foxglove/ws-protocol; `tools/setup.sh` installs them where npm is), or `None` (skipped, or a
+/// panic when the setup is required) without them.
+fn foxglove_check() -> Option<Command> {
+    let dir = workspace_root().join("tools/foxglove");
+    let node = Command::new("node")
+        .arg("--version")
+        .stdout(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if node && dir.join("node_modules/@mcap/core").is_dir() {
+        let mut c = Command::new("node");
+        c.arg(dir.join("check.mjs"));
+        return Some(c);
+    }
+    let msg = "Foxglove's libraries are not installed (node and tools/foxglove/node_modules): run tools/setup.sh";
+    if std::env::var_os("URS_REQUIRE_MODEL").is_some() {
+        panic!("{msg}");
+    }
+    eprintln!("skipped: {msg}");
+    None
+}
+
+/// What check.mjs printed: per topic, and its summary (last), having exited 0.
+fn foxglove_report(out: &std::process::Output) -> (Vec<serde_json::Value>, serde_json::Value) {
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "check.mjs failed: {text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let mut lines: Vec<serde_json::Value> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let summary = lines.pop().unwrap();
+    (lines, summary)
+}
+
+/// The topic `name`'s line of a check.mjs report.
+fn foxglove_topic<'a>(topics: &'a [serde_json::Value], name: &str) -> &'a serde_json::Value {
+    topics
+        .iter()
+        .find(|t| t["topic"] == name)
+        .unwrap_or_else(|| panic!("no {name} in {topics:#?}"))
+}
+
 fn check_recording(py: &Path, file: &Path) -> serde_json::Value {
     let out = Command::new(py)
         .arg(workspace_root().join("tools/check_recording.py"))
@@ -445,6 +492,64 @@ async fn python_decodes_every_channel_of_a_recorders_file_from_its_schemas() {
             topics.contains(&format!("/urs/{cell}/{t}").as_str()),
             "{t}: {topics:?}"
         );
+    }
+
+    // The same file read by Foxglove's own libraries, as the app opens it.
+    let Some(mut node) = foxglove_check() else {
+        return;
+    };
+    let out = node.arg("file").arg(&written[0]).output().unwrap();
+    let (topics, summary) = foxglove_report(&out);
+    assert_eq!(summary["failed"], 0, "{topics:#?}");
+    assert_eq!(summary["images_decoded"], OBJECTS, "{topics:#?}");
+    for (t, schema) in [
+        ("scene", "foxglove.SceneUpdate"),
+        ("tf", "foxglove.FrameTransform"),
+        ("log", "foxglove.Log"),
+        ("decision", "urs.json.Decision"),
+    ] {
+        let line = foxglove_topic(&topics, &format!("/urs/{cell}/{t}"));
+        assert_eq!(line["schema"], schema);
+        assert!(line["decoded"].as_u64().unwrap() > 0, "{line}");
+    }
+}
+
+/// Foxglove's own WebSocket client (@foxglove/ws-protocol, through tools/foxglove/check.mjs)
+/// subscribes to every topic `urs view` advertises and decodes what comes, as the app does.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn foxgloves_own_client_reads_the_live_view() {
+    let Some(mut node) = foxglove_check() else {
+        return;
+    };
+    let cell = "fgview";
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("view.log");
+    let (port, hub) = router_hub().await;
+    let (_view, ws_port) = start_view(port, cell, &log);
+    let client = node
+        .args(["live", &format!("ws://127.0.0.1:{ws_port}"), "8"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Connected and subscribed (the view advertises every topic from the start).
+    tokio::time::sleep(Duration::from_millis(2500)).await;
+    publish_session(&hub, cell, "fg1").await;
+    let out = tokio::task::spawn_blocking(move || client.wait_with_output())
+        .await
+        .unwrap()
+        .unwrap();
+    let (topics, summary) = foxglove_report(&out);
+    assert_eq!(summary["failed"], 0, "{topics:#?}");
+    assert_eq!(
+        summary["images_decoded"],
+        OBJECTS,
+        "{topics:#?}\n{}",
+        log_text(&log)
+    );
+    for t in ["scene", "tf", "log", "decision", "arm_status"] {
+        let line = foxglove_topic(&topics, &format!("/urs/{cell}/{t}"));
+        assert!(line["decoded"].as_u64().unwrap() > 0, "{line}");
     }
 }
 
