@@ -550,5 +550,6 @@ fn is_progress_counter(name: &str) -> bool {
             | "sessions_completed"
             | "frames_sent"
             | "messages_recorded"
+            | "manifests_heard"
     )
 }

@@ -13,13 +13,14 @@
 //! [`crate::counters::DAMAGED_SHED`]) and logged (the first time, then every 1000th): camera-edge
 //! dispatches a frame again when its acknowledgement does not come.
 
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
-use std::sync::Arc;
+use std::collections::{HashMap, HashSet, VecDeque};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, Notify};
 use tracing::warn;
 use urs_bus::Counters;
-use urs_protocol::{decode_keyed, Frame, Inbound, InboundError, Key};
+use urs_protocol::{decode_keyed, Frame, Inbound, InboundError, Key, SessionManifest};
 
 use crate::counters;
 
@@ -42,78 +43,220 @@ pub(crate) struct Damaged {
     pub(crate) failed_data: Option<Vec<u8>>,
 }
 
-/// The frame queue's sender side, with its byte accounting.
+/// How a frame stands against the manifests the worker has heard (see [`Manifests`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Standing {
+    /// A view of a session whose manifest the worker holds: served first, never shed for an
+    /// unknown one.
+    Known,
+    /// A session whose manifest the worker has not heard (it started after it, or the manifest
+    /// is still on its way): served when no known frame waits, and the first shed.
+    Unknown,
+    /// A view the session's manifest does not have: never queued.
+    NotInManifest,
+}
+
+/// The views of the sessions whose manifests the worker heard, the last [`MAX_MANIFESTS`]
+/// sessions (the first manifest of a session is the one kept, as every node keeps it).
+#[derive(Clone, Default)]
+pub(crate) struct Manifests {
+    inner: Arc<Mutex<ManifestTable>>,
+}
+
+/// Sessions whose manifests a worker keeps.
+pub(crate) const MAX_MANIFESTS: usize = 1024;
+
+#[derive(Default)]
+struct ManifestTable {
+    /// Per session: views per object id.
+    views: HashMap<String, HashMap<u32, u32>>,
+    order: VecDeque<String>,
+}
+
+impl Manifests {
+    /// Keeps a manifest's views (a second manifest of a session changes nothing).
+    pub(crate) fn insert(&self, manifest: &SessionManifest) {
+        let Ok(mut t) = self.inner.lock() else { return };
+        if t.views.contains_key(&manifest.session) {
+            return;
+        }
+        while t.order.len() >= MAX_MANIFESTS {
+            match t.order.pop_front() {
+                Some(old) => {
+                    t.views.remove(&old);
+                }
+                None => break,
+            }
+        }
+        let views = manifest.objects.iter().map(|o| (o.id, o.views)).collect();
+        t.views.insert(manifest.session.clone(), views);
+        t.order.push_back(manifest.session.clone());
+    }
+
+    /// How `frame` stands against the manifests heard.
+    pub(crate) fn standing(&self, frame: &Frame) -> Standing {
+        let Ok(t) = self.inner.lock() else {
+            return Standing::Unknown;
+        };
+        match t.views.get(&frame.session) {
+            None => Standing::Unknown,
+            Some(objects) if objects.get(&frame.object).is_some_and(|v| frame.view < *v) => {
+                Standing::Known
+            }
+            Some(_) => Standing::NotInManifest,
+        }
+    }
+}
+
+/// The frames waiting for the network: known sessions' first, then unknown ones', each in
+/// arrival order; one per frame key (a copy sent again while one waits adds nothing).
+#[derive(Default)]
+struct Waiting {
+    known: VecDeque<Job>,
+    unknown: VecDeque<Job>,
+    keys: HashSet<String>,
+    bytes: usize,
+}
+
+impl Waiting {
+    fn len(&self) -> usize {
+        self.known.len() + self.unknown.len()
+    }
+
+    fn pop(&mut self) -> Option<Job> {
+        let job = self
+            .known
+            .pop_front()
+            .or_else(|| self.unknown.pop_front())?;
+        self.forget(&job);
+        Some(job)
+    }
+
+    fn forget(&mut self, job: &Job) {
+        self.keys.remove(&job.key.to_string());
+        self.bytes -= job.bytes;
+    }
+}
+
+/// The frame queue's sender side: bounded in count and bytes, known sessions' frames first.
 #[derive(Clone)]
 pub(crate) struct FrameQueue {
-    tx: mpsc::Sender<Job>,
-    bytes: Arc<AtomicUsize>,
+    waiting: Arc<Mutex<Waiting>>,
+    ready: Arc<Notify>,
+    max_frames: usize,
     max_bytes: usize,
+    manifests: Manifests,
     shed: Arc<AtomicU64>,
     counters: Counters,
 }
 
 impl FrameQueue {
-    /// A frame queue of at most `max_frames` frames and `max_bytes` bytes, and its receiver.
+    /// A frame queue of at most `max_frames` frames and `max_bytes` bytes, ranking frames by
+    /// `manifests`, and its receiver.
     pub(crate) fn new(
         max_frames: usize,
         max_bytes: usize,
+        manifests: Manifests,
         counters: Counters,
     ) -> (Self, FrameReceiver) {
-        let (tx, rx) = mpsc::channel(max_frames.max(1));
-        let bytes = Arc::new(AtomicUsize::new(0));
+        let waiting = Arc::new(Mutex::new(Waiting::default()));
+        let ready = Arc::new(Notify::new());
         (
             FrameQueue {
-                tx,
-                bytes: bytes.clone(),
+                waiting: waiting.clone(),
+                ready: ready.clone(),
+                max_frames: max_frames.max(1),
                 max_bytes,
+                manifests,
                 shed: Arc::new(AtomicU64::new(0)),
                 counters,
             },
-            FrameReceiver { rx, bytes },
+            FrameReceiver { waiting, ready },
         )
     }
 
-    /// Queues a frame, or sheds it (counted, logged) when the queue is full in count or bytes.
+    /// Queues a frame. When the queue is full (in count or bytes) a known session's frame takes
+    /// the place of the newest unknown ones; otherwise the frame is shed. Every frame left out
+    /// is counted and logged (the first time, then every 1000th).
     pub(crate) fn offer(&self, job: Job) {
-        let size = job.bytes;
-        let before = self.bytes.fetch_add(size, Ordering::AcqRel);
-        let over = before + size > self.max_bytes && before > 0;
+        let standing = self.manifests.standing(&job.frame);
         let key = job.key.to_string();
-        if over || self.tx.try_send(job).is_err() {
-            self.bytes.fetch_sub(size, Ordering::AcqRel);
-            self.counters.incr(counters::FRAMES_SHED);
-            let n = self.shed.fetch_add(1, Ordering::Relaxed);
-            if n.is_multiple_of(1000) {
-                warn!(
-                    shed = n + 1,
-                    queued_bytes = before,
-                    max_bytes = self.max_bytes,
-                    "frame queue full: shedding {key} (camera-edge sends it again)"
-                );
+        if standing == Standing::NotInManifest {
+            self.counters.incr(counters::NOT_IN_MANIFEST);
+            self.log_shed(&key, "a view its session's manifest does not have");
+            return;
+        }
+        let Ok(mut w) = self.waiting.lock() else {
+            return;
+        };
+        if w.keys.contains(&key) {
+            self.counters.incr(counters::DUPLICATE);
+            return;
+        }
+        let full = |w: &Waiting| {
+            w.len() >= self.max_frames || (w.len() > 0 && w.bytes + job.bytes > self.max_bytes)
+        };
+        while full(&w) {
+            if standing == Standing::Known {
+                if let Some(old) = w.unknown.pop_back() {
+                    w.forget(&old);
+                    self.counters.incr(counters::FRAMES_SHED);
+                    self.log_shed(
+                        &old.key.to_string(),
+                        "frame queue full, for a known session's frame",
+                    );
+                    continue;
+                }
             }
+            drop(w);
+            self.counters.incr(counters::FRAMES_SHED);
+            self.log_shed(&key, "frame queue full");
+            return;
+        }
+        w.bytes += job.bytes;
+        w.keys.insert(key);
+        match standing {
+            Standing::Known => w.known.push_back(job),
+            _ => w.unknown.push_back(job),
+        }
+        drop(w);
+        self.ready.notify_one();
+    }
+
+    fn log_shed(&self, key: &str, why: &str) {
+        let n = self.shed.fetch_add(1, Ordering::Relaxed);
+        if n.is_multiple_of(1000) {
+            warn!(
+                left_out = n + 1,
+                max_frames = self.max_frames,
+                max_bytes = self.max_bytes,
+                "shedding {key}: {why} (camera-edge sends a frame again when no answer comes)"
+            );
         }
     }
 }
 
-/// The frame queue's receiver side.
+/// The frame queue's receiver side (one receiver).
 pub(crate) struct FrameReceiver {
-    rx: mpsc::Receiver<Job>,
-    bytes: Arc<AtomicUsize>,
+    waiting: Arc<Mutex<Waiting>>,
+    ready: Arc<Notify>,
 }
 
 impl FrameReceiver {
-    /// The next frame (`None` once every sender is gone).
-    pub(crate) async fn recv(&mut self) -> Option<Job> {
-        let job = self.rx.recv().await?;
-        self.bytes.fetch_sub(job.bytes, Ordering::AcqRel);
-        Some(job)
+    /// The next frame: a known session's first.
+    pub(crate) async fn recv(&mut self) -> Job {
+        loop {
+            if let Some(job) = self.try_recv() {
+                return job;
+            }
+            // A notification sent while nothing waited is kept for this call.
+            self.ready.notified().await;
+        }
     }
 
     /// A frame already waiting, if any.
     pub(crate) fn try_recv(&mut self) -> Option<Job> {
-        let job = self.rx.try_recv().ok()?;
-        self.bytes.fetch_sub(job.bytes, Ordering::AcqRel);
-        Some(job)
+        self.waiting.lock().ok()?.pop()
     }
 }
 
@@ -195,4 +338,156 @@ pub(crate) fn on_sample(
         reason: urs_protocol::limits::clip_text(reason),
         failed_data: None,
     });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use urs_protocol::{ClusteringSpec, ImageEncoding, ObjectSpec, Pose};
+
+    fn manifest(session: &str, objects: u32, views: u32) -> SessionManifest {
+        let object = |id| ObjectSpec {
+            label: None,
+            pose: Pose::default(),
+            views,
+            id,
+        };
+        SessionManifest {
+            objects: (0..objects).map(object).collect(),
+            clustering: ClusteringSpec::default(),
+            session: session.into(),
+            cell: "c".into(),
+            source: "test".into(),
+            created_ns: 1,
+            seed: 0,
+            bins: 2,
+        }
+    }
+
+    fn job(session: &str, object: u32, view: u32, bytes: usize) -> Job {
+        Job {
+            key: Key::Frame {
+                cell: "c".into(),
+                session: session.into(),
+                worker: "w1".into(),
+                object,
+                view,
+            },
+            frame: Frame {
+                session: session.into(),
+                object,
+                view,
+                capture_ns: 1,
+                encoding: ImageEncoding::Jpeg,
+                width: 1,
+                height: 1,
+                data: vec![0; bytes],
+                roi: None,
+            },
+            refetched: false,
+            bytes,
+        }
+    }
+
+    fn order(rx: &mut FrameReceiver) -> Vec<(String, u32, u32)> {
+        std::iter::from_fn(|| rx.try_recv())
+            .map(|j| (j.frame.session, j.frame.object, j.frame.view))
+            .collect()
+    }
+
+    fn queue(frames: usize, bytes: usize) -> (FrameQueue, FrameReceiver, Manifests, Counters) {
+        let (manifests, counters) = (Manifests::default(), Counters::default());
+        let (q, rx) = FrameQueue::new(frames, bytes, manifests.clone(), counters.clone());
+        (q, rx, manifests, counters)
+    }
+
+    #[test]
+    fn a_known_sessions_frame_takes_the_place_of_the_newest_unknown_one() {
+        let (q, mut rx, manifests, counters) = queue(3, 1 << 20);
+        manifests.insert(&manifest("real", 2, 2));
+        q.offer(job("u1", 0, 0, 10));
+        q.offer(job("u2", 0, 0, 10));
+        q.offer(job("u3", 0, 0, 10));
+        q.offer(job("real", 1, 1, 10));
+        q.offer(job("real", 0, 0, 10));
+        // Full of known frames: an unknown one is shed on arrival.
+        q.offer(job("real", 0, 1, 10));
+        q.offer(job("u4", 0, 0, 10));
+        assert_eq!(counters.get(counters::FRAMES_SHED), 4);
+        assert_eq!(
+            order(&mut rx),
+            [("real", 1, 1), ("real", 0, 0), ("real", 0, 1)].map(|(s, o, v)| (s.to_string(), o, v))
+        );
+        // Served known first, then unknown in arrival order.
+        q.offer(job("u5", 0, 0, 10));
+        q.offer(job("real", 1, 0, 10));
+        assert_eq!(
+            order(&mut rx),
+            [("real", 1, 0), ("u5", 0, 0)].map(|(s, o, v)| (s.to_string(), o, v))
+        );
+    }
+
+    #[test]
+    fn views_the_manifest_lacks_and_copies_of_a_waiting_frame_are_left_out() {
+        let (q, mut rx, manifests, counters) = queue(8, 1 << 20);
+        manifests.insert(&manifest("real", 2, 2));
+        // A second manifest of the session changes nothing.
+        manifests.insert(&manifest("real", 9, 9));
+        q.offer(job("real", 2, 0, 10));
+        q.offer(job("real", 0, 2, 10));
+        q.offer(job("real", 5, 5, 10));
+        assert_eq!(counters.get(counters::NOT_IN_MANIFEST), 3);
+        q.offer(job("real", 0, 0, 10));
+        q.offer(job("real", 0, 0, 10));
+        assert_eq!(counters.get(counters::DUPLICATE), 1);
+        assert_eq!(order(&mut rx).len(), 1);
+        // Once served, the same key is taken again (camera-edge's re-dispatch).
+        q.offer(job("real", 0, 0, 10));
+        assert_eq!(order(&mut rx).len(), 1);
+    }
+
+    #[test]
+    fn the_byte_bound_holds_and_a_known_frame_makes_room_in_bytes() {
+        let (q, mut rx, manifests, counters) = queue(100, 100);
+        manifests.insert(&manifest("real", 4, 1));
+        q.offer(job("u1", 0, 0, 40));
+        q.offer(job("u2", 0, 0, 40));
+        q.offer(job("u3", 0, 0, 40));
+        assert_eq!(counters.get(counters::FRAMES_SHED), 1, "over 100 bytes");
+        q.offer(job("real", 0, 0, 60));
+        assert_eq!(counters.get(counters::FRAMES_SHED), 2);
+        assert_eq!(
+            order(&mut rx),
+            [("real", 0, 0), ("u1", 0, 0)].map(|(s, o, v)| (s.to_string(), o, v))
+        );
+        // An oversized frame alone is taken (the byte bound counts what waits).
+        q.offer(job("real", 1, 0, 500));
+        assert_eq!(order(&mut rx).len(), 1);
+    }
+
+    #[test]
+    fn the_manifests_kept_are_bounded() {
+        let m = Manifests::default();
+        for i in 0..MAX_MANIFESTS + 10 {
+            m.insert(&manifest(&format!("s{i}"), 1, 1));
+        }
+        let first = job("s0", 0, 0, 1);
+        let last = job(&format!("s{}", MAX_MANIFESTS + 9), 0, 0, 1);
+        assert_eq!(m.standing(&first.frame), Standing::Unknown);
+        assert_eq!(m.standing(&last.frame), Standing::Known);
+        assert_eq!(m.inner.lock().unwrap().views.len(), MAX_MANIFESTS);
+    }
+
+    #[tokio::test]
+    async fn recv_waits_for_a_frame() {
+        let (q, mut rx, _, _) = queue(4, 1 << 20);
+        let waiter = tokio::spawn(async move { rx.recv().await.frame.session });
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+        q.offer(job("u1", 0, 0, 1));
+        let got = tokio::time::timeout(std::time::Duration::from_secs(2), waiter)
+            .await
+            .unwrap()
+            .unwrap();
+        assert_eq!(got, "u1");
+    }
 }

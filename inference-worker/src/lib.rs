@@ -26,12 +26,12 @@ use urs_bus::zenoh::Session;
 use urs_bus::{BusError, Clock, Counters, Shutdown};
 use urs_embed::{Backend, EmbedError, EmbedInput};
 use urs_protocol::keys::select;
-use urs_protocol::{Features, Key};
+use urs_protocol::{Features, Inbound, Key};
 
 pub use config::{EffectiveConfig, WorkerConfig};
 pub use refetch::{REFETCH_BURST, REFETCH_PER_SEC};
 
-use intake::{Damaged, DamagedQueue, FrameQueue};
+use intake::{Damaged, DamagedQueue, FrameQueue, Manifests};
 use outbox::Outbox;
 
 /// The role this node announces its configuration under.
@@ -72,6 +72,12 @@ pub mod counters {
     pub const REFETCHED: &str = "frames_refetched";
     /// Frames shed because the frame queue was full (in count or bytes).
     pub const FRAMES_SHED: &str = "frames_shed";
+    /// Frames of a view their session's manifest does not have: never queued.
+    pub const NOT_IN_MANIFEST: &str = "frames_not_in_manifest";
+    /// Frames whose key already waited in the queue: the copy adds nothing.
+    pub const DUPLICATE: &str = "frames_duplicate";
+    /// Manifests heard (each session's first is kept, to rank its frames).
+    pub const MANIFESTS: &str = "manifests_heard";
     /// Damaged frames shed because the re-fetch task's queue was full.
     pub const DAMAGED_SHED: &str = "damaged_frames_shed";
     /// Damaged frames not asked for again: their session was over its re-fetch rate.
@@ -111,8 +117,33 @@ pub async fn run(
         &counters,
     )
     .await?;
-    let (frames, mut queue) =
-        FrameQueue::new(config.queue_frames, config.queue_bytes, counters.clone());
+    // The manifests heard rank the frames: a known session's views first, views no manifest
+    // has never (see `intake`). Subscribed before the frames, so a session's manifest is heard
+    // before its frames.
+    let manifests = Manifests::default();
+    let manifests_key = select::manifests(&config.cell);
+    let _manifest_subscriber = {
+        let (manifests, counters) = (manifests.clone(), counters.clone());
+        session
+            .declare_subscriber(&manifests_key)
+            .callback(move |sample| {
+                if let Ok((_, Inbound::Manifest(m))) = urs_protocol::decode_keyed(
+                    sample.key_expr().as_str(),
+                    &sample.payload().to_bytes(),
+                ) {
+                    counters.incr(counters::MANIFESTS);
+                    manifests.insert(&m);
+                }
+            })
+            .await
+            .map_err(BusError::zenoh("subscribe", manifests_key.clone()))?
+    };
+    let (frames, mut queue) = FrameQueue::new(
+        config.queue_frames,
+        config.queue_bytes,
+        manifests,
+        counters.clone(),
+    );
     let (damaged, damaged_rx) = DamagedQueue::new(MAX_DAMAGED_QUEUED, counters.clone());
     let frames_key = select::frames_for_worker(&config.cell, &worker);
     let subscriber = {
@@ -163,10 +194,7 @@ pub async fn run(
     'frames: loop {
         let first = tokio::select! {
             _ = shutdown.wait() => break,
-            j = queue.recv() => match j {
-                Some(j) => j,
-                None => break,
-            },
+            j = queue.recv() => j,
         };
         let mut jobs = vec![first];
         while jobs.len() < batch {

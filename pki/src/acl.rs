@@ -177,11 +177,25 @@ const CAMERA: &[Template] = &[
 
 const OWN_FRAMES: &[&str] = &["urs/{c}/session/*/frame/{id}/*/*"];
 
-/// An inference worker: takes the frames addressed to it, asks camera-edge again for one that
-/// arrived damaged, publishes features and rejections, announces itself with its token.
+/// An inference worker: takes the frames addressed to it and hears the cell's manifests, asks
+/// camera-edge again for a frame that arrived damaged, publishes features and rejections,
+/// announces itself with its token.
 const WORKER: &[Template] = &[
     t("frames", IN, &["declare_subscriber"], OWN_FRAMES),
     t("frames-receive", OUT, &["put"], OWN_FRAMES),
+    // The manifests rank its frames: a known session's first, views no manifest has never.
+    t(
+        "manifests",
+        IN,
+        &["declare_subscriber"],
+        &["urs/{c}/session/*/manifest"],
+    ),
+    t(
+        "manifests-receive",
+        OUT,
+        &["put"],
+        &["urs/{c}/session/*/manifest"],
+    ),
     t("refetch", IN, &["query"], OWN_FRAMES),
     t("refetch-replies", OUT, &["reply"], OWN_FRAMES),
     t(

@@ -2,7 +2,8 @@
 //! node's part): one builder per type, so every suite writes the same manifest and decision.
 
 use urs_protocol::{
-    Assignment, ClusteringSpec, Decision, Method, ObjectSpec, Pose, SessionManifest,
+    Assignment, ClusteringSpec, Decision, Frame, ImageEncoding, Method, ObjectSpec, Pose,
+    SessionManifest,
 };
 
 /// A pose on the table (z 0, yaw 0).
@@ -12,6 +13,21 @@ pub fn table_pose(x: f64, y: f64) -> Pose {
         y_m: y,
         z_m: 0.0,
         yaw_rad: 0.0,
+    }
+}
+
+/// A frame of `session`'s `object`/`view` holding the 8x8 PNG `png` whole, captured at 1 ns.
+pub fn png_frame(session: &str, object: u32, view: u32, png: &[u8]) -> Frame {
+    Frame {
+        session: session.into(),
+        object,
+        view,
+        capture_ns: 1,
+        encoding: ImageEncoding::Png,
+        width: 8,
+        height: 8,
+        data: png.to_vec(),
+        roi: None,
     }
 }
 

@@ -118,8 +118,8 @@ use urs_bus::zenoh::Session;
 use urs_pki::Role;
 use urs_protocol::{
     encode, ArmCommand, ArmState, ArmStatus, Assignment, ClusteringSpec, Decision, EStop,
-    ErrorCode, Features, Frame, FrameRejected, ImageEncoding, Inbound, Key, Message, MessageKind,
-    Method, NodeConfig, ObjectSpec, Pose, SessionError, SessionManifest, ViewRequest,
+    ErrorCode, Features, Frame, FrameRejected, Inbound, Key, Message, MessageKind, Method,
+    NodeConfig, ObjectSpec, Pose, SessionError, SessionManifest, ViewRequest,
 };
 use urs_tests::attack_cell::{vm_hwm_kib, AttackCell, CELL};
 
@@ -302,17 +302,7 @@ fn manifest(session: &str) -> SessionManifest {
 }
 
 fn frame(ctx: &Ctx, session: &str, object: u32, view: u32) -> Frame {
-    Frame {
-        session: session.into(),
-        object,
-        view,
-        capture_ns: 1,
-        encoding: ImageEncoding::Png,
-        width: 8,
-        height: 8,
-        data: ctx.png.to_vec(),
-        roi: None,
-    }
+    urs_tests::messages::png_frame(session, object, view, &ctx.png)
 }
 
 fn features(session: &str, object: u32, view: u32) -> Features {

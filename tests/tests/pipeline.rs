@@ -161,6 +161,7 @@ async fn multi_view_sample_is_sorted_recorded_and_redecidable() {
                     | "messages_recorded"
                     | "state_queries"
                     | "remote_queries"
+                    | "manifests_heard"
             );
             assert!(fine || *v == 0, "{node}.{name} = {v}");
         }

@@ -18,6 +18,12 @@
 //!   most 4 frames in flight, and it is taken out of dispatch after its first timeouts;
 //! - **a silent worker** (capacity 8, takes its frames, never answers): taken out of dispatch
 //!   the same way, its frames go to `worker-1`, the session completes;
+//! - **valid frames of unknown sessions and views**: well-formed frames of sessions the worker
+//!   has no manifest of, and of views the session's manifest lacks, on `worker-1`'s keys, faster
+//!   than it embeds. Before: they filled its first-come frame queue and the session's own frames
+//!   were shed with them, dispatch after dispatch. Now: the worker hears the manifests; a known
+//!   session's views go first and take the place of unknown ones, views no manifest has are
+//!   never queued; the session completes;
 //! - **a PNG bomb** (a ~200 KB PNG that declares 8192x8192) sent to a real ONNX worker. Before:
 //!   decoded (about 1 s and 390 MB) and embedded. Now: refused from its header in milliseconds,
 //!   with a rejection, and the worker's peak memory does not move.
@@ -78,11 +84,19 @@ async fn garbage_frames(attacker: &Session, sid: &str, worker: &str, n: usize) {
     }
 }
 
+/// The small cell (one at a time) and an attacker holding the camera's certificate.
+async fn cell_and_camera_attacker(
+    name: &str,
+) -> (tokio::sync::MutexGuard<'static, ()>, AttackCell, Session) {
+    let serial = SERIAL.lock().await;
+    let cell = AttackCell::start(name, &[]);
+    let attacker = cell.tls.client(CELL, Role::Camera, "cam0").await;
+    (serial, cell, attacker)
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn garbage_frames_neither_stall_the_worker_nor_delay_its_stop() {
-    let _serial = SERIAL.lock().await;
-    let mut cell = AttackCell::start("stall-garbage", &[]);
-    let attacker = cell.tls.client(CELL, Role::Camera, "cam0").await;
+    let (_serial, mut cell, attacker) = cell_and_camera_attacker("stall-garbage").await;
     let sid = "g1";
     cell.start_camera(sid, &[]);
     // 400 during the session (it starts once the roles are up), then a steady trickle.
@@ -134,6 +148,72 @@ async fn garbage_frames_neither_stall_the_worker_nor_delay_its_stop() {
     eprintln!(
         "worker stopped on SIGINT under a flood in {} ms",
         took.as_millis()
+    );
+}
+
+/// A valid frame message (an 8x8 PNG) of `sid`'s `object`/`view` on `worker-1`'s key.
+fn valid_frame(sid: &str, object: u32, view: u32, png: &[u8]) -> (String, Vec<u8>) {
+    let key = Key::Frame {
+        cell: CELL.into(),
+        session: sid.into(),
+        worker: "worker-1".into(),
+        object,
+        view,
+    };
+    let frame = urs_tests::messages::png_frame(sid, object, view, png);
+    (key.to_string(), urs_protocol::encode(&frame).unwrap())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn valid_frames_of_unknown_sessions_and_views_do_not_crowd_out_a_sessions_own() {
+    let (_serial, mut cell, attacker) = cell_and_camera_attacker("stall-crowd").await;
+    let sid = "crowd1";
+    let png = png_bomb(8);
+    // Faster than the worker embeds, from before the session starts to its end: sessions with
+    // no manifest, and views the session's manifest does not have.
+    let stop = Arc::new(AtomicBool::new(false));
+    let sent = Arc::new(AtomicUsize::new(0));
+    let flood = {
+        let (attacker, stop, sent) = (attacker.clone(), stop.clone(), sent.clone());
+        tokio::spawn(async move {
+            let mut i = 0u32;
+            while !stop.load(Ordering::Relaxed) {
+                let (key, body) = if i % 4 == 3 {
+                    valid_frame(sid, 100 + i % 50, 0, &png)
+                } else {
+                    valid_frame(&format!("u{i}"), 0, 0, &png)
+                };
+                publish_bytes(&attacker, &key, body).await.unwrap();
+                sent.fetch_add(1, Ordering::Relaxed);
+                i = i.wrapping_add(1);
+                if i.is_multiple_of(200) {
+                    tokio::time::sleep(Duration::from_millis(5)).await;
+                }
+            }
+        })
+    };
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let started = Instant::now();
+    cell.start_camera(sid, &[]);
+    let run = finish(&mut cell).await;
+    stop.store(true, Ordering::Relaxed);
+    flood.await.unwrap();
+    assert_executed(&cell, &run, "valid frames of unknown sessions and views");
+    // The session's own frames are not shed for the attacker's: at most one dispatch more per
+    // frame (the first-come queue needed 27 dispatches of 8 frames, and 13.9 s).
+    let frames = cell.objects as u64 * 2;
+    let dispatched = run.report["frames_sent"].as_u64().unwrap();
+    assert!(
+        dispatched <= 2 * frames,
+        "{dispatched} dispatches for {frames} frames: the session's frames were shed\n{}",
+        cell.log_tail("worker", 20)
+    );
+    eprintln!(
+        "valid frames of unknown sessions and views: session executed in {:.1} s ({} frames sent \
+         by camera-edge, {} by the attacker)",
+        started.elapsed().as_secs_f64(),
+        run.report["frames_sent"],
+        sent.load(Ordering::Relaxed)
     );
 }
 
