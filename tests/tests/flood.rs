@@ -105,6 +105,15 @@
 //!     clone's build of b0cfca1): worker tokens that come and go (`URS_FLOOD_TOKENS_ALIVE=8`,
 //!     5 000 per kind), 4 runs: all passed, 1 to 7 sessions executed each, the router stopped
 //!     on SIGINT in 302-452 ms.
+//!   - With workers that rank their frames by the manifests they hear (9e73e61, 2026-12-24,
+//!     alone on the machine): 100 000 per kind, one run: sessions `fl1` to `fl61` executed (0.3
+//!     to 15.9 s each; 1 964 555 of 2 200 000 messages sent by then, 201 s in all), then `fl62`
+//!     failed ("frame 2/0 was dispatched 5 times without an answer", worker-1 and the attacker's
+//!     worker-2 both timing out). Before, the run failed at `fl14` or `fl32`. In the 20 s before
+//!     it the router closed five TLS links ("peer closed connection without sending TLS
+//!     close_notify", "Broken pipe": the known zenoh-link-tls defect, docs/security.md); a
+//!     worker whose link closes and reconnects has missed the session's manifest, so that
+//!     session's frames wait with the unknown ones. Not diagnosed further.
 #![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
 
 use std::collections::{BTreeMap, HashSet, VecDeque};
