@@ -56,8 +56,10 @@ pub(crate) enum Standing {
     NotInManifest,
 }
 
-/// The views of the sessions whose manifests the worker heard, the last [`MAX_MANIFESTS`]
-/// sessions (the first manifest of a session is the one kept, as every node keeps it).
+/// The views of the sessions whose manifests the worker heard: the last [`MAX_MANIFESTS`]
+/// sessions, and at most [`MAX_MANIFEST_OBJECTS`] objects over all of them (8 bytes each, so
+/// about 2 MiB whatever the manifests declare), the oldest sessions forgotten first. The first
+/// manifest of a session is the one kept, as every node keeps it.
 #[derive(Clone, Default)]
 pub(crate) struct Manifests {
     inner: Arc<Mutex<ManifestTable>>,
@@ -66,11 +68,28 @@ pub(crate) struct Manifests {
 /// Sessions whose manifests a worker keeps.
 pub(crate) const MAX_MANIFESTS: usize = 1024;
 
+/// Objects a worker keeps over all the manifests it keeps (64 sessions of the largest manifest,
+/// [`urs_protocol::limits::MAX_OBJECTS`] objects).
+pub(crate) const MAX_MANIFEST_OBJECTS: usize = 64 * urs_protocol::limits::MAX_OBJECTS;
+
 #[derive(Default)]
 struct ManifestTable {
-    /// Per session: views per object id.
-    views: HashMap<String, HashMap<u32, u32>>,
+    /// Per session: (object id, views), sorted by id.
+    views: HashMap<String, Vec<(u32, u32)>>,
     order: VecDeque<String>,
+    objects: usize,
+}
+
+impl ManifestTable {
+    fn forget_oldest(&mut self) -> bool {
+        let Some(old) = self.order.pop_front() else {
+            return false;
+        };
+        if let Some(v) = self.views.remove(&old) {
+            self.objects -= v.len();
+        }
+        true
+    }
 }
 
 impl Manifests {
@@ -80,15 +99,17 @@ impl Manifests {
         if t.views.contains_key(&manifest.session) {
             return;
         }
-        while t.order.len() >= MAX_MANIFESTS {
-            match t.order.pop_front() {
-                Some(old) => {
-                    t.views.remove(&old);
-                }
-                None => break,
+        let mut views: Vec<(u32, u32)> = manifest.objects.iter().map(|o| (o.id, o.views)).collect();
+        views.sort_unstable();
+        views.dedup_by_key(|(id, _)| *id);
+        while t.order.len() >= MAX_MANIFESTS
+            || (t.objects > 0 && t.objects + views.len() > MAX_MANIFEST_OBJECTS)
+        {
+            if !t.forget_oldest() {
+                break;
             }
         }
-        let views = manifest.objects.iter().map(|o| (o.id, o.views)).collect();
+        t.objects += views.len();
         t.views.insert(manifest.session.clone(), views);
         t.order.push_back(manifest.session.clone());
     }
@@ -98,12 +119,12 @@ impl Manifests {
         let Ok(t) = self.inner.lock() else {
             return Standing::Unknown;
         };
-        match t.views.get(&frame.session) {
-            None => Standing::Unknown,
-            Some(objects) if objects.get(&frame.object).is_some_and(|v| frame.view < *v) => {
-                Standing::Known
-            }
-            Some(_) => Standing::NotInManifest,
+        let Some(objects) = t.views.get(&frame.session) else {
+            return Standing::Unknown;
+        };
+        match objects.binary_search_by_key(&frame.object, |(id, _)| *id) {
+            Ok(i) if frame.view < objects[i].1 => Standing::Known,
+            _ => Standing::NotInManifest,
         }
     }
 }
@@ -463,6 +484,19 @@ mod tests {
         // An oversized frame alone is taken (the byte bound counts what waits).
         q.offer(job("real", 1, 0, 500));
         assert_eq!(order(&mut rx).len(), 1);
+    }
+
+    #[test]
+    fn the_manifests_kept_are_bounded_in_objects_too() {
+        let m = Manifests::default();
+        let largest = urs_protocol::limits::MAX_OBJECTS as u32;
+        for i in 0..70 {
+            m.insert(&manifest(&format!("big{i}"), largest, 1));
+        }
+        let t = m.inner.lock().unwrap();
+        assert_eq!(t.views.len(), 64);
+        assert_eq!(t.objects, MAX_MANIFEST_OBJECTS);
+        assert!(!t.views.contains_key("big5") && t.views.contains_key("big6"));
     }
 
     #[test]
