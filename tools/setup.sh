@@ -8,6 +8,7 @@
 #     each model variant, models/efficientnet_<variant>_int8.{onnx,json} (tools/quantize.py:
 #     static QDQ with ONNX Runtime's own tools, calibrated on scikit-image's bundled pictures);
 #     measured in docs/speed.md, not the pipeline's default;
+#   - tools/requirements-viewers.txt (rerun-sdk, for the `rerun mcap convert` check);
 #   - where npm is, tools/foxglove/node_modules (Foxglove's @mcap/core, @mcap/support and
 #     @foxglove/ws-protocol, pinned by tools/foxglove/package-lock.json) for check.mjs;
 #   - only with `--gige` (or URS_SETUP_GIGE=1): libaravis-dev and Aravis's fake GigE Vision camera
@@ -65,6 +66,13 @@ gige() {
 venv() {
   if [ -x .venv/bin/python ]; then STEP_NOTE="  (in place)"; return 0; fi
   "$PY" -m venv .venv
+}
+
+viewer_requirements() {
+  local stamp=.venv/.urs-requirements-viewers
+  if cmp -s tools/requirements-viewers.txt "$stamp" 2>/dev/null; then STEP_NOTE="  (in place)"; return 0; fi
+  .venv/bin/python -m pip install --quiet --disable-pip-version-check -r tools/requirements-viewers.txt
+  cp tools/requirements-viewers.txt "$stamp"
 }
 
 # Foxglove's own libraries for tools/foxglove/check.mjs (npm registry, pinned by its lock file).
@@ -143,6 +151,7 @@ if [ "$GIGE" = 1 ]; then
 fi
 step "python venv (.venv)" venv
 step "python packages (tools/requirements.txt)" requirements
+step "python packages (tools/requirements-viewers.txt: rerun)" viewer_requirements
 mkdir -p models
 for spec in $VARIANTS; do
   step "model efficientnet-$spec" model "$spec"

@@ -572,9 +572,9 @@ fn rerecord(src: &Path, dst: &Path, viewable: bool) -> u64 {
 /// The sample's multi-view recording (28 objects, 112 views, 7 bins) through the recorder's
 /// sink: Python decodes every channel from its schemas; each frame is stored once, as its camera
 /// image (`urs_recording::frame_image`), and the copies cost the JSON of the other messages, at
-/// most 2.5 times their bincode. With `$URS_RERUN` or `.venv/bin/rerun` (rerun-sdk 0.41, not in
-/// tools/requirements.txt: 170 MB) `rerun mcap convert` is checked to make the camera topic
-/// `EncodedImage`s. Measured 2026-12-16 (default sink, uncompressed chunks): 1 848 752 bytes
+/// most 2.5 times their bincode. With `$URS_RERUN` or `.venv/bin/rerun` (rerun-sdk 0.41,
+/// tools/requirements-viewers.txt, installed by tools/setup.sh; required with `URS_REQUIRE_MODEL`)
+/// `rerun mcap convert` is checked to make the camera topic `EncodedImage`s. Measured 2026-12-16 (default sink, uncompressed chunks): 1 848 752 bytes
 /// without copies, 3 290 356 with (+78.0 %, nearly all of it the features' JSON). Before frames
 /// were their own image: 1 841 161 and 4 487 135 (+143.7 %: images +1.20 MB, features JSON
 /// +1.30 MB, the rest +0.1 MB).
@@ -641,6 +641,9 @@ fn the_samples_recording_with_viewable_copies_decodes_in_python_at_a_bounded_ove
             "rerun made no EncodedImage of the camera topic"
         );
     } else {
-        eprintln!("rerun not installed in .venv: its check skipped");
+        let msg =
+            "rerun is not installed in .venv (tools/requirements-viewers.txt): run tools/setup.sh";
+        assert!(std::env::var_os("URS_REQUIRE_MODEL").is_none(), "{msg}");
+        eprintln!("skipped: {msg}");
     }
 }
