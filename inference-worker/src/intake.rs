@@ -135,7 +135,7 @@ impl Manifests {
 struct Waiting {
     known: VecDeque<Job>,
     unknown: VecDeque<Job>,
-    keys: HashSet<String>,
+    keys: HashSet<Key>,
     bytes: usize,
 }
 
@@ -154,7 +154,7 @@ impl Waiting {
     }
 
     fn forget(&mut self, job: &Job) {
-        self.keys.remove(&job.key.to_string());
+        self.keys.remove(&job.key);
         self.bytes -= job.bytes;
     }
 }
@@ -201,16 +201,15 @@ impl FrameQueue {
     /// is counted and logged (the first time, then every 1000th).
     pub(crate) fn offer(&self, job: Job) {
         let standing = self.manifests.standing(&job.frame);
-        let key = job.key.to_string();
         if standing == Standing::NotInManifest {
             self.counters.incr(counters::NOT_IN_MANIFEST);
-            self.log_shed(&key, "a view its session's manifest does not have");
+            self.log_shed(&job.key, "a view its session's manifest does not have");
             return;
         }
         let Ok(mut w) = self.waiting.lock() else {
             return;
         };
-        if w.keys.contains(&key) {
+        if w.keys.contains(&job.key) {
             self.counters.incr(counters::DUPLICATE);
             return;
         }
@@ -222,20 +221,17 @@ impl FrameQueue {
                 if let Some(old) = w.unknown.pop_back() {
                     w.forget(&old);
                     self.counters.incr(counters::FRAMES_SHED);
-                    self.log_shed(
-                        &old.key.to_string(),
-                        "frame queue full, for a known session's frame",
-                    );
+                    self.log_shed(&old.key, "frame queue full, for a known session's frame");
                     continue;
                 }
             }
             drop(w);
             self.counters.incr(counters::FRAMES_SHED);
-            self.log_shed(&key, "frame queue full");
+            self.log_shed(&job.key, "frame queue full");
             return;
         }
         w.bytes += job.bytes;
-        w.keys.insert(key);
+        w.keys.insert(job.key.clone());
         match standing {
             Standing::Known => w.known.push_back(job),
             _ => w.unknown.push_back(job),
@@ -244,7 +240,7 @@ impl FrameQueue {
         self.ready.notify_one();
     }
 
-    fn log_shed(&self, key: &str, why: &str) {
+    fn log_shed(&self, key: &Key, why: &str) {
         let n = self.shed.fetch_add(1, Ordering::Relaxed);
         if n.is_multiple_of(1000) {
             warn!(
