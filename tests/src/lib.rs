@@ -37,6 +37,13 @@ pub fn ort_lib() -> Option<PathBuf> {
 }
 
 /// Model options for lite0, or `None` (with a message) when tools/setup.sh has not been run.
+/// Says why a test skips, or fails it with that reason under `URS_REQUIRE_MODEL=1` (set by the
+/// README's test command): what `tools/setup.sh` installs must be there in CI.
+pub fn skip_unless_required(msg: &str) {
+    assert!(std::env::var_os("URS_REQUIRE_MODEL").is_none(), "{msg}");
+    eprintln!("skipped: {msg}");
+}
+
 /// With `URS_REQUIRE_MODEL=1` (set by the README's test command) a missing model fails the test
 /// instead: CI must never pass by skipping inference.
 pub fn model_options() -> Option<ModelOptions> {
@@ -44,11 +51,7 @@ pub fn model_options() -> Option<ModelOptions> {
     let have = dir.join("efficientnet_lite0.json").is_file();
     let lib = ort_lib();
     if !have || lib.is_none() {
-        let msg = "the model is not installed: run tools/setup.sh";
-        if std::env::var_os("URS_REQUIRE_MODEL").is_some() {
-            panic!("{msg}");
-        }
-        eprintln!("skipped: {msg}");
+        skip_unless_required("the model is not installed: run tools/setup.sh");
         return None;
     }
     Some(ModelOptions {

@@ -9,7 +9,7 @@ use std::time::Duration;
 use urs_embed::Embedder;
 use urs_protocol::{decode, encode, Decision, ImageEncoding, Inbound, NodeConfig};
 use urs_recording::{McapSink, Recording};
-use urs_tests::{model_options, urs_bin, workspace_root};
+use urs_tests::{model_options, skip_unless_required, urs_bin, workspace_root};
 
 fn recordings() -> Vec<PathBuf> {
     let mut files: Vec<PathBuf> = std::fs::read_dir(workspace_root().join("recordings"))
@@ -33,9 +33,10 @@ fn embedder_for(rec: &Recording) -> Option<Embedder> {
     let (config, _) = urs_replay::embedding_for(rec).unwrap();
     let dir = opts.model_dir.unwrap();
     if !dir.join(format!("{}.json", config.model)).is_file() {
-        let msg = format!("{} is not installed: run tools/setup.sh", config.model);
-        assert!(std::env::var_os("URS_REQUIRE_MODEL").is_none(), "{msg}");
-        eprintln!("skipped: {msg}");
+        skip_unless_required(&format!(
+            "{} is not installed: run tools/setup.sh",
+            config.model
+        ));
         return None;
     }
     Some(Embedder::from_config(&config, &dir, opts.ort_lib.as_deref()).unwrap())

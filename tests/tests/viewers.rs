@@ -19,7 +19,7 @@ use urs_protocol::{
     Frame, ImageEncoding, Key, Method, ObjectSpec, Pose, SessionError, SessionManifest,
 };
 use urs_recording::viewable::Viewables;
-use urs_tests::{router_hub, sample_dir, urs_bin, workspace_root, Proc};
+use urs_tests::{router_hub, sample_dir, skip_unless_required, urs_bin, workspace_root, Proc};
 
 const OBJECTS: u32 = 3;
 
@@ -342,11 +342,7 @@ fn python() -> Option<PathBuf> {
     if ok {
         return Some(py);
     }
-    let msg = "the Python checker's packages are not installed: run tools/setup.sh";
-    if std::env::var_os("URS_REQUIRE_MODEL").is_some() {
-        panic!("{msg}");
-    }
-    eprintln!("skipped: {msg}");
+    skip_unless_required("the Python checker's packages are not installed: run tools/setup.sh");
     None
 }
 
@@ -365,11 +361,7 @@ fn foxglove_check() -> Option<Command> {
         c.arg(dir.join("check.mjs"));
         return Some(c);
     }
-    let msg = "Foxglove's libraries are not installed (node and tools/foxglove/node_modules): run tools/setup.sh";
-    if std::env::var_os("URS_REQUIRE_MODEL").is_some() {
-        panic!("{msg}");
-    }
-    eprintln!("skipped: {msg}");
+    skip_unless_required("Foxglove's libraries are not installed (node and tools/foxglove/node_modules): run tools/setup.sh");
     None
 }
 
@@ -641,9 +633,8 @@ fn the_samples_recording_with_viewable_copies_decodes_in_python_at_a_bounded_ove
             "rerun made no EncodedImage of the camera topic"
         );
     } else {
-        let msg =
-            "rerun is not installed in .venv (tools/requirements-viewers.txt): run tools/setup.sh";
-        assert!(std::env::var_os("URS_REQUIRE_MODEL").is_none(), "{msg}");
-        eprintln!("skipped: {msg}");
+        skip_unless_required(
+            "rerun is not installed in .venv (tools/requirements-viewers.txt): run tools/setup.sh",
+        );
     }
 }
