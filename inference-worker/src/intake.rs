@@ -23,6 +23,7 @@ use urs_bus::Counters;
 use urs_protocol::{decode_keyed, Frame, Inbound, InboundError, Key, SessionManifest};
 
 use crate::counters;
+use crate::lookup::Lookups;
 
 /// A frame to embed.
 pub(crate) struct Job {
@@ -167,17 +168,19 @@ pub(crate) struct FrameQueue {
     max_frames: usize,
     max_bytes: usize,
     manifests: Manifests,
+    lookups: Lookups,
     shed: Arc<AtomicU64>,
     counters: Counters,
 }
 
 impl FrameQueue {
     /// A frame queue of at most `max_frames` frames and `max_bytes` bytes, ranking frames by
-    /// `manifests`, and its receiver.
+    /// `manifests`, and its receiver. The sessions of frames no manifest ranks go to `lookups`.
     pub(crate) fn new(
         max_frames: usize,
         max_bytes: usize,
         manifests: Manifests,
+        lookups: Lookups,
         counters: Counters,
     ) -> (Self, FrameReceiver) {
         let waiting = Arc::new(Mutex::new(Waiting::default()));
@@ -189,6 +192,7 @@ impl FrameQueue {
                 max_frames: max_frames.max(1),
                 max_bytes,
                 manifests,
+                lookups,
                 shed: Arc::new(AtomicU64::new(0)),
                 counters,
             },
@@ -205,6 +209,10 @@ impl FrameQueue {
             self.counters.incr(counters::NOT_IN_MANIFEST);
             self.log_shed(&job.key, "a view its session's manifest does not have");
             return;
+        }
+        if standing == Standing::Unknown {
+            // Shed or not, the frame says the worker may have missed its session's manifest.
+            self.lookups.note(&job.frame.session, &self.counters);
         }
         let Ok(mut w) = self.waiting.lock() else {
             return;
@@ -238,6 +246,21 @@ impl FrameQueue {
         }
         drop(w);
         self.ready.notify_one();
+    }
+
+    /// Moves the waiting frames of `session` (whose manifest was just learnt) ahead of the
+    /// unknown ones, in their order; how many moved.
+    pub(crate) fn promote(&self, session: &str) -> usize {
+        let Ok(mut w) = self.waiting.lock() else {
+            return 0;
+        };
+        let (theirs, others): (VecDeque<Job>, VecDeque<Job>) = std::mem::take(&mut w.unknown)
+            .into_iter()
+            .partition(|j| j.frame.session == session);
+        w.unknown = others;
+        let moved = theirs.len();
+        w.known.extend(theirs);
+        moved
     }
 
     fn log_shed(&self, key: &Key, why: &str) {
@@ -414,8 +437,28 @@ mod tests {
 
     fn queue(frames: usize, bytes: usize) -> (FrameQueue, FrameReceiver, Manifests, Counters) {
         let (manifests, counters) = (Manifests::default(), Counters::default());
-        let (q, rx) = FrameQueue::new(frames, bytes, manifests.clone(), counters.clone());
+        let lookups = Lookups::new(Arc::new(urs_bus::ManualClock::default()));
+        let (q, rx) = FrameQueue::new(frames, bytes, manifests.clone(), lookups, counters.clone());
         (q, rx, manifests, counters)
+    }
+
+    #[test]
+    fn a_manifest_learnt_late_moves_its_sessions_waiting_frames_up() {
+        let (q, mut rx, manifests, _) = queue(8, 1 << 20);
+        q.offer(job("u1", 0, 0, 10));
+        q.offer(job("late", 0, 0, 10));
+        q.offer(job("u2", 0, 0, 10));
+        q.offer(job("late", 1, 0, 10));
+        manifests.insert(&manifest("late", 2, 1));
+        assert_eq!(q.promote("late"), 2);
+        assert_eq!(
+            order(&mut rx),
+            [("late", 0, 0), ("late", 1, 0), ("u1", 0, 0), ("u2", 0, 0)].map(|(s, o, v)| (
+                s.to_string(),
+                o,
+                v
+            ))
+        );
     }
 
     #[test]

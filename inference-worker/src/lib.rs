@@ -13,9 +13,13 @@
 //! for once more from camera-edge's buffer, with a `get` on its own frame key, before it is rejected;
 //! the re-fetch runs off the frame path, rate-limited per session ([`REFETCH_PER_SEC`]), and the
 //! frame queue is bounded in count and bytes, so garbage cannot stall the worker (see `intake`).
+//! A session whose frames come before any manifest of it was heard (the worker started, or its
+//! link came back, after the manifest went out) has its manifest asked for from camera-edge with
+//! a `get` on `urs/<cell>/session/<s>/manifest`, rate-limited ([`LOOKUPS_PER_SEC`]).
 
 pub mod config;
 mod intake;
+mod lookup;
 mod outbox;
 mod refetch;
 
@@ -29,6 +33,7 @@ use urs_protocol::keys::select;
 use urs_protocol::{Features, Inbound, Key};
 
 pub use config::{EffectiveConfig, WorkerConfig};
+pub use lookup::{LOOKUPS_PER_SEC, LOOKUP_RETRY, MIN_FRAMES as LOOKUP_MIN_FRAMES};
 pub use refetch::{REFETCH_BURST, REFETCH_PER_SEC};
 
 use intake::{Damaged, DamagedQueue, FrameQueue, Manifests};
@@ -82,6 +87,15 @@ pub mod counters {
     pub const DAMAGED_SHED: &str = "damaged_frames_shed";
     /// Damaged frames not asked for again: their session was over its re-fetch rate.
     pub const REFETCH_LIMITED: &str = "refetches_rate_limited";
+    /// Manifests asked for from camera-edge: frames came of a session the worker had heard no
+    /// manifest of (it started, or its link came back, after the manifest went out).
+    pub const MANIFEST_LOOKUPS: &str = "manifest_lookups";
+    /// Manifests asked for and received.
+    pub const MANIFESTS_LOOKED_UP: &str = "manifests_looked_up";
+    /// Manifests asked for that nobody served in time (a made-up session, or a session over).
+    pub const LOOKUPS_UNANSWERED: &str = "manifest_lookups_unanswered";
+    /// Sessions dropped from the lookup candidates, which were full.
+    pub const LOOKUP_CANDIDATES_SHED: &str = "manifest_lookup_candidates_shed";
 }
 
 /// Runs a worker until `shutdown`: announces its configuration and itself, takes its frames,
@@ -138,10 +152,13 @@ pub async fn run(
             .await
             .map_err(BusError::zenoh("subscribe", manifests_key.clone()))?
     };
+    // A session whose frames come with no manifest heard: asked for (see `lookup`).
+    let lookups = lookup::Lookups::new(clock.clone());
     let (frames, mut queue) = FrameQueue::new(
         config.queue_frames,
         config.queue_bytes,
-        manifests,
+        manifests.clone(),
+        lookups.clone(),
         counters.clone(),
     );
     let (damaged, damaged_rx) = DamagedQueue::new(MAX_DAMAGED_QUEUED, counters.clone());
@@ -173,6 +190,15 @@ pub async fn run(
         out.clone(),
         frames.clone(),
         clock.clone(),
+        counters.clone(),
+    ));
+    let looker = tokio::spawn(lookup::run(
+        lookups,
+        session.clone(),
+        config.cell.clone(),
+        manifests,
+        frames.clone(),
+        std::time::Duration::from_millis(config.refetch_timeout_ms.max(100)),
         counters.clone(),
     ));
     let token_key = Key::Worker {
@@ -278,6 +304,7 @@ pub async fn run(
     drop(token);
     drop(subscriber);
     refetcher.abort();
+    looker.abort();
     info!(worker, "inference worker stopped");
     Ok(())
 }

@@ -177,9 +177,9 @@ const CAMERA: &[Template] = &[
 
 const OWN_FRAMES: &[&str] = &["urs/{c}/session/*/frame/{id}/*/*"];
 
-/// An inference worker: takes the frames addressed to it and hears the cell's manifests, asks
-/// camera-edge again for a frame that arrived damaged, publishes features and rejections,
-/// announces itself with its token.
+/// An inference worker: takes the frames addressed to it and hears the cell's manifests (asks
+/// camera-edge for one it missed), asks camera-edge again for a frame that arrived damaged,
+/// publishes features and rejections, announces itself with its token.
 const WORKER: &[Template] = &[
     t("frames", IN, &["declare_subscriber"], OWN_FRAMES),
     t("frames-receive", OUT, &["put"], OWN_FRAMES),
@@ -194,6 +194,19 @@ const WORKER: &[Template] = &[
         "manifests-receive",
         OUT,
         &["put"],
+        &["urs/{c}/session/*/manifest"],
+    ),
+    // A manifest it missed (it started, or its link came back, after the manifest went out).
+    t(
+        "manifest-lookups",
+        IN,
+        &["query"],
+        &["urs/{c}/session/*/manifest"],
+    ),
+    t(
+        "manifest-lookup-replies",
+        OUT,
+        &["reply"],
         &["urs/{c}/session/*/manifest"],
     ),
     t("refetch", IN, &["query"], OWN_FRAMES),

@@ -60,6 +60,13 @@ impl AttackCell {
     /// Starts the router, the arm-bridge, consensus and `worker-1` (synthetic, `worker_extra`
     /// appended to its options), in a folder named after `tag`.
     pub fn start(tag: &str, worker_extra: &[&str]) -> Self {
+        let mut cell = Self::start_without_worker(tag);
+        cell.start_worker(worker_extra);
+        cell
+    }
+
+    /// Starts the router, the arm-bridge and consensus only (see [`AttackCell::start_worker`]).
+    pub fn start_without_worker(tag: &str) -> Self {
         let tls = TlsRouter::start(tag, standard_site(&[CELL]));
         let source = tls.dir.join("views");
         let objects = subset_of_sample(&source, 2, 2, 2).expect("the sample's subset");
@@ -78,6 +85,11 @@ impl AttackCell {
             &["--journal", &journal, "--time-scale", "0"],
         );
         cell.node("consensus", "consensus", Role::Consensus, "consensus", &[]);
+        cell
+    }
+
+    /// Starts `worker-1` (synthetic, `worker_extra` appended to its options), process `worker`.
+    pub fn start_worker(&mut self, worker_extra: &[&str]) {
         let mut worker = vec![
             "--id",
             "worker-1",
@@ -89,14 +101,13 @@ impl AttackCell {
             "4",
         ];
         worker.extend_from_slice(worker_extra);
-        cell.node(
+        self.node(
             "worker",
             "inference-worker",
             Role::Worker,
             "worker-1",
             &worker,
         );
-        cell
     }
 
     /// Starts `urs node <kind>` as `id` of `role`, kept as process `name`.

@@ -24,6 +24,10 @@
 //!   were shed with them, dispatch after dispatch. Now: the worker hears the manifests; a known
 //!   session's views go first and take the place of unknown ones, views no manifest has are
 //!   never queued; the session completes;
+//! - **the same, to a worker that missed the session's manifest** (it started after the
+//!   manifest went out, as one whose link was down would). Before: the session's frames waited
+//!   with the unknown ones and were shed with them. Now: at the session's second frame the
+//!   worker asks camera-edge for the manifest, and the session's frames go first;
 //! - **a PNG bomb** (a ~200 KB PNG that declares 8192x8192) sent to a real ONNX worker. Before:
 //!   decoded (about 1 s and 390 MB) and embedded. Now: refused from its header in milliseconds,
 //!   with a rejection, and the worker's peak memory does not move.
@@ -164,43 +168,38 @@ fn valid_frame(sid: &str, object: u32, view: u32, png: &[u8]) -> (String, Vec<u8
     (key.to_string(), urs_protocol::encode(&frame).unwrap())
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn valid_frames_of_unknown_sessions_and_views_do_not_crowd_out_a_sessions_own() {
-    let (_serial, mut cell, attacker) = cell_and_camera_attacker("stall-crowd").await;
-    let sid = "crowd1";
+/// Valid frames on `worker-1`'s keys until `stop`, faster than the worker embeds: of sessions
+/// with no manifest (each a new one), and (one in four) of views `sid`'s manifest does not have.
+fn unknown_frames(
+    attacker: &Session,
+    sid: &'static str,
+    stop: &Arc<AtomicBool>,
+    sent: &Arc<AtomicUsize>,
+) -> tokio::task::JoinHandle<()> {
+    let (attacker, stop, sent) = (attacker.clone(), stop.clone(), sent.clone());
     let png = png_bomb(8);
-    // Faster than the worker embeds, from before the session starts to its end: sessions with
-    // no manifest, and views the session's manifest does not have.
-    let stop = Arc::new(AtomicBool::new(false));
-    let sent = Arc::new(AtomicUsize::new(0));
-    let flood = {
-        let (attacker, stop, sent) = (attacker.clone(), stop.clone(), sent.clone());
-        tokio::spawn(async move {
-            let mut i = 0u32;
-            while !stop.load(Ordering::Relaxed) {
-                let (key, body) = if i % 4 == 3 {
-                    valid_frame(sid, 100 + i % 50, 0, &png)
-                } else {
-                    valid_frame(&format!("u{i}"), 0, 0, &png)
-                };
-                publish_bytes(&attacker, &key, body).await.unwrap();
-                sent.fetch_add(1, Ordering::Relaxed);
-                i = i.wrapping_add(1);
-                if i.is_multiple_of(200) {
-                    tokio::time::sleep(Duration::from_millis(5)).await;
-                }
+    tokio::spawn(async move {
+        // Session ids of its own (a second flood starts elsewhere).
+        let mut i = (sent.load(Ordering::Relaxed) as u32).wrapping_mul(7919);
+        while !stop.load(Ordering::Relaxed) {
+            let (key, body) = if i % 4 == 3 {
+                valid_frame(sid, 100 + i % 50, 0, &png)
+            } else {
+                valid_frame(&format!("u{i}"), 0, 0, &png)
+            };
+            publish_bytes(&attacker, &key, body).await.unwrap();
+            sent.fetch_add(1, Ordering::Relaxed);
+            i = i.wrapping_add(1);
+            if i.is_multiple_of(200) {
+                tokio::time::sleep(Duration::from_millis(5)).await;
             }
-        })
-    };
-    tokio::time::sleep(Duration::from_millis(500)).await;
-    let started = Instant::now();
-    cell.start_camera(sid, &[]);
-    let run = finish(&mut cell).await;
-    stop.store(true, Ordering::Relaxed);
-    flood.await.unwrap();
-    assert_executed(&cell, &run, "valid frames of unknown sessions and views");
-    // The session's own frames are not shed for the attacker's: at most one dispatch more per
-    // frame (the first-come queue needed 27 dispatches of 8 frames, and 13.9 s).
+        }
+    })
+}
+
+/// The session's own frames were not shed for the attacker's: at most one dispatch more per
+/// frame.
+fn assert_not_crowded_out(cell: &AttackCell, run: &urs_tests::attack_cell::CameraRun) {
     let frames = cell.objects as u64 * 2;
     let dispatched = run.report["frames_sent"].as_u64().unwrap();
     assert!(
@@ -208,6 +207,27 @@ async fn valid_frames_of_unknown_sessions_and_views_do_not_crowd_out_a_sessions_
         "{dispatched} dispatches for {frames} frames: the session's frames were shed\n{}",
         cell.log_tail("worker", 20)
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn valid_frames_of_unknown_sessions_and_views_do_not_crowd_out_a_sessions_own() {
+    let (_serial, mut cell, attacker) = cell_and_camera_attacker("stall-crowd").await;
+    let sid = "crowd1";
+    // From before the session starts to its end.
+    let (stop, sent) = (
+        Arc::new(AtomicBool::new(false)),
+        Arc::new(AtomicUsize::new(0)),
+    );
+    let flood = unknown_frames(&attacker, sid, &stop, &sent);
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let started = Instant::now();
+    cell.start_camera(sid, &[]);
+    let run = finish(&mut cell).await;
+    stop.store(true, Ordering::Relaxed);
+    flood.await.unwrap();
+    assert_executed(&cell, &run, "valid frames of unknown sessions and views");
+    // The first-come queue needed 27 dispatches of 8 frames, and 13.9 s.
+    assert_not_crowded_out(&cell, &run);
     eprintln!(
         "valid frames of unknown sessions and views: session executed in {:.1} s ({} frames sent \
          by camera-edge, {} by the attacker)",
@@ -215,6 +235,59 @@ async fn valid_frames_of_unknown_sessions_and_views_do_not_crowd_out_a_sessions_
         run.report["frames_sent"],
         sent.load(Ordering::Relaxed)
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_worker_that_missed_the_manifest_asks_for_it_and_is_not_crowded_out() {
+    let serial = SERIAL.lock().await;
+    let mut cell = AttackCell::start_without_worker("stall-missed");
+    let attacker = cell.tls.client(CELL, Role::Camera, "cam0").await;
+    let sid = "missed1";
+    let (stop, sent) = (
+        Arc::new(AtomicBool::new(false)),
+        Arc::new(AtomicUsize::new(0)),
+    );
+    let floods = [
+        unknown_frames(&attacker, sid, &stop, &sent),
+        unknown_frames(&attacker, sid, &stop, &sent),
+    ];
+    // The manifest goes out while no worker is up (camera-edge waits for one to dispatch); the
+    // worker that comes afterwards has never heard it (as one whose link was down would not).
+    cell.start_camera(sid, &[]);
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while !cell.tls.log("camera").contains("manifest published") {
+        assert!(
+            Instant::now() < deadline,
+            "no manifest\n{}",
+            cell.log_tail("camera", 20)
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let started = Instant::now();
+    cell.start_worker(&[]);
+    let run = finish(&mut cell).await;
+    stop.store(true, Ordering::Relaxed);
+    for flood in floods {
+        flood.await.unwrap();
+    }
+    eprintln!("camera-edge: {}", run.report);
+    assert_executed(&cell, &run, "a worker that missed the manifest");
+    assert_not_crowded_out(&cell, &run);
+    let log = cell.tls.log("worker");
+    assert!(
+        log.contains("asked camera-edge for a manifest this worker missed"),
+        "the worker did not ask for the manifest\n{}",
+        cell.log_tail("worker", 20)
+    );
+    eprintln!(
+        "a worker that missed the manifest: session executed {:.1} s after the worker started \
+         ({} frames sent by camera-edge, {} by the attacker)",
+        started.elapsed().as_secs_f64(),
+        run.report["frames_sent"],
+        sent.load(Ordering::Relaxed)
+    );
+    drop(serial);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
