@@ -184,7 +184,8 @@ pub struct CameraConfig {
     /// only. A view where no object is found goes whole. Default: true.
     pub object_crop: bool,
     /// A frame not acknowledged after this long goes to another worker, milliseconds (default
-    /// 10000).
+    /// 10000); each further dispatch of it waits twice as long, up to 4x
+    /// ([`crate::dispatch::ack_wait`]).
     pub ack_timeout_ms: u64,
     /// Dispatches of one frame before the session gives up on it (default 5).
     pub max_attempts: u32,

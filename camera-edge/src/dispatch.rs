@@ -49,6 +49,21 @@ pub const PROBATION_FRAMES: u32 = 4;
 /// Timed-out frames without an answer in between after which a worker is taken out of dispatch.
 pub const MAX_STRIKES: u32 = 2;
 
+/// The longest wait for a frame's answer, in ack timeouts: each dispatch of a frame waits twice
+/// as long as the one before (1x, 2x, 4x, 4x, ...), so a congested or briefly cut-off cell is
+/// not given up on after `max_attempts` short waits, while a first loss is still retried after
+/// one ack timeout.
+pub const MAX_BACKOFF: u32 = 4;
+
+/// How long the `attempt`th dispatch of a frame waits for its answer.
+pub fn ack_wait(ack_timeout: Duration, attempt: u32) -> Duration {
+    let factor = 1u32
+        .checked_shl(attempt.saturating_sub(1))
+        .unwrap_or(MAX_BACKOFF)
+        .min(MAX_BACKOFF);
+    ack_timeout.saturating_mul(factor)
+}
+
 /// Workers (live and benched) the dispatcher keeps at most; more tokens are refused.
 pub const MAX_WORKERS: usize = 256;
 
@@ -475,14 +490,15 @@ impl Dispatcher {
         }
     }
 
-    /// What time has done: frames in flight longer than the ack timeout go back to the front of
-    /// the queue (returned); no worker for longer than the wait is an error.
+    /// What time has done: frames in flight longer than their wait ([`ack_wait`]) go back to the
+    /// front of the queue (returned); no worker for longer than the wait is an error.
     pub fn tick(&mut self) -> Result<Vec<Late>, DispatchError> {
         let now = self.clock.monotonic();
+        let timeout = self.limits.ack_timeout;
         let late: Vec<Late> = self
             .in_flight
             .iter()
-            .filter(|(_, f)| now.saturating_sub(f.sent) > self.limits.ack_timeout)
+            .filter(|(_, f)| now.saturating_sub(f.sent) > ack_wait(timeout, f.attempts))
             .map(|(v, f)| Late {
                 view: *v,
                 worker: f.worker.clone(),
@@ -641,7 +657,14 @@ mod tests {
         for attempt in 1..=3 {
             let a = d.assign().unwrap().unwrap();
             assert_eq!(a.attempt, attempt);
-            clock.advance(Duration::from_millis(101));
+            // Each dispatch waits twice as long as the one before.
+            let wait = ack_wait(LIMITS.ack_timeout, attempt);
+            clock.advance(wait);
+            assert!(
+                d.tick().unwrap().is_empty(),
+                "attempt {attempt} waits {wait:?}"
+            );
+            clock.advance(Duration::from_millis(1));
             assert_eq!(d.tick().unwrap().len(), 1);
         }
         assert_eq!(
@@ -651,6 +674,15 @@ mod tests {
                 attempts: 3
             })
         );
+    }
+
+    #[test]
+    fn the_wait_for_an_answer_doubles_up_to_its_cap() {
+        let t = Duration::from_millis(1500);
+        let waits: Vec<u128> = (1..=6).map(|a| ack_wait(t, a).as_millis()).collect();
+        assert_eq!(waits, [1500, 3000, 6000, 6000, 6000, 6000]);
+        assert_eq!(ack_wait(t, 0), t);
+        assert_eq!(ack_wait(t, u32::MAX), t * MAX_BACKOFF);
     }
 
     #[test]

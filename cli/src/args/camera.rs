@@ -133,7 +133,8 @@ pub struct CameraArgs {
     /// only. A view where no object is found goes whole.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub object_crop: bool,
-    /// A frame not acknowledged after this long goes to another worker, milliseconds.
+    /// A frame not acknowledged after this long goes to another worker, milliseconds; each
+    /// further dispatch of it waits twice as long, up to 4x.
     #[arg(long, default_value_t = 10_000)]
     pub ack_timeout_ms: u64,
     /// Dispatches of one frame before the session gives up on it.
