@@ -27,8 +27,8 @@
 //! | viewpoint queries | cam0 | query `arm/arm0/view`, `arm/arm9/view` | forwarded |
 //! | config keys | worker-2 | `config/inference-worker/worker-2` | forwarded |
 //! | bins | op0 | `bins/empty/<n>` | forwarded |
-//! | worker tokens | worker-2 | liveliness `worker/worker-2/<capacity>`, declared and dropped | forwarded |
-//! | node tokens | consensus | liveliness `node/consensus/ghost<n>`, declared and dropped | forwarded |
+//! | worker tokens | worker-2 | liveliness `worker/worker-2/<capacity>`, declared and dropped (30 000 keys at most: [`TOKEN_KEYS`]) | forwarded |
+//! | node tokens | consensus | liveliness `node/consensus/ghost<n>`, declared and dropped (the same) | forwarded |
 //! | frames of another worker | worker-2 | `session/deny<n>/frame/worker-1/0/0` | **refused** |
 //! | re-fetches of another worker | worker-2 | query `session/<s>/frame/worker-1/<o>/<v>` | **refused** (no reply) |
 //! | another worker's token | worker-2 | liveliness `worker/worker-1/<10^6+n>` | **refused** |
@@ -162,6 +162,15 @@ fn tokens_alive() -> usize {
         .and_then(|v| v.parse().ok())
         .unwrap_or(usize::MAX)
 }
+
+/// Distinct keys a token kind declares on (so at most as many key expressions per attacker
+/// session): zenoh 1.10.2 gives each key expression a client declares a 16-bit id, found by a
+/// linear scan from 1 and never freed when the token is dropped (`Face::get_next_local_id`), so
+/// one client session that declares 65 535 distinct keys panics (add with overflow). Measured
+/// here: a client declaring and dropping tokens on new keys, one alive at a time, slowed to a
+/// stall after 60 000 (not done after 300 s). The limit is the attacker's own session's; the
+/// token kinds still declare `URS_FLOOD_MESSAGES` tokens each.
+const TOKEN_KEYS: u64 = 30_000;
 
 /// splitmix64: the flood is the same for a given count.
 struct Rng(u64);
@@ -702,7 +711,7 @@ fn kinds() -> Vec<Kind> {
                 let capacity = match i % 3 {
                     0 => 0,
                     1 => 4_000_000_000,
-                    _ => rng.next() as u32,
+                    _ => (rng.next() % TOKEN_KEYS) as u32,
                 };
                 Op::Token(key(Key::Worker {
                     cell: CELL.into(),
@@ -719,7 +728,7 @@ fn kinds() -> Vec<Kind> {
                 Op::Token(key(Key::Node {
                     cell: CELL.into(),
                     role: "consensus".into(),
-                    id: format!("ghost{i}"),
+                    id: format!("ghost{}", i % TOKEN_KEYS),
                 }))
             },
         },
