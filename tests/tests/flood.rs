@@ -27,18 +27,19 @@
 //! | viewpoint queries | cam0 | query `arm/arm0/view`, `arm/arm9/view` | forwarded |
 //! | config keys | worker-2 | `config/inference-worker/worker-2` | forwarded |
 //! | bins | op0 | `bins/empty/<n>` | forwarded |
-//! | worker tokens | worker-2 | liveliness `worker/worker-2/<capacity>`, declared and dropped (30 000 keys at most: [`TOKEN_KEYS`]) | forwarded |
+//! | worker tokens | worker-2 | liveliness `worker/worker-2/<capacity>`, declared and dropped (20 000 keys at most: [`TOKEN_KEYS`]) | forwarded |
 //! | node tokens | consensus | liveliness `node/consensus/ghost<n>`, declared and dropped (the same) | forwarded |
 //! | frames of another worker | worker-2 | `session/deny<n>/frame/worker-1/0/0` | **refused** |
 //! | re-fetches of another worker | worker-2 | query `session/<s>/frame/worker-1/<o>/<v>` | **refused** (no reply) |
-//! | another worker's token | worker-2 | liveliness `worker/worker-1/<10^6+n>` | **refused** |
+//! | another worker's token | worker-2 | liveliness `worker/worker-1/<10^6+n>` (the same) | **refused** |
 //! | decisions | cam0 | `session/deny<n>/decision` | **refused** |
 //! | session errors | worker-2 | `session/deny<n>/error` | **refused** |
 //! | manifests | worker-2 | `session/deny<n>/manifest` | **refused** |
 //! | bins other than emptied | op0 | `bins/full/<n>` | **refused** |
 //!
-//! Every session run during the flood must execute (camera-edge's report, and the observer sees
-//! arm0 report `done` for every object of it); every node's peak resident memory (`VmHWM`,
+//! Every session run during the flood must execute (camera-edge's report, and arm0's journal has
+//! every object of it placed exactly once; the observer must see each `done` too, unless the TLS
+//! race below closed a link); every node's peak resident memory (`VmHWM`,
 //! sampled every 100 ms; camera-edge's until it exits) must stay under its ceiling in
 //! [`CEILINGS_MIB`]; afterwards each of worker, consensus, arm-bridge and router must stop on
 //! SIGINT within a second.
@@ -163,14 +164,14 @@ fn tokens_alive() -> usize {
         .unwrap_or(usize::MAX)
 }
 
-/// Distinct keys a token kind declares on (so at most as many key expressions per attacker
-/// session): zenoh 1.10.2 gives each key expression a client declares a 16-bit id, found by a
+/// Distinct keys a token kind declares on (so at most twice as many key expressions per attacker
+/// session: `worker-2`'s has two token kinds): zenoh 1.10.2 gives each key expression a client declares a 16-bit id, found by a
 /// linear scan from 1 and never freed when the token is dropped (`Face::get_next_local_id`), so
 /// one client session that declares 65 535 distinct keys panics (add with overflow). Measured
 /// here: a client declaring and dropping tokens on new keys, one alive at a time, slowed to a
 /// stall after 60 000 (not done after 300 s). The limit is the attacker's own session's; the
 /// token kinds still declare `URS_FLOOD_MESSAGES` tokens each.
-const TOKEN_KEYS: u64 = 30_000;
+const TOKEN_KEYS: u64 = 20_000;
 
 /// splitmix64: the flood is the same for a given count.
 struct Rng(u64);
@@ -772,7 +773,7 @@ fn kinds() -> Vec<Kind> {
                 Op::Token(key(Key::Worker {
                     cell: CELL.into(),
                     worker: "worker-1".into(),
-                    capacity: 1_000_000 + i as u32,
+                    capacity: 1_000_000 + (i % TOKEN_KEYS) as u32,
                 }))
             },
         },
@@ -1156,12 +1157,52 @@ async fn a_flood_of_garbage_on_every_key_kind_neither_stops_sessions_nor_grows_m
         None,
         "the ACL let refused messages through: {seen_by_class:?}"
     );
-    let done = seen.lock().unwrap().done.clone();
+    // Every object of every session placed exactly once, by the arm's own journal (its durable
+    // word: one `done` line per pick, one `complete` per session; it compacts only past 100 000
+    // lines). The observer's view of arm0's status is checked too, but its link is the test's and
+    // the TLS race can close it, as for the delivery check above.
+    let journal = std::fs::read_to_string(cell.tls.dir.join("arm.journal")).unwrap();
+    let mut placed: BTreeMap<(String, u64), usize> = BTreeMap::new();
+    let mut complete: BTreeMap<String, usize> = BTreeMap::new();
+    for line in journal.lines() {
+        let Ok(v) = serde_json::from_str::<serde_json::Value>(line) else {
+            continue;
+        };
+        let sid = v["session"].as_str().unwrap_or_default().to_string();
+        match v["event"].as_str() {
+            Some("done") => *placed.entry((sid, v["seq"].as_u64().unwrap())).or_default() += 1,
+            Some("complete") => *complete.entry(sid).or_default() += 1,
+            _ => {}
+        }
+    }
     for sid in &runs {
-        let picks = (0..cell.objects as u32)
-            .filter(|o| done.contains(&(sid.clone(), *o)))
-            .count();
-        assert_eq!(picks, cell.objects, "session {sid}: {picks} picks done");
+        for seq in 0..cell.objects as u64 {
+            let n = placed.get(&(sid.clone(), seq)).copied().unwrap_or(0);
+            assert_eq!(
+                n, 1,
+                "session {sid}, pick {seq}: done {n} times in the arm's journal"
+            );
+        }
+        assert_eq!(
+            complete.get(sid),
+            Some(&1),
+            "session {sid} not complete once"
+        );
+    }
+    let done = seen.lock().unwrap().done.clone();
+    let unseen: Vec<&String> = runs
+        .iter()
+        .filter(|sid| (0..cell.objects as u32).any(|o| !done.contains(&((*sid).clone(), o))))
+        .collect();
+    if !unseen.is_empty() {
+        assert!(
+            tls_race > 0,
+            "the observer did not see every pick of {unseen:?} done"
+        );
+        eprintln!(
+            "the observer missed picks of {} session(s) (its link: zenoh-link-tls closed {tls_race} link(s)); the arm's journal has every pick once",
+            unseen.len()
+        );
     }
     let refetch_of_another = kinds
         .iter()
