@@ -630,17 +630,19 @@ impl Bridge {
             cell: self.config.cell.clone(),
             session: d.session.clone(),
         };
-        if waiting.push(d, now) {
-            if !asker.ask(key.to_string()) {
-                warn!(%key, "too many recovery queries in flight; waiting for the manifest to be published");
-            }
-        } else {
+        let parked = d.session.clone();
+        let shed = waiting.push(d, now);
+        for old in &shed {
             self.counters.incr(counters::UNKNOWN_SESSION);
             warn!(
+                session = old.session,
                 waiting = waiting.len(),
                 bytes = waiting.bytes(),
-                "too many decisions wait for their manifest; this one is dropped"
+                "too many decisions wait for their manifest; the one that waited longest is dropped"
             );
+        }
+        if waiting.contains(&parked) && !asker.ask(key.to_string()) {
+            warn!(%key, "too many recovery queries in flight; waiting for the manifest to be published");
         }
     }
 

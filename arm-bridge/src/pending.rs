@@ -168,16 +168,25 @@ impl Pending {
         self.waiting.iter().map(|(d, _)| decision_bytes(d)).sum()
     }
 
-    /// Parks a decision that came at `now`; `false` (not parked) when `cap` already wait or
-    /// it would take the waiting decisions over their byte bound.
-    pub fn push(&mut self, decision: Decision, now: Duration) -> bool {
-        if self.waiting.len() >= self.cap
-            || self.bytes() + decision_bytes(&decision) > self.max_bytes
+    /// Parks a decision that came at `now`. When `cap` already wait, or it would take the
+    /// waiting decisions over their byte bound, the decisions that have waited longest make room
+    /// and are returned (a real session's decision waits only while its manifest is on its way,
+    /// so the longest waiting are the least likely ever to have one: decisions of sessions
+    /// nobody announced, sent before it, cannot keep it out). A decision over the byte bound
+    /// alone is returned itself, not parked.
+    pub fn push(&mut self, decision: Decision, now: Duration) -> Vec<Decision> {
+        let bytes = decision_bytes(&decision);
+        if bytes > self.max_bytes {
+            return vec![decision];
+        }
+        let mut shed = Vec::new();
+        while !self.waiting.is_empty()
+            && (self.waiting.len() >= self.cap.max(1) || self.bytes() + bytes > self.max_bytes)
         {
-            return false;
+            shed.push(self.waiting.remove(0).0);
         }
         self.waiting.push((decision, now));
-        true
+        shed
     }
 
     /// The decisions whose manifest is now known, in the order they came.
@@ -343,9 +352,9 @@ mod tests {
     fn a_decision_waits_for_its_manifest_exactly_the_configured_time() {
         let clock = ManualClock::new(0);
         let mut p = Pending::new(Duration::from_millis(5_000), 64);
-        assert!(p.push(decision("a"), clock.monotonic()));
+        assert!(p.push(decision("a"), clock.monotonic()).is_empty());
         clock.advance(Duration::from_millis(2_000));
-        assert!(p.push(decision("b"), clock.monotonic()));
+        assert!(p.push(decision("b"), clock.monotonic()).is_empty());
         clock.advance(Duration::from_millis(3_000));
         assert!(
             p.expire(clock.monotonic()).is_empty(),
@@ -371,10 +380,16 @@ mod tests {
     #[test]
     fn the_queue_and_the_manifest_cache_are_bounded() {
         let mut p = Pending::new(Duration::from_secs(1), 2);
-        assert!(p.push(decision("a"), Duration::ZERO));
-        assert!(p.push(decision("b"), Duration::ZERO));
-        assert!(!p.push(decision("c"), Duration::ZERO));
+        assert!(p.push(decision("a"), Duration::ZERO).is_empty());
+        assert!(p.push(decision("b"), Duration::ZERO).is_empty());
+        // Full: the decision that waited longest makes room for the newest.
+        let shed = p.push(decision("c"), Duration::ZERO);
+        assert_eq!(
+            shed.iter().map(|d| d.session.as_str()).collect::<Vec<_>>(),
+            ["a"]
+        );
         assert_eq!(p.len(), 2);
+        assert!(p.contains("b") && p.contains("c"));
         let mut known = Manifests::new(2);
         for s in ["a", "b", "c"] {
             known.insert(manifest(s));
