@@ -324,9 +324,15 @@ async fn main() -> anyhow::Result<()> {
                     let session = urs_bus::open(&bus).await?;
                     tracing::info!(listen = ?bus.listen, "router up");
                     urs_bus::stop_on_signal().wait().await;
+                    tracing::info!("router stopping");
                     urs_bus::close_within(session, urs_bus::CLOSE_WITHIN)
                         .await
                         .map_err(|e| anyhow::anyhow!("closing the router: {e}"))?;
+                    tracing::info!("router stopped");
+                    // Not through the runtime's drop: it waits for every blocking task, and
+                    // Zenoh's may still be busy with what a flood left (a router under 100 000
+                    // messages per key kind once did not exit within 5 s of SIGINT).
+                    std::process::exit(0);
                 }
             }
         }
