@@ -708,11 +708,12 @@ fn kinds() -> Vec<Kind> {
             name: "worker tokens",
             who: Who::Worker2,
             refused: false,
-            gen: |_, i, rng| {
+            gen: |_, i, _| {
                 let capacity = match i % 3 {
                     0 => 0,
                     1 => 4_000_000_000,
-                    _ => (rng.next() % TOKEN_KEYS) as u32,
+                    // Distinct for each i below TOKEN_KEYS, as random as before.
+                    _ => Rng(i % TOKEN_KEYS).next() as u32,
                 };
                 Op::Token(key(Key::Worker {
                     cell: CELL.into(),
