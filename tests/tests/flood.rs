@@ -115,6 +115,36 @@
 //!     close_notify", "Broken pipe": the known zenoh-link-tls defect, docs/security.md); a
 //!     worker whose link closes and reconnects has missed the session's manifest, so that
 //!     session's frames wait with the unknown ones. Not diagnosed further.
+//!   - 2026-12-24 (session 12), 100 000 per kind, one change at a time, 7 runs, alone on the
+//!     machine (during runs d to f the idle nodes of run c, whose test process had aborted, were
+//!     still up beside it):
+//!     - a. workers ask for a manifest they missed (afa2cc0): `fl1`-`fl34` executed; `fl35`
+//!       failed: its frames to worker-1 went unanswered for the 7.5 s of five 1.5 s waits while
+//!       the router logged TLS links failing ("tls handshake eof") and consensus's state query
+//!       to camera-edge went unanswered too.
+//!     - b. + retries back off (838048d, 1.5, 3, 6, 6, 6 s): `fl1`-`fl106` executed; then this
+//!       test's own attacker process aborted in zenoh (`face.rs:268`, "attempt to add with
+//!       overflow": see [`TOKEN_KEYS`]) after 2 068 072 messages.
+//!     - c. + token keys bounded (30 000): `fl1`-`fl1584` executed (19 min); the attacker aborted
+//!       the same way after 2 165 535 messages (worker-2's session holds two token kinds).
+//!     - d. + 20 000: all 2 200 000 messages sent; `fl1`-`fl44` executed; the check that the
+//!       observer saw every pick failed (its own link closed: the race, 5 links); arm0's
+//!       journal held 44 sessions complete, 176 picks.
+//!     - e. + picks checked in arm0's journal: `fl3` failed: camera-edge saw worker-1's token
+//!       go while worker-1 was up (no link failure in the router's or the worker's log), and
+//!       sent its frames to the attacker's benched `worker-2` until their attempts ran out.
+//!       Not diagnosed: zenoh logged "Unknown token id" errors in camera-edge at the time.
+//!     - f. + the arm-bridge keeps the newest waiting decision (eddd66d): all 2 200 000 sent,
+//!       `fl1`-`fl64` executed, every pick once in the journal, every node under its ceiling,
+//!       worker, consensus and arm-bridge stopped on SIGINT; the router did not exit within 5 s
+//!       (21 links closed by the race in the run).
+//!     - g. + the router exits once its session is closed (8b06d59): `fl1`-`fl53` executed;
+//!       camera-edge died of SIGILL during `fl54` (`dmesg`: "traps: tx-0 ... trap invalid
+//!       opcode ... in urs", the race's trap, here in camera-edge).
+//!     - Default runs (1 000 per kind) in the same hours: 1 of 11 failed before eddd66d (arm0
+//!       dropped fl1's decision: 103 "too many decisions wait" warnings); after it, 2 of 13
+//!       failed: once worker-1's token seen to go as in run e, once the delivery check (the
+//!       router forwarded under half of one kind with no TLS race logged).
 #![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
 
 use std::collections::{BTreeMap, HashSet, VecDeque};
