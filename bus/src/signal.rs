@@ -57,15 +57,24 @@ pub const CLOSE_WITHIN: std::time::Duration = std::time::Duration::from_millis(6
 /// Closes `session`, waiting at most `within`, for a process about to exit: `Ok(true)` when it
 /// closed, `Ok(false)` when the wait ran out. Then the session is leaked rather than dropped (its
 /// drop would wait for the close again): the operating system closes the sockets when the
-/// process exits, and peers see the links go as they would see a crash.
+/// process exits, and peers see the links go as they would see a crash. The close runs on a task
+/// of its own: Zenoh's close can block the thread that polls it (a router's did for 1.5 s after
+/// 100 000 messages per key kind, so a timeout polled beside it on that thread fired late).
 pub async fn close_within(
     session: zenoh::Session,
     within: std::time::Duration,
 ) -> Result<bool, crate::BusError> {
-    match tokio::time::timeout(within, session.close()).await {
-        Ok(closed) => closed
+    let closing = session.clone();
+    let task = tokio::spawn(async move { closing.close().await });
+    match tokio::time::timeout(within, task).await {
+        Ok(Ok(closed)) => closed
             .map(|()| true)
             .map_err(crate::BusError::zenoh("close", "the session")),
+        Ok(Err(e)) => {
+            tracing::warn!("closing the Zenoh session failed: {e}; stopping anyway");
+            std::mem::forget(session);
+            Ok(false)
+        }
         Err(_) => {
             tracing::warn!(
                 ms = within.as_millis() as u64,
