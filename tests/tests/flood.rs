@@ -141,6 +141,17 @@
 //!     - g. + the router exits once its session is closed (8b06d59): `fl1`-`fl53` executed;
 //!       camera-edge died of SIGILL during `fl54` (`dmesg`: "traps: tx-0 ... trap invalid
 //!       opcode ... in urs", the race's trap, here in camera-edge).
+//!     - h. the same code as g: all 2 200 000 sent, `fl1`-`fl74` executed, every pick once,
+//!       every node under its ceiling; the router now exited (status 0), but 1.56 s after
+//!       SIGINT: its 600 ms close bound fired after 1.5 s, as Zenoh's close blocked the thread
+//!       that polled the timeout beside it.
+//!     - i. + the close on a task of its own (`urs_bus::close_within`): **passed**: 2 200 000
+//!       messages in 239.5 s, 119 sessions executed, every pick once in arm0's journal (the
+//!       observer missed picks of 17: its link, 16 links closed by the race); VmHWM before ->
+//!       after: router 27 -> 169 MiB (ceiling 256), arm-bridge 27 -> 35, consensus 26 -> 32,
+//!       worker 27 -> 30, camera-edge 31-42 per session; SIGINT: worker 55 ms, consensus 52,
+//!       arm-bridge 53, router 655 ms. One passing run: the defects above (the race's links and
+//!       traps, a worker's token heard to go) were not hit in it, not fixed.
 //!     - Default runs (1 000 per kind) in the same hours: 1 of 11 failed before eddd66d (arm0
 //!       dropped fl1's decision: 103 "too many decisions wait" warnings); after it, 2 of 13
 //!       failed: once worker-1's token seen to go as in run e, once the delivery check (the
