@@ -153,7 +153,7 @@
 //!       arm-bridge 53, router 655 ms. One passing run: the defects above (the race's links and
 //!       traps, a worker's token heard to go) were not hit in it, not fixed.
 //!     - Default runs (1 000 per kind) in the same hours: 1 of 11 failed before eddd66d (arm0
-//!       dropped fl1's decision: 103 "too many decisions wait" warnings); after it, 2 of 13
+//!       dropped fl1's decision: 103 "too many decisions wait" warnings); after it, 2 of 17 (with 4 runs after run i)
 //!       failed: once worker-1's token seen to go as in run e, once the delivery check (the
 //!       router forwarded under half of one kind with no TLS race logged).
 #![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
