@@ -36,7 +36,6 @@ pub fn ort_lib() -> Option<PathBuf> {
     urs_embed::onnxruntime_in_venv(&workspace_root().join(".venv"))
 }
 
-/// Model options for lite0, or `None` (with a message) when tools/setup.sh has not been run.
 /// Says why a test skips, or fails it with that reason under `URS_REQUIRE_MODEL=1` (set by the
 /// README's test command): what `tools/setup.sh` installs must be there in CI.
 pub fn skip_unless_required(msg: &str) {
@@ -44,6 +43,7 @@ pub fn skip_unless_required(msg: &str) {
     eprintln!("skipped: {msg}");
 }
 
+/// Model options for lite0, or `None` (with a message) when tools/setup.sh has not been run.
 /// With `URS_REQUIRE_MODEL=1` (set by the README's test command) a missing model fails the test
 /// instead: CI must never pass by skipping inference.
 pub fn model_options() -> Option<ModelOptions> {
