@@ -169,18 +169,19 @@ fn valid_frame(sid: &str, object: u32, view: u32, png: &[u8]) -> (String, Vec<u8
 }
 
 /// Valid frames on `worker-1`'s keys until `stop`, faster than the worker embeds: of sessions
-/// with no manifest (each a new one), and (one in four) of views `sid`'s manifest does not have.
+/// with no manifest (each a new one, ids from `first` on), and (one in four) of views `sid`'s
+/// manifest does not have.
 fn unknown_frames(
     attacker: &Session,
     sid: &'static str,
+    first: u32,
     stop: &Arc<AtomicBool>,
     sent: &Arc<AtomicUsize>,
 ) -> tokio::task::JoinHandle<()> {
     let (attacker, stop, sent) = (attacker.clone(), stop.clone(), sent.clone());
     let png = png_bomb(8);
     tokio::spawn(async move {
-        // Session ids of its own (a second flood starts elsewhere).
-        let mut i = (sent.load(Ordering::Relaxed) as u32).wrapping_mul(7919);
+        let mut i = first;
         while !stop.load(Ordering::Relaxed) {
             let (key, body) = if i % 4 == 3 {
                 valid_frame(sid, 100 + i % 50, 0, &png)
@@ -218,7 +219,7 @@ async fn valid_frames_of_unknown_sessions_and_views_do_not_crowd_out_a_sessions_
         Arc::new(AtomicBool::new(false)),
         Arc::new(AtomicUsize::new(0)),
     );
-    let flood = unknown_frames(&attacker, sid, &stop, &sent);
+    let flood = unknown_frames(&attacker, sid, 0, &stop, &sent);
     tokio::time::sleep(Duration::from_millis(500)).await;
     let started = Instant::now();
     cell.start_camera(sid, &[]);
@@ -248,8 +249,9 @@ async fn a_worker_that_missed_the_manifest_asks_for_it_and_is_not_crowded_out() 
         Arc::new(AtomicUsize::new(0)),
     );
     let floods = [
-        unknown_frames(&attacker, sid, &stop, &sent),
-        unknown_frames(&attacker, sid, &stop, &sent),
+        unknown_frames(&attacker, sid, 0, &stop, &sent),
+        // Session ids of its own.
+        unknown_frames(&attacker, sid, 1 << 30, &stop, &sent),
     ];
     // The manifest goes out while no worker is up (camera-edge waits for one to dispatch); the
     // worker that comes afterwards has never heard it (as one whose link was down would not).
