@@ -248,8 +248,9 @@ impl FrameQueue {
         self.ready.notify_one();
     }
 
-    /// Moves the waiting frames of `session` (whose manifest was just learnt) ahead of the
-    /// unknown ones, in their order; how many moved.
+    /// Ranks the waiting frames of `session` (whose manifest was just learnt) again: its views
+    /// move ahead of the unknown frames, in their order, and views the manifest lacks leave the
+    /// queue (counted as [`counters::NOT_IN_MANIFEST`]); how many moved.
     pub(crate) fn promote(&self, session: &str) -> usize {
         let Ok(mut w) = self.waiting.lock() else {
             return 0;
@@ -258,8 +259,16 @@ impl FrameQueue {
             .into_iter()
             .partition(|j| j.frame.session == session);
         w.unknown = others;
-        let moved = theirs.len();
-        w.known.extend(theirs);
+        let mut moved = 0;
+        for job in theirs {
+            if self.manifests.standing(&job.frame) == Standing::Known {
+                w.known.push_back(job);
+                moved += 1;
+            } else {
+                w.forget(&job);
+                self.counters.incr(counters::NOT_IN_MANIFEST);
+            }
+        }
         moved
     }
 
@@ -444,13 +453,16 @@ mod tests {
 
     #[test]
     fn a_manifest_learnt_late_moves_its_sessions_waiting_frames_up() {
-        let (q, mut rx, manifests, _) = queue(8, 1 << 20);
+        let (q, mut rx, manifests, counters) = queue(8, 1 << 20);
         q.offer(job("u1", 0, 0, 10));
         q.offer(job("late", 0, 0, 10));
         q.offer(job("u2", 0, 0, 10));
+        q.offer(job("late", 5, 0, 10));
         q.offer(job("late", 1, 0, 10));
         manifests.insert(&manifest("late", 2, 1));
+        // Its views go first; a view the manifest lacks leaves the queue.
         assert_eq!(q.promote("late"), 2);
+        assert_eq!(counters.get(counters::NOT_IN_MANIFEST), 1);
         assert_eq!(
             order(&mut rx),
             [("late", 0, 0), ("late", 1, 0), ("u1", 0, 0), ("u2", 0, 0)].map(|(s, o, v)| (
