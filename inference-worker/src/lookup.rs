@@ -15,7 +15,7 @@
 //! session and cell; a forged one is no worse than a forged manifest put on the bus (the first
 //! manifest of a session is the one every node keeps).
 
-use std::collections::{HashMap, HashSet, VecDeque};
+use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -23,10 +23,11 @@ use tokio::sync::Notify;
 use tracing::{info, warn};
 use urs_bus::zenoh::Session;
 use urs_bus::{Clock, Counters};
-use urs_protocol::{decode_keyed, Inbound, Key};
+use urs_protocol::{Inbound, Key};
 
 use crate::counters;
 use crate::intake::{FrameQueue, Manifests};
+use crate::outbox::first_reply;
 
 /// Frames of a session of unknown manifest before it is asked for.
 pub const MIN_FRAMES: u32 = 2;
@@ -49,15 +50,57 @@ pub(crate) struct Lookups {
     clock: Arc<dyn Clock>,
 }
 
-#[derive(Default)]
+/// Sessions remembered with a value, at most `cap`, the first remembered forgotten first (a
+/// value set again keeps the session's place).
+struct Recent<V> {
+    values: HashMap<String, V>,
+    order: VecDeque<String>,
+    cap: usize,
+}
+
+impl<V> Recent<V> {
+    fn new(cap: usize) -> Self {
+        Recent {
+            values: HashMap::new(),
+            order: VecDeque::new(),
+            cap,
+        }
+    }
+
+    fn get(&self, session: &str) -> Option<&V> {
+        self.values.get(session)
+    }
+
+    fn set(&mut self, session: &str, value: V) {
+        if self.values.insert(session.to_string(), value).is_some() {
+            return;
+        }
+        self.order.push_back(session.to_string());
+        while self.order.len() > self.cap {
+            if let Some(old) = self.order.pop_front() {
+                self.values.remove(&old);
+            }
+        }
+    }
+}
+
 struct Table {
-    once: HashSet<String>,
-    once_order: VecDeque<String>,
+    /// Sessions seen with one frame.
+    once: Recent<()>,
     /// Candidate -> frames seen.
     candidates: HashMap<String, u32>,
     /// Session -> when it was asked for (monotonic).
-    asked: HashMap<String, Duration>,
-    asked_order: VecDeque<String>,
+    asked: Recent<Duration>,
+}
+
+impl Default for Table {
+    fn default() -> Self {
+        Table {
+            once: Recent::new(MAX_SEEN_ONCE),
+            candidates: HashMap::new(),
+            asked: Recent::new(MAX_ASKED),
+        }
+    }
 }
 
 impl Table {
@@ -65,27 +108,6 @@ impl Table {
         self.asked
             .get(session)
             .is_some_and(|t| now.saturating_sub(*t) < LOOKUP_RETRY)
-    }
-
-    fn remember_once(&mut self, session: &str) {
-        if self.once.len() >= MAX_SEEN_ONCE {
-            if let Some(old) = self.once_order.pop_front() {
-                self.once.remove(&old);
-            }
-        }
-        self.once.insert(session.to_string());
-        self.once_order.push_back(session.to_string());
-    }
-
-    fn mark_asked(&mut self, session: &str, now: Duration) {
-        if self.asked.insert(session.to_string(), now).is_none() {
-            self.asked_order.push_back(session.to_string());
-            while self.asked_order.len() > MAX_ASKED {
-                if let Some(old) = self.asked_order.pop_front() {
-                    self.asked.remove(&old);
-                }
-            }
-        }
     }
 }
 
@@ -111,8 +133,8 @@ impl Lookups {
             *n = n.saturating_add(1);
             return;
         }
-        if !t.once.contains(session) {
-            t.remember_once(session);
+        if t.once.get(session).is_none() {
+            t.once.set(session, ());
             return;
         }
         if t.candidates.len() >= MAX_CANDIDATES {
@@ -142,7 +164,7 @@ impl Lookups {
             .max_by(|(a, n), (b, m)| n.cmp(m).then_with(|| b.cmp(a)))
             .map(|(s, _)| s.clone())?;
         t.candidates.remove(&best);
-        t.mark_asked(&best, now);
+        t.asked.set(&best, now);
         Some(best)
     }
 
@@ -178,10 +200,8 @@ pub(crate) async fn run(
             session: sid.clone(),
         }
         .to_string();
-        if ask(&session, &key, &sid, timeout).await.is_some_and(|m| {
+        if let Some(m) = ask(&session, &key, &sid, timeout).await {
             manifests.insert(&m);
-            true
-        }) {
             counters.incr(counters::MANIFESTS_LOOKED_UP);
             let moved = frames.promote(&sid);
             info!(
@@ -196,32 +216,26 @@ pub(crate) async fn run(
     }
 }
 
-/// The manifest of `sid` from whoever serves `key`, if a reply is one.
+/// The manifest of `sid` from whoever serves `key`, if a reply is one: the key must be the
+/// manifest's own, and the body a manifest of that session.
 async fn ask(
     session: &Session,
     key: &str,
     sid: &str,
     timeout: Duration,
 ) -> Option<urs_protocol::SessionManifest> {
-    let replies = match session.get(key).timeout(timeout).await {
-        Ok(r) => r,
+    first_reply(session, key, timeout, |reply| match reply {
+        Ok((_, Inbound::Manifest(m))) if m.session == sid => Some(m),
+        Ok(_) => {
+            warn!("{key}: the answer is not this session's manifest");
+            None
+        }
         Err(e) => {
-            warn!("asking for {key}: {e}");
-            return None;
+            warn!("{key}: unusable answer: {e}");
+            None
         }
-    };
-    while let Ok(reply) = replies.recv_async().await {
-        let Ok(sample) = reply.result() else {
-            continue;
-        };
-        // The key must be the manifest's own, and the body a manifest of that session.
-        match decode_keyed(key, &sample.payload().to_bytes()) {
-            Ok((_, Inbound::Manifest(m))) if m.session == sid => return Some(m),
-            Ok(_) => warn!("{key}: the answer is not this session's manifest"),
-            Err(e) => warn!("{key}: unusable answer: {e}"),
-        }
-    }
-    None
+    })
+    .await
 }
 
 #[cfg(test)]
@@ -296,7 +310,7 @@ mod tests {
             l.take();
         }
         let t = l.inner.lock().unwrap();
-        assert!(t.once.len() <= MAX_SEEN_ONCE && t.once_order.len() <= MAX_SEEN_ONCE);
-        assert!(t.asked.len() <= MAX_ASKED && t.asked_order.len() <= MAX_ASKED);
+        assert!(t.once.values.len() <= MAX_SEEN_ONCE && t.once.order.len() <= MAX_SEEN_ONCE);
+        assert!(t.asked.values.len() <= MAX_ASKED && t.asked.order.len() <= MAX_ASKED);
     }
 }

@@ -6,7 +6,7 @@ use std::time::Duration;
 use tracing::{error, info, warn};
 use urs_bus::zenoh::Session;
 use urs_bus::{publish_with_retry, Counters};
-use urs_protocol::{decode_keyed, Frame, FrameRejected, Inbound, Key};
+use urs_protocol::{decode_keyed, Frame, FrameRejected, Inbound, InboundError, Key};
 
 use crate::counters;
 
@@ -40,35 +40,34 @@ impl Outbox {
             return None;
         }
         let selector = key.to_string();
-        let replies = match self
-            .session
-            .get(&selector)
-            .timeout(self.refetch_timeout)
-            .await
-        {
-            Ok(r) => r,
-            Err(e) => {
-                warn!("asking again for {selector}: {e}");
-                return None;
-            }
-        };
-        while let Ok(reply) = replies.recv_async().await {
-            let Ok(sample) = reply.result() else {
-                continue;
-            };
-            // The reply must be this very frame: its key and its body.
-            match decode_keyed(&selector, &sample.payload().to_bytes()) {
-                Ok((_, Inbound::Frame(frame))) => {
-                    self.counters.incr(counters::REFETCHED);
-                    info!("{selector}: got the frame again from camera-edge");
-                    return Some(frame);
+        let frame = first_reply(
+            &self.session,
+            &selector,
+            self.refetch_timeout,
+            |reply| match reply {
+                Ok((_, Inbound::Frame(frame))) => Some(frame),
+                Ok(_) => {
+                    warn!("{selector}: the answer is not a frame");
+                    None
                 }
-                Ok(_) => warn!("{selector}: the answer is not a frame"),
-                Err(e) => warn!("{selector}: the frame sent again is unusable too: {e}"),
+                Err(e) => {
+                    warn!("{selector}: the frame sent again is unusable too: {e}");
+                    None
+                }
+            },
+        )
+        .await;
+        match frame {
+            Some(frame) => {
+                self.counters.incr(counters::REFETCHED);
+                info!("{selector}: got the frame again from camera-edge");
+                Some(frame)
+            }
+            None => {
+                warn!("{selector}: nobody sent the frame again");
+                None
             }
         }
-        warn!("{selector}: nobody sent the frame again");
-        None
     }
 
     /// Tells camera-edge and consensus that a frame cannot be used, so it is neither retried
@@ -99,4 +98,32 @@ impl Outbox {
         };
         self.publish(&key, &msg).await;
     }
+}
+
+/// Asks `selector` once (a `get`, waiting at most `timeout`) and gives the first reply `take`
+/// accepts; each reply is decoded against the selector itself (its key and its body must agree,
+/// [`decode_keyed`]) before `take` sees it. `None` when the get fails or nothing is accepted in
+/// time. The worker's re-fetches and manifest lookups ask this way.
+pub(crate) async fn first_reply<T>(
+    session: &Session,
+    selector: &str,
+    timeout: Duration,
+    mut take: impl FnMut(Result<(Key, Inbound), InboundError>) -> Option<T>,
+) -> Option<T> {
+    let replies = match session.get(selector).timeout(timeout).await {
+        Ok(r) => r,
+        Err(e) => {
+            warn!("asking for {selector}: {e}");
+            return None;
+        }
+    };
+    while let Ok(reply) = replies.recv_async().await {
+        let Ok(sample) = reply.result() else {
+            continue;
+        };
+        if let Some(t) = take(decode_keyed(selector, &sample.payload().to_bytes())) {
+            return Some(t);
+        }
+    }
+    None
 }
