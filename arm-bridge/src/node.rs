@@ -638,7 +638,7 @@ impl Bridge {
                 session = old.session,
                 waiting = waiting.len(),
                 bytes = waiting.bytes(),
-                "too many decisions wait for their manifest; the one that waited longest is dropped"
+                "too many decisions wait for their manifest; dropped (the one that waited longest, or one over the byte bound alone)"
             );
         }
         if waiting.contains(&parked) && !asker.ask(key.to_string()) {
