@@ -180,6 +180,16 @@ pub struct EvalArgs {
     /// not given).
     #[arg(long)]
     pub stream_param: Option<f64>,
+    /// `--stream` with a holding area of this many objects: an object that would open an empty
+    /// bin on its own (no other object of its session with it) is left where it is and decided
+    /// with the next session, up to this many at a time; the last session places everything.
+    /// 0: every object is placed in its own session (the cell's behaviour).
+    #[arg(long, default_value_t = 0)]
+    pub stream_hold: usize,
+    /// `--stream` study only, not a rule a cell can run: the first session is placed by the
+    /// classes, the later ones by `--stream-method` (how much of the loss is the first session's).
+    #[arg(long)]
+    pub stream_oracle_first: bool,
 }
 
 /// `--crop`: one of [`Crop::ALL`], listed in the help.

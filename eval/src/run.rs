@@ -205,6 +205,8 @@ fn stream_of(
         linkage: args.linkage,
         consensus_linkage: args.consensus_linkage,
         param: args.stream_param,
+        hold: args.stream_hold,
+        first_by_class: args.stream_oracle_first,
     };
     Ok(Some(crate::stream::stream_study(&objects, truth, k, &cfg)?))
 }

@@ -8,9 +8,13 @@
 //! the memory off, and the all-at-once figure (one clustering of every object: MVEC with several
 //! views, Ward with one). Means over `--seeds` shuffles.
 //!
-//! Three ways of deciding a session with the memory ([`StreamMethod`]) can be measured:
-//! constrained agglomerative clustering (urs's), nearest prototype, and matching of the session's
-//! own clusters to the bins.
+//! The ways of deciding a session with the memory ([`StreamMethod`]) can be compared: urs's
+//! constrained agglomerative clustering, its threshold rules and the alternatives measured in
+//! docs/bin-memory.md, and two oracles that read the classes (not rules a cell can run: they bound
+//! what a better count of kinds, or a perfect first session, could reach). `--stream-hold` adds a
+//! holding area: an object that would open an empty bin alone waits for the next session.
+
+use std::collections::{BTreeMap, BTreeSet};
 
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -73,6 +77,11 @@ pub enum StreamMethod {
     /// bin). `--stream-param` 1: a cluster whose majority bin is another, larger cluster's also
     /// takes an empty bin (a past merge repaired for what comes next).
     Recluster,
+    /// Not a rule a cell can run: constrained, stopping at the number of clusters the classes
+    /// call for (the bins in use plus the session's classes that are not the majority of any bin;
+    /// at most k), with no threshold. It bounds what any rule that only chooses how many kinds a
+    /// session holds can reach with these features.
+    Oracle,
 }
 
 /// Settings of the stream study.
@@ -98,6 +107,13 @@ pub struct StreamConfig {
     pub consensus_linkage: Linkage,
     /// The method's parameter (see [`StreamMethod`]); `None`: its default.
     pub param: Option<f64>,
+    /// Objects that may wait for the next session instead of opening an empty bin alone
+    /// (`--stream-hold`; 0: none).
+    pub hold: usize,
+    /// Not a rule a cell can run: the first session is placed by the classes (each class the
+    /// next empty bin), the later ones by `method` (`--stream-oracle-first`). It shows how much of
+    /// the loss comes from the first session, when every bin is empty.
+    pub first_by_class: bool,
 }
 
 /// What `--stream` reports (means over the seeds).
@@ -362,6 +378,7 @@ fn with_memory(
     memory: &BinMemory,
     cfg: &StreamConfig,
     seed: u64,
+    oracle_clusters: usize,
 ) -> Result<Vec<usize>, EvalError> {
     let k = memory.bins.len();
     let anchors = memory.anchors();
@@ -428,6 +445,16 @@ fn with_memory(
                 .collect()
         }
         StreamMethod::Recluster => recluster(objects, memory, k, &ccfg, cfg.param.unwrap_or(0.0)),
+        StreamMethod::Oracle => {
+            let in_use = anchors.iter().map(|a| a.bin + 1).max().unwrap_or(0);
+            let clusters = oracle_clusters.max(in_use).clamp(1, k);
+            // Every merge counts as forced, so merging stops at `clusters`.
+            let open = ConstrainedConfig {
+                new_kind_distance: 0.0,
+                ..ccfg
+            };
+            Ok(assign_to_bins(objects, &anchors, clusters, &open)?.bins)
+        }
         StreamMethod::Fused => {
             let means: Vec<Vec<f32>> = objects.iter().map(|v| centroid(v)).collect();
             let one: Vec<Vec<&[f32]>> = means.iter().map(|m| vec![m.as_slice()]).collect();
@@ -611,37 +638,96 @@ fn one_stream(
     let mut order: Vec<usize> = (0..objects.len()).collect();
     order.shuffle(&mut ChaCha8Rng::seed_from_u64(seed));
     let mut memory = BinMemory::new(k, cfg.memory_size, seed);
-    let mut on = vec![0usize; objects.len()];
+    let mut on: Vec<Option<usize>> = vec![None; objects.len()];
     let mut off = vec![0usize; objects.len()];
     let mut session_nmi = Vec::new();
-    for (s, chunk) in order.chunks(cfg.session_objects.max(1)).enumerate() {
+    // Classes placed in each bin (for the oracle only).
+    let mut held: Vec<BTreeMap<usize, usize>> = vec![BTreeMap::new(); k];
+    let chunks: Vec<&[usize]> = order.chunks(cfg.session_objects.max(1)).collect();
+    let mut waiting: Vec<usize> = Vec::new();
+    for (s, fresh) in chunks.iter().enumerate() {
+        let mut chunk: Vec<usize> = std::mem::take(&mut waiting);
+        chunk.extend_from_slice(fresh);
         let sub: Vec<Vec<&[f32]>> = chunk.iter().map(|&o| objects[o].clone()).collect();
         let sub_truth: Vec<usize> = chunk.iter().map(|&o| truth[o]).collect();
         let session_seed = seed.wrapping_mul(1_000_003).wrapping_add(s as u64);
-        let bins = with_memory(&sub, &memory, cfg, session_seed)?;
-        session_nmi.push(nmi(&sub_truth, &bins)?);
+        let majority: BTreeSet<usize> = held
+            .iter()
+            .filter_map(|h| h.iter().max_by_key(|(c, n)| (**n, std::cmp::Reverse(**c))))
+            .map(|(c, _)| *c)
+            .collect();
+        let new_kinds: BTreeSet<usize> = sub_truth
+            .iter()
+            .filter(|c| !majority.contains(c))
+            .copied()
+            .collect();
+        let in_use = held.iter().filter(|h| !h.is_empty()).count();
+        let bins = if cfg.first_by_class && s == 0 {
+            let mut named: BTreeMap<usize, usize> = BTreeMap::new();
+            sub_truth
+                .iter()
+                .map(|c| {
+                    let next = named.len() % k;
+                    *named.entry(*c).or_insert(next)
+                })
+                .collect()
+        } else {
+            with_memory(&sub, &memory, cfg, session_seed, in_use + new_kinds.len())?
+        };
+        // The holding area: objects alone in a bin that was empty wait for the next session.
+        let mut keep = vec![true; chunk.len()];
+        if cfg.hold > 0 && s + 1 < chunks.len() {
+            for i in 0..chunk.len() {
+                let alone = bins.iter().filter(|&&b| b == bins[i]).count() == 1;
+                if alone && memory.bins[bins[i]].items.is_empty() && waiting.len() < cfg.hold {
+                    keep[i] = false;
+                    waiting.push(chunk[i]);
+                }
+            }
+        }
+        let placed_truth: Vec<usize> = (0..chunk.len())
+            .filter(|&i| keep[i])
+            .map(|i| sub_truth[i])
+            .collect();
+        let placed_bins: Vec<usize> = (0..chunk.len())
+            .filter(|&i| keep[i])
+            .map(|i| bins[i])
+            .collect();
+        if !placed_bins.is_empty() {
+            session_nmi.push(nmi(&placed_truth, &placed_bins)?);
+        }
         let placed: Vec<(u32, u32, Vec<&[f32]>)> = sub
             .iter()
             .zip(&bins)
             .enumerate()
+            .filter(|(i, _)| keep[*i])
             .map(|(i, (v, &b))| (i as u32, b as u32, v.clone()))
             .collect();
         memory
             .apply(&format!("s{s}"), "eval", &placed)
             .map_err(|e| EvalError::Config(e.to_string()))?;
-        for (&o, &b) in chunk.iter().zip(&bins) {
-            on[o] = b;
+        for ((&o, &b), _) in chunk.iter().zip(&bins).zip(&keep).filter(|(_, &k)| k) {
+            on[o] = Some(b);
+            if let Some(h) = held.get_mut(b) {
+                *h.entry(truth[o]).or_insert(0) += 1;
+            }
         }
-        let alone_bins = alone(&sub, k, cfg, session_seed)?;
-        for (&o, &b) in chunk.iter().zip(&alone_bins) {
+        let fresh_sub: Vec<Vec<&[f32]>> = fresh.iter().map(|&o| objects[o].clone()).collect();
+        let alone_bins = alone(&fresh_sub, k, cfg, session_seed)?;
+        for (&o, &b) in fresh.iter().zip(&alone_bins) {
             off[o] = b;
         }
     }
-    let sessions = session_nmi.len();
+    let sessions = chunks.len();
+    let on = on
+        .iter()
+        .enumerate()
+        .map(|(o, b)| b.ok_or_else(|| EvalError::Config(format!("object {o} was never placed"))))
+        .collect::<Result<Vec<usize>, EvalError>>()?;
     Ok((
         nmi(truth, &on)?,
         purity(truth, &on)?,
-        session_nmi.iter().sum::<f64>() / sessions.max(1) as f64,
+        session_nmi.iter().sum::<f64>() / session_nmi.len().max(1) as f64,
         nmi(truth, &off)?,
         sessions,
     ))
@@ -706,26 +792,35 @@ mod tests {
         (objs, truth)
     }
 
-    #[test]
-    fn memory_keeps_bins_and_off_mixes_them() {
-        let (objs, truth) = data();
-        let views: Vec<Vec<&[f32]>> = objs
-            .iter()
-            .map(|o| o.iter().map(Vec::as_slice).collect())
-            .collect();
-        let cfg = StreamConfig {
-            session_objects: 2,
+    /// The study's settings for the test data: sessions of `session_objects`, 20 draws.
+    fn config(session_objects: usize, seeds: usize, method: StreamMethod) -> StreamConfig {
+        StreamConfig {
+            session_objects,
             memory_size: 8,
             new_kind_distance: 0.5,
             partitions: 20,
-            seeds: 3,
+            seeds,
             seed: 0,
-            method: StreamMethod::Constrained,
+            method,
             linkage: Linkage::Ward,
             consensus_linkage: Linkage::Ward,
             param: None,
-        };
-        let s = stream_study(&views, &truth, 3, &cfg).unwrap();
+            hold: 0,
+            first_by_class: false,
+        }
+    }
+
+    fn as_views(objs: &[Vec<Vec<f32>>]) -> Vec<Vec<&[f32]>> {
+        objs.iter()
+            .map(|o| o.iter().map(Vec::as_slice).collect())
+            .collect()
+    }
+
+    #[test]
+    fn memory_keeps_bins_and_off_mixes_them() {
+        let (objs, truth) = data();
+        let cfg = config(2, 3, StreamMethod::Constrained);
+        let s = stream_study(&as_views(&objs), &truth, 3, &cfg).unwrap();
         assert_eq!(s.sessions, 6);
         assert_eq!(s.final_nmi, 1.0);
         assert_eq!(s.all_at_once_nmi, 1.0);
@@ -735,32 +830,39 @@ mod tests {
     #[test]
     fn threshold_variants_keep_separated_kinds() {
         let (objs, truth) = data();
-        let views: Vec<Vec<&[f32]>> = objs
-            .iter()
-            .map(|o| o.iter().map(Vec::as_slice).collect())
-            .collect();
-        for method in [
-            StreamMethod::Calibrated,
-            StreamMethod::Gap,
-            StreamMethod::Expected,
-            StreamMethod::ExpectedUp,
-            StreamMethod::Prototypes,
-            StreamMethod::Kprior,
+        for (method, first_by_class) in [
+            (StreamMethod::Calibrated, false),
+            (StreamMethod::Gap, false),
+            (StreamMethod::Expected, false),
+            (StreamMethod::ExpectedUp, false),
+            (StreamMethod::Prototypes, false),
+            (StreamMethod::Kprior, false),
+            (StreamMethod::Oracle, false),
+            (StreamMethod::Constrained, true),
+            (StreamMethod::Oracle, true),
         ] {
             let cfg = StreamConfig {
-                session_objects: 4,
-                memory_size: 8,
-                new_kind_distance: 0.5,
-                partitions: 20,
-                seeds: 2,
-                seed: 0,
-                method,
-                linkage: Linkage::Ward,
-                consensus_linkage: Linkage::Ward,
-                param: None,
+                first_by_class,
+                ..config(4, 2, method)
             };
-            let s = stream_study(&views, &truth, 3, &cfg).unwrap();
+            let s = stream_study(&as_views(&objs), &truth, 3, &cfg).unwrap();
             assert_eq!(s.final_nmi, 1.0, "{method:?}: {s:?}");
+        }
+    }
+
+    #[test]
+    fn held_objects_are_all_placed_by_the_end_of_the_stream() {
+        let (objs, truth) = data();
+        for hold in [1, 2, 12] {
+            let cfg = StreamConfig {
+                hold,
+                ..config(2, 3, StreamMethod::Constrained)
+            };
+            // Sessions of two objects of different kinds: each would open a bin alone, so
+            // they wait; one_stream fails if any object is never placed.
+            let s = stream_study(&as_views(&objs), &truth, 3, &cfg).unwrap();
+            assert_eq!(s.sessions, 6);
+            assert_eq!(s.final_nmi, 1.0, "hold {hold}: {s:?}");
         }
     }
 
