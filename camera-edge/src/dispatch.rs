@@ -64,6 +64,17 @@ pub fn ack_wait(ack_timeout: Duration, attempt: u32) -> Duration {
     ack_timeout.saturating_mul(factor)
 }
 
+/// What to do with a worker's request for a frame again ([`Dispatcher::resend`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Resend {
+    /// Send it.
+    Send,
+    /// Refused: the frame was never sent to that worker.
+    NotSent,
+    /// Refused: the worker has had it again as many times as it was sent it.
+    Enough,
+}
+
 /// Workers (live and benched) the dispatcher keeps at most; more tokens are refused.
 pub const MAX_WORKERS: usize = 256;
 
@@ -188,8 +199,10 @@ pub struct Dispatcher {
     gone: BTreeMap<String, u32>,
     /// The session's views.
     known: BTreeSet<ViewRef>,
-    /// The workers each frame was sent to.
-    sent_to: BTreeMap<ViewRef, BTreeSet<String>>,
+    /// The workers each frame was sent to, with the times it was sent to each.
+    sent_to: BTreeMap<ViewRef, BTreeMap<String, u32>>,
+    /// Times each worker was sent a frame again on its request ([`Dispatcher::resend`]).
+    resent: BTreeMap<(ViewRef, String), u32>,
     pending: VecDeque<ViewRef>,
     in_flight: BTreeMap<ViewRef, InFlight>,
     attempts: BTreeMap<ViewRef, u32>,
@@ -232,6 +245,7 @@ impl Dispatcher {
             gone: BTreeMap::new(),
             known,
             sent_to: BTreeMap::new(),
+            resent: BTreeMap::new(),
             pending,
             in_flight: BTreeMap::new(),
             attempts: BTreeMap::new(),
@@ -432,7 +446,12 @@ impl Dispatcher {
         if let Some(w) = self.workers.get_mut(&worker) {
             w.in_flight.insert(view);
         }
-        self.sent_to.entry(view).or_default().insert(worker.clone());
+        *self
+            .sent_to
+            .entry(view)
+            .or_default()
+            .entry(worker.clone())
+            .or_insert(0) += 1;
         self.in_flight.insert(
             view,
             InFlight {
@@ -455,7 +474,11 @@ impl Dispatcher {
         if !self.known.contains(&view) {
             return Ack::UnknownView;
         }
-        if !self.sent_to.get(&view).is_some_and(|w| w.contains(worker)) {
+        if !self
+            .sent_to
+            .get(&view)
+            .is_some_and(|w| w.contains_key(worker))
+        {
             return Ack::NotSent;
         }
         if let Some(b) = self.benched.remove(worker) {
@@ -477,6 +500,24 @@ impl Dispatcher {
         }
         self.pending.retain(|v| *v != view);
         Ack::Accepted
+    }
+
+    /// A worker asks for frame `view` again (it received it damaged): whether to send it. Only
+    /// a worker the frame was sent to gets it, and at most once per time it was sent to that
+    /// worker, so a worker's certificate cannot make camera-edge send frames it never
+    /// dispatched to it, or send one frame again and again (each request is a few bytes, each
+    /// answer a whole frame). Under the ACL a worker may ask only on its own frame keys, so the
+    /// worker named in the key is the one asking.
+    pub fn resend(&mut self, view: ViewRef, worker: &str) -> Resend {
+        let Some(sent) = self.sent_to.get(&view).and_then(|w| w.get(worker)) else {
+            return Resend::NotSent;
+        };
+        let resent = self.resent.entry((view, worker.to_string())).or_insert(0);
+        if *resent >= *sent {
+            return Resend::Enough;
+        }
+        *resent += 1;
+        Resend::Send
     }
 
     fn requeue(&mut self, view: ViewRef) {
@@ -649,6 +690,25 @@ mod tests {
         // The freed worker with the most room takes it again (ties: the lowest id).
         let a = d.assign().unwrap().unwrap();
         assert_eq!((a.view, a.attempt), (v(0, 0), 2));
+    }
+
+    #[test]
+    fn a_frame_is_sent_again_only_to_its_worker_and_once_per_dispatch() {
+        let (mut d, clock) = dispatcher(&[v(0, 0), v(1, 0)], &[("a", 1)]);
+        let first = d.assign().unwrap().unwrap();
+        assert_eq!((first.view, first.worker.as_str()), (v(0, 0), "a"));
+        // Not sent to b, and v(1, 0) not sent to anyone yet.
+        assert_eq!(d.resend(v(0, 0), "b"), Resend::NotSent);
+        assert_eq!(d.resend(v(1, 0), "a"), Resend::NotSent);
+        assert_eq!(d.resend(v(0, 0), "a"), Resend::Send);
+        assert_eq!(d.resend(v(0, 0), "a"), Resend::Enough, "once per dispatch");
+        // Dispatched to a again after a timeout: one more.
+        clock.advance(ack_wait(LIMITS.ack_timeout, 1) + Duration::from_millis(1));
+        assert_eq!(d.tick().unwrap().len(), 1);
+        let again = d.assign().unwrap().unwrap();
+        assert_eq!((again.view, again.worker.as_str()), (v(0, 0), "a"));
+        assert_eq!(d.resend(v(0, 0), "a"), Resend::Send);
+        assert_eq!(d.resend(v(0, 0), "a"), Resend::Enough);
     }
 
     #[test]

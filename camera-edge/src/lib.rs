@@ -70,6 +70,9 @@ pub mod counters {
     pub const BAD_ACKS: &str = "bad_acks";
     /// Frames sent again because a worker asked for one it had received damaged.
     pub const RESENT: &str = "frames_resent_on_request";
+    /// Requests for a frame again that were not answered: a view the session lacks, a frame
+    /// never sent to the asking worker, or asked again more often than it was sent to it.
+    pub const RESENDS_REFUSED: &str = "frame_resends_refused";
     /// Samples on a session's decision, error or arm-status keys that could not be decoded (or
     /// broke the protocol's rules): ignored, they do not move the session on.
     pub const BAD_OUTCOMES: &str = "bad_outcome_samples";

@@ -382,6 +382,7 @@ impl Run<'_> {
                     &q,
                     &self.store,
                     self.prepared,
+                    &mut self.dispatcher,
                     self.counters,
                     &mut self.report,
                 )

@@ -2,13 +2,14 @@
 //! consensus that (re)starts in the middle of it (so it can decide without the frames being sent
 //! again), and the frames themselves to a worker that received one damaged.
 
-use tracing::{info, warn};
+use tracing::{debug, info, warn};
 use urs_bus::zenoh::key_expr::KeyExpr;
 use urs_bus::zenoh::query::Query;
 use urs_bus::Counters;
 use urs_protocol::{Key, ViewRef};
 
 use crate::counters;
+use crate::dispatch::{Dispatcher, Resend};
 use crate::prepare::PreparedSession;
 use crate::session::DispatchReport;
 
@@ -53,21 +54,51 @@ impl SessionStore {
 
 /// Answers a query on the session's keys. A query for one concrete frame key
 /// (`urs/<cell>/session/<s>/frame/<worker>/<object>/<view>`) is a worker asking again for a frame
-/// it received damaged: it gets the frame from the session's buffer. Any other query (a consensus
-/// catching up) gets the session's state; frames are never part of it.
+/// it received damaged: it gets the frame from the session's buffer if the dispatcher agrees
+/// ([`Dispatcher::resend`]: the frame was sent to that worker, once per time it was sent). Any
+/// other query (a consensus catching up) gets the session's state; frames are never part of it.
 pub async fn answer_query(
     query: &Query,
     store: &SessionStore,
     prepared: &PreparedSession,
+    dispatcher: &mut Dispatcher,
     counters: &Counters,
     report: &mut DispatchReport,
 ) {
     let wanted = query.key_expr().as_str();
-    if let Ok(Key::Frame { object, view, .. }) = Key::parse(wanted) {
+    if let Ok(Key::Frame {
+        worker,
+        object,
+        view,
+        ..
+    }) = Key::parse(wanted)
+    {
         let Some(frame) = prepared.frames.get(&ViewRef { object, view }) else {
-            warn!("a worker asked for frame {object}/{view}, which this session does not have");
+            counters.incr(counters::RESENDS_REFUSED);
+            debug!(
+                worker,
+                "a worker asked for frame {object}/{view}, which this session does not have"
+            );
             return;
         };
+        match dispatcher.resend(ViewRef { object, view }, &worker) {
+            Resend::Send => {}
+            refused => {
+                counters.incr(counters::RESENDS_REFUSED);
+                let n = counters.get(counters::RESENDS_REFUSED);
+                if n.is_power_of_two() {
+                    warn!(
+                        worker,
+                        object,
+                        view,
+                        ?refused,
+                        refused_so_far = n,
+                        "a worker asked for a frame again that it is not owed; not sent"
+                    );
+                }
+                return;
+            }
+        }
         match urs_protocol::encode(frame) {
             Ok(bytes) => match query.reply(query.key_expr().clone(), bytes).await {
                 Ok(()) => {
