@@ -558,7 +558,7 @@ pub fn access_control(site: &Site) -> Result<AccessControl, PkiError> {
 pub struct RouterFiles {
     /// The folder with `ca.pem` and the router's certificate and key (`/etc/urs/pki`).
     pub pki_dir: String,
-    /// The listen endpoint (`tls/0.0.0.0:<port>`).
+    /// The listen endpoint (`quic/0.0.0.0:<port>`, or `tls/...`: the site's [`crate::Link`]).
     pub listen: String,
 }
 
@@ -567,7 +567,7 @@ impl RouterFiles {
     pub fn deployed(site: &Site) -> Self {
         Self {
             pki_dir: "/etc/urs/pki".into(),
-            listen: format!("tls/0.0.0.0:{}", site.router.port),
+            listen: format!("{}/0.0.0.0:{}", site.router.link.as_str(), site.router.port),
         }
     }
 }
@@ -600,15 +600,18 @@ pub fn router_config(site: &Site, files: &RouterFiles, source: &str) -> Result<S
     );
     let _ = write!(
         s,
-        "// The Zenoh router of cells {cells:?}: TLS only, with mutual authentication (every node shows a
-// certificate of the site's CA, the router its own), and an access-control list, default deny, that
+        "// The Zenoh router of cells {cells:?}: TLS 1.3 only (over QUIC by default, or over TCP: the
+// site's `link`), with mutual authentication (every node shows a certificate of the site's CA,
+// the router its own), and an access-control list, default deny, that
 // knows each node by its certificate's common name <cell>.<role>.<id> and gives it only its own
 // cell's keys (docs/security.md). Every urs node connects to it as a client (client-tls.json5):
 // clients talk only to the router, so everything they send or receive passes this ACL.
 // Run it with `urs node router --zenoh-config router-tls.json5` or `zenohd -c router-tls.json5`.
 {{
   mode: \"router\",
-  // TLS only: a plain tcp/ endpoint would let any host in without a certificate.
+  // Secured links only: a plain tcp/ or udp/ endpoint would let any host in without a
+  // certificate. quic/ is the default (zenoh-link-tls 1.10.2 has a data race under load:
+  // docs/security.md); both read the tls section below.
   listen: {{ endpoints: [{listen}] }},
   scouting: {{ multicast: {{ enabled: false }} }},
   transport: {{
@@ -659,8 +662,9 @@ pub fn router_config(site: &Site, files: &RouterFiles, source: &str) -> Result<S
 pub fn client_config(pki_dir: &str, cn: &str, connect: &str) -> String {
     let dir = pki_dir.trim_end_matches('/');
     format!(
-        "// A urs node of a cell behind a TLS router (router-tls.json5): a Zenoh client that shows the
-// certificate {cn} (mutual authentication; the router's ACL knows the node by that name).
+        "// A urs node of a cell behind a TLS router (router-tls.json5; QUIC, or TLS over TCP): a
+// Zenoh client that shows the certificate {cn} (mutual authentication; the router's ACL
+// knows the node by that name).
 // A client, not a peer: it talks only to its router, so everything it sends or receives passes
 // the router's access control. Use with `--zenoh-config`; command-line flags override it.
 {{
@@ -691,14 +695,15 @@ pub fn client_config(pki_dir: &str, cn: &str, connect: &str) -> String {
     )
 }
 
-/// The endpoint nodes of `site` connect to: `tls/<first host>:<port>`.
+/// The endpoint nodes of `site` connect to: `quic/<first host>:<port>` (or `tls/...`: the
+/// site's [`crate::Link`]).
 pub fn router_endpoint(site: &Site) -> String {
     let host = site
         .router
         .hosts
         .first()
         .map_or("localhost", String::as_str);
-    format!("tls/{host}:{}", site.router.port)
+    format!("{}/{host}:{}", site.router.link.as_str(), site.router.port)
 }
 
 /// Issues into `dir` the router's certificate and one per identity of every cell of `site`
@@ -737,6 +742,7 @@ pub fn issue_site(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::Link;
 
     fn site() -> Site {
         Site::parse(
@@ -820,10 +826,42 @@ mod tests {
         );
         let c = client_config("/etc/urs/pki/", "a.camera.cam", &router_endpoint(&s));
         let v: serde_json::Value = json5::from_str(&c).unwrap();
-        assert_eq!(v["connect"]["endpoints"][0], "tls/10.0.0.1:7447");
+        assert_eq!(v["connect"]["endpoints"][0], "quic/10.0.0.1:7447");
         assert_eq!(
             v["transport"]["link"]["tls"]["connect_private_key"],
             "/etc/urs/pki/a.camera.cam-key.pem"
         );
+    }
+
+    #[test]
+    fn a_site_chooses_quic_or_tls_over_tcp() {
+        let mut s = site();
+        assert_eq!(
+            s.router.link,
+            Link::Quic,
+            "QUIC unless the site says otherwise"
+        );
+        let listen = |s: &Site| {
+            let text = router_config(s, &RouterFiles::deployed(s), "t").unwrap();
+            let v: serde_json::Value = json5::from_str(&text).unwrap();
+            v["listen"]["endpoints"][0].as_str().unwrap().to_string()
+        };
+        assert_eq!(listen(&s), "quic/0.0.0.0:7447");
+        s.router.link = Link::Tls;
+        assert_eq!(listen(&s), "tls/0.0.0.0:7447");
+        assert_eq!(router_endpoint(&s), "tls/10.0.0.1:7447");
+        let parsed = Site::parse(
+            r#"{ router: { id: "r", hosts: ["h"], link: "tls" }, cells: [{ id: "a" }] }"#,
+            false,
+            "t",
+        )
+        .unwrap();
+        assert_eq!(parsed.router.link, Link::Tls);
+        assert!(Site::parse(
+            r#"{ router: { id: "r", hosts: ["h"], link: "udp" }, cells: [{ id: "a" }] }"#,
+            false,
+            "t",
+        )
+        .is_err());
     }
 }

@@ -24,7 +24,7 @@ mod ca;
 mod site;
 
 pub use ca::{Ca, Leaf, DEFAULT_CA_DAYS, DEFAULT_LEAF_DAYS};
-pub use site::{CellSpec, Member, RouterSpec, Site};
+pub use site::{CellSpec, Link, Member, RouterSpec, Site};
 
 use std::fmt;
 use std::str::FromStr;

@@ -26,9 +26,41 @@ pub struct RouterSpec {
     /// Every host name and address nodes reach it by: the subject alternative names of its
     /// certificate (clients verify them); the first is the one client configurations use.
     pub hosts: Vec<String>,
-    /// Its TLS port.
+    /// Its port.
     #[serde(default = "default_port")]
     pub port: u16,
+    /// The secured link the router listens on and nodes connect by (`quic`, the default, or
+    /// `tls`); both are TLS 1.3 with the same certificates and the same ACL.
+    #[serde(default)]
+    pub link: Link,
+}
+
+/// A secured Zenoh link: QUIC (UDP) or TLS over TCP, both authenticated by the cell's
+/// certificates (mutual TLS), both matched by the ACL on the certificate's common name.
+///
+/// QUIC is the default: zenoh-link-tls 1.10.2 reads and writes one rustls connection from two
+/// tasks without a common lock, a data race that closes links ("handshake not complete") and
+/// has crashed nodes under load (an invalid-opcode trap in its transmit thread); zenoh-link-quic
+/// keeps a link's send and receive streams apart (docs/security.md). TLS over TCP is there for
+/// sites whose network passes no UDP.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Link {
+    /// `quic/<host>:<port>` (UDP).
+    #[default]
+    Quic,
+    /// `tls/<host>:<port>` (TCP).
+    Tls,
+}
+
+impl Link {
+    /// The endpoint scheme: `quic` or `tls`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Link::Quic => "quic",
+            Link::Tls => "tls",
+        }
+    }
 }
 
 fn default_port() -> u16 {

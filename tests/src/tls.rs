@@ -10,7 +10,7 @@
 //! let site = standard_site(&["sec", "sec2"]);       // or your own urs_pki::Site
 //! let tls = TlsRouter::start("forgery", site);      // PKI + ACL + router on a free port
 //! // A node process: `urs node camera-edge --zenoh-config <sec.camera.cam0 client config>
-//! //   --connect tls/127.0.0.1:<port> --cell sec <extra>`, stderr in <dir>/camera.log, stdout
+//! //   --connect quic/127.0.0.1:<port> --cell sec <extra>`, stderr in <dir>/camera.log, stdout
 //! //   in camera.out (`spawn_piped` with `node_args` to read it from `take("camera")`).
 //! tls.spawn_node("camera", "camera-edge", "sec", Role::Camera, "cam0", &["--session", "s1"]);
 //! // A session of this process as a sec worker (retries until the router answers).
@@ -46,7 +46,7 @@ use std::time::{Duration, SystemTime};
 use urs_bus::zenoh::Session;
 use urs_bus::BusConfig;
 use urs_pki::acl::{self, RouterFiles};
-use urs_pki::{common_name, Ca, CellSpec, Leaf, Member, Role, RouterSpec, Site};
+use urs_pki::{common_name, Ca, CellSpec, Leaf, Link, Member, Role, RouterSpec, Site};
 
 use crate::{urs_bin, Proc};
 
@@ -62,6 +62,7 @@ pub fn standard_site(cells: &[&str]) -> Site {
             id: "router".into(),
             hosts: vec!["127.0.0.1".into(), "localhost".into()],
             port: 7447,
+            link: test_link(),
         },
         cells: cells
             .iter()
@@ -134,7 +135,7 @@ impl TlsRouter {
         let port = urs_bus::free_loopback_port().expect("a free loopback port");
         let files = RouterFiles {
             pki_dir: dir.display().to_string(),
-            listen: format!("tls/127.0.0.1:{port}"),
+            listen: format!("{}/127.0.0.1:{port}", site.router.link.as_str()),
         };
         let config =
             acl::router_config(&site, &files, "urs_tests::tls").expect("the router config");
@@ -159,9 +160,9 @@ impl TlsRouter {
         router
     }
 
-    /// `tls/127.0.0.1:<port>`.
+    /// `quic/127.0.0.1:<port>` (or `tls/...`: [`test_link`]).
     pub fn endpoint(&self) -> String {
-        format!("tls/127.0.0.1:{}", self.port)
+        format!("{}/127.0.0.1:{}", self.site.router.link.as_str(), self.port)
     }
 
     /// The text of `<dir>/<name>.log` (empty if absent).
@@ -377,5 +378,14 @@ impl TlsRouter {
     /// The folder (certificates, configurations, logs).
     pub fn path(&self) -> &Path {
         &self.dir
+    }
+}
+
+/// The secured link of the tests' sites: the product's default (QUIC), or TLS over TCP with
+/// `URS_TEST_LINK=tls` (to compare the two: docs/security.md).
+pub fn test_link() -> Link {
+    match std::env::var("URS_TEST_LINK").as_deref() {
+        Ok("tls") => Link::Tls,
+        _ => Link::default(),
     }
 }

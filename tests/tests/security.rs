@@ -299,7 +299,10 @@ async fn tls_admits_only_nodes_with_a_certificate_of_the_cell_ca() {
     })
     .await;
 
-    // Nodes that must not get in, each one a real process told to give up after 3 s.
+    // Nodes that must not get in, each one a real process told to give up after 3 s. Over TLS
+    // (TCP) a plain tcp/ client reaches the router's TLS layer; over QUIC (UDP) nothing listens
+    // on the port's TCP side, so the router has nothing to say of it (the node still fails).
+    let tls = endpoint.starts_with("tls/");
     let plain = format!("tcp/127.0.0.1:{}", bed.port());
     // Each with what the router's TLS layer (rustls) says of it.
     let refused = [
@@ -307,19 +310,19 @@ async fn tls_admits_only_nodes_with_a_certificate_of_the_cell_ca() {
             "arm-nocert",
             Identity::NoCert,
             endpoint.as_str(),
-            "peer sent no certificates",
+            Some("peer sent no certificates"),
         ),
         (
             "arm-rogue",
             Identity::Rogue("sectls.arm.arm-ok"),
             endpoint.as_str(),
-            "invalid peer certificate: BadSignature",
+            Some("invalid peer certificate: BadSignature"),
         ),
         (
             "arm-plain",
             Identity::Cert(Role::Arm, "arm-ok"),
             plain.as_str(),
-            "received corrupt message of type InvalidContentType",
+            tls.then_some("received corrupt message of type InvalidContentType"),
         ),
     ];
     for (name, id, ep, reason) in refused {
@@ -342,12 +345,14 @@ async fn tls_admits_only_nodes_with_a_certificate_of_the_cell_ca() {
             .find(|l| l.contains("cannot open zenoh session"))
             .unwrap_or_default();
         eprintln!("{name}: exited with {status:?}: {why}");
-        let router = bed.log("router");
-        assert!(
-            router.contains(reason),
-            "the router did not refuse {name} with \"{reason}\":\n{router}"
-        );
-        eprintln!("{name}: the router: {reason}");
+        if let Some(reason) = reason {
+            let router = bed.log("router");
+            assert!(
+                router.contains(reason),
+                "the router did not refuse {name} with \"{reason}\":\n{router}"
+            );
+            eprintln!("{name}: the router: {reason}");
+        }
     }
     // Sessions of this process, same three cases, and a control that differs only in the
     // certificate: it opens with the same endpoint and the same 5 s.
