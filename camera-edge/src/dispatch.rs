@@ -69,9 +69,9 @@ pub fn ack_wait(ack_timeout: Duration, attempt: u32) -> Duration {
 pub enum Resend {
     /// Send it.
     Send,
-    /// Refused: the frame was never sent to that worker.
-    NotSent,
-    /// Refused: the worker has had it again as many times as it was sent it.
+    /// Refused: not a view of the session.
+    Unknown,
+    /// Refused: the worker has had it again `max_attempts` times.
     Enough,
 }
 
@@ -199,9 +199,10 @@ pub struct Dispatcher {
     gone: BTreeMap<String, u32>,
     /// The session's views.
     known: BTreeSet<ViewRef>,
-    /// The workers each frame was sent to, with the times it was sent to each.
-    sent_to: BTreeMap<ViewRef, BTreeMap<String, u32>>,
-    /// Times each worker was sent a frame again on its request ([`Dispatcher::resend`]).
+    /// The workers each frame was sent to.
+    sent_to: BTreeMap<ViewRef, BTreeSet<String>>,
+    /// Times each worker was sent a frame again on its request ([`Dispatcher::resend`]; at
+    /// most the session's views x the workers that asked, each at most `max_attempts`).
     resent: BTreeMap<(ViewRef, String), u32>,
     pending: VecDeque<ViewRef>,
     in_flight: BTreeMap<ViewRef, InFlight>,
@@ -446,12 +447,7 @@ impl Dispatcher {
         if let Some(w) = self.workers.get_mut(&worker) {
             w.in_flight.insert(view);
         }
-        *self
-            .sent_to
-            .entry(view)
-            .or_default()
-            .entry(worker.clone())
-            .or_insert(0) += 1;
+        self.sent_to.entry(view).or_default().insert(worker.clone());
         self.in_flight.insert(
             view,
             InFlight {
@@ -474,11 +470,7 @@ impl Dispatcher {
         if !self.known.contains(&view) {
             return Ack::UnknownView;
         }
-        if !self
-            .sent_to
-            .get(&view)
-            .is_some_and(|w| w.contains_key(worker))
-        {
+        if !self.sent_to.get(&view).is_some_and(|w| w.contains(worker)) {
             return Ack::NotSent;
         }
         if let Some(b) = self.benched.remove(worker) {
@@ -502,21 +494,23 @@ impl Dispatcher {
         Ack::Accepted
     }
 
-    /// A worker asks for frame `view` again (it received it damaged): whether to send it. Only
-    /// a worker the frame was sent to gets it, and at most once per time it was sent to that
-    /// worker, so a worker's certificate cannot make camera-edge send frames it never
-    /// dispatched to it, or send one frame again and again (each request is a few bytes, each
-    /// answer a whole frame). Under the ACL a worker may ask only on its own frame keys, so the
-    /// worker named in the key is the one asking.
+    /// A worker asks for frame `view` again (it received it damaged): whether to send it. At
+    /// most `max_attempts` times per frame and worker in a session, so a worker's certificate
+    /// cannot have camera-edge send frames again and again (each request is a few bytes, each
+    /// answer a whole frame). A frame not dispatched to that worker yet is answered too (within
+    /// the bound): only a forger can have sent it a copy, and the good one keeps the worker from
+    /// rejecting the view (consensus would take the rejection for the view's result). Under the
+    /// ACL a worker may ask only on its own frame keys, so the worker in the key is the asker.
     pub fn resend(&mut self, view: ViewRef, worker: &str) -> Resend {
-        let Some(sent) = self.sent_to.get(&view).and_then(|w| w.get(worker)) else {
-            return Resend::NotSent;
-        };
-        let resent = self.resent.entry((view, worker.to_string())).or_insert(0);
-        if *resent >= *sent {
+        if !self.known.contains(&view) {
+            return Resend::Unknown;
+        }
+        let key = (view, worker.to_string());
+        let resent = self.resent.get(&key).copied().unwrap_or(0);
+        if resent >= self.limits.max_attempts {
             return Resend::Enough;
         }
-        *resent += 1;
+        self.resent.insert(key, resent + 1);
         Resend::Send
     }
 
@@ -693,22 +687,16 @@ mod tests {
     }
 
     #[test]
-    fn a_frame_is_sent_again_only_to_its_worker_and_once_per_dispatch() {
-        let (mut d, clock) = dispatcher(&[v(0, 0), v(1, 0)], &[("a", 1)]);
-        let first = d.assign().unwrap().unwrap();
-        assert_eq!((first.view, first.worker.as_str()), (v(0, 0), "a"));
-        // Not sent to b, and v(1, 0) not sent to anyone yet.
-        assert_eq!(d.resend(v(0, 0), "b"), Resend::NotSent);
-        assert_eq!(d.resend(v(1, 0), "a"), Resend::NotSent);
-        assert_eq!(d.resend(v(0, 0), "a"), Resend::Send);
-        assert_eq!(d.resend(v(0, 0), "a"), Resend::Enough, "once per dispatch");
-        // Dispatched to a again after a timeout: one more.
-        clock.advance(ack_wait(LIMITS.ack_timeout, 1) + Duration::from_millis(1));
-        assert_eq!(d.tick().unwrap().len(), 1);
-        let again = d.assign().unwrap().unwrap();
-        assert_eq!((again.view, again.worker.as_str()), (v(0, 0), "a"));
-        assert_eq!(d.resend(v(0, 0), "a"), Resend::Send);
+    fn a_frame_is_sent_again_at_most_max_attempts_times_per_worker() {
+        let (mut d, _clock) = dispatcher(&[v(0, 0), v(1, 0)], &[("a", 1)]);
+        assert_eq!(d.resend(v(9, 0), "a"), Resend::Unknown);
+        for _ in 0..LIMITS.max_attempts {
+            assert_eq!(d.resend(v(0, 0), "a"), Resend::Send);
+        }
         assert_eq!(d.resend(v(0, 0), "a"), Resend::Enough);
+        // Another worker, another frame: their own bounds.
+        assert_eq!(d.resend(v(0, 0), "b"), Resend::Send);
+        assert_eq!(d.resend(v(1, 0), "a"), Resend::Send);
     }
 
     #[test]

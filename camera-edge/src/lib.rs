@@ -70,8 +70,8 @@ pub mod counters {
     pub const BAD_ACKS: &str = "bad_acks";
     /// Frames sent again because a worker asked for one it had received damaged.
     pub const RESENT: &str = "frames_resent_on_request";
-    /// Requests for a frame again that were not answered: a view the session lacks, a frame
-    /// never sent to the asking worker, or asked again more often than it was sent to it.
+    /// Requests for a frame again that were not answered: a view the session lacks, or one the
+    /// asking worker has had again `max_attempts` times already.
     pub const RESENDS_REFUSED: &str = "frame_resends_refused";
     /// Samples on a session's decision, error or arm-status keys that could not be decoded (or
     /// broke the protocol's rules): ignored, they do not move the session on.

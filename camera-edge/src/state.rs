@@ -54,8 +54,8 @@ impl SessionStore {
 
 /// Answers a query on the session's keys. A query for one concrete frame key
 /// (`urs/<cell>/session/<s>/frame/<worker>/<object>/<view>`) is a worker asking again for a frame
-/// it received damaged: it gets the frame from the session's buffer if the dispatcher agrees
-/// ([`Dispatcher::resend`]: the frame was sent to that worker, once per time it was sent). Any
+/// it received damaged: it gets the frame from the session's buffer, at most `max_attempts` times
+/// per frame and worker ([`Dispatcher::resend`]). Any
 /// other query (a consensus catching up) gets the session's state; frames are never part of it.
 pub async fn answer_query(
     query: &Query,
@@ -93,7 +93,7 @@ pub async fn answer_query(
                         view,
                         ?refused,
                         refused_so_far = n,
-                        "a worker asked for a frame again that it is not owed; not sent"
+                        "a worker asked for a frame again more often than a frame is sent; not sent"
                     );
                 }
                 return;

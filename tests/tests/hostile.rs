@@ -490,7 +490,9 @@ async fn a_frame_damaged_on_the_way_is_sent_again_from_the_buffer() {
         .unwrap()
         .unwrap();
     let seen = finish(observer).await;
-    let (_, decision) = seen.decision.expect("decided");
+    let Some((_, decision)) = seen.decision else {
+        panic!("not decided: {report:?}")
+    };
     assert_eq!(decision.features_used, 8, "no view lost");
     assert!(report.rejected.is_empty(), "{report:?}");
     assert_eq!(report.frames_resent, 1, "{report:?}");
