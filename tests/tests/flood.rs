@@ -156,6 +156,20 @@
 //!       dropped fl1's decision: 103 "too many decisions wait" warnings); after it, 2 of 17 (with 4 runs after run i)
 //!       failed: once worker-1's token seen to go as in run e, once the delivery check (the
 //!       router forwarded under half of one kind with no TLS race logged).
+//!   - 2026-12-24 (session 13), the worker token "seen to go" diagnosed: in the failed default
+//!     run of that day (1 of 12 over TLS) worker-1's log stops at 10:20:18.12, camera-edge heard
+//!     its token go at 18.197 and never come back, and `dmesg` has "traps: tx-0[15905] trap
+//!     invalid opcode" at 10:20:17: the worker process died of the TLS race; the trap's address
+//!     is in the middle of an instruction (memory corrupted). Four more traps match earlier
+//!     failed runs. The cells now run over QUIC by default (`urs_pki::Link`; docs/security.md):
+//!     - default (1 000 per kind): 18 of 18 passed, each 12-13 s (the test body 2.4-3.1 s; the
+//!       rest is the attacker's QUIC sessions closing after the router stopped: about 10 s).
+//!     - 100 000 per kind, 2 runs: one failed `fl1` (camera-edge's transport closed: "Unable to
+//!       push non droppable network message", 5 s of a full queue to the router), one executed
+//!       `fl1`-`fl4` (12.6, 18.3, 27.4, 29.4 s; 1 902 621 messages sent by then) and failed `fl5`
+//!       (camera-edge did not hear consensus's and arm0's node tokens within 30 s). The router's
+//!       one QUIC endpoint does every link's UDP and encryption on one task: the flood saturates
+//!       it where TCP's kernel-side segmentation did not. `URS_TEST_LINK=tls` runs it over TLS.
 #![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
 
 use std::collections::{BTreeMap, HashSet, VecDeque};
