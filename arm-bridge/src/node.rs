@@ -42,16 +42,16 @@ pub(crate) struct Bridge {
     pub(crate) book: StatusBook,
     /// The live session errors of the cell (`urs/<cell>/session/*/error`): read by the loop, and
     /// drained between two commands of a session, so that an error for it stops it there.
-    pub(crate) errors: ErrorSubscriber,
+    pub(crate) errors: FifoSubscriber,
     /// Session errors drained during an execution, for the loop to take in afterwards.
     pub(crate) heard: Vec<urs_protocol::SessionError>,
     /// The cell's bin-emptied events (`urs/<cell>/bins/empty/*`): read by the loop, and drained
     /// before a pick into a full bin, so a bin emptied during a session takes objects again.
-    pub(crate) emptied: ErrorSubscriber,
+    pub(crate) emptied: FifoSubscriber,
 }
 
 /// A subscriber on some of the cell's keys (session errors, bin-emptied events).
-pub(crate) type ErrorSubscriber = urs_bus::zenoh::pubsub::Subscriber<
+pub(crate) type FifoSubscriber = urs_bus::zenoh::pubsub::Subscriber<
     urs_bus::zenoh::handlers::FifoChannelHandler<urs_bus::zenoh::sample::Sample>,
 >;
 
