@@ -567,7 +567,7 @@ impl RouterFiles {
     pub fn deployed(site: &Site) -> Self {
         Self {
             pki_dir: "/etc/urs/pki".into(),
-            listen: format!("{}/0.0.0.0:{}", site.router.link.as_str(), site.router.port),
+            listen: site.router.link.endpoint("0.0.0.0", site.router.port),
         }
     }
 }
@@ -703,7 +703,7 @@ pub fn router_endpoint(site: &Site) -> String {
         .hosts
         .first()
         .map_or("localhost", String::as_str);
-    format!("{}/{host}:{}", site.router.link.as_str(), site.router.port)
+    site.router.link.endpoint(host, site.router.port)
 }
 
 /// Issues into `dir` the router's certificate and one per identity of every cell of `site`

@@ -61,6 +61,11 @@ impl Link {
             Link::Tls => "tls",
         }
     }
+
+    /// The Zenoh endpoint of `host:port` on this link: `quic/<host>:<port>` or `tls/...`.
+    pub fn endpoint(self, host: &str, port: u16) -> String {
+        format!("{}/{host}:{port}", self.as_str())
+    }
 }
 
 fn default_port() -> u16 {

@@ -135,7 +135,7 @@ impl TlsRouter {
         let port = urs_bus::free_loopback_port().expect("a free loopback port");
         let files = RouterFiles {
             pki_dir: dir.display().to_string(),
-            listen: format!("{}/127.0.0.1:{port}", site.router.link.as_str()),
+            listen: site.router.link.endpoint("127.0.0.1", port),
         };
         let config =
             acl::router_config(&site, &files, "urs_tests::tls").expect("the router config");
@@ -162,7 +162,7 @@ impl TlsRouter {
 
     /// `quic/127.0.0.1:<port>` (or `tls/...`: [`test_link`]).
     pub fn endpoint(&self) -> String {
-        format!("{}/127.0.0.1:{}", self.site.router.link.as_str(), self.port)
+        self.site.router.link.endpoint("127.0.0.1", self.port)
     }
 
     /// The text of `<dir>/<name>.log` (empty if absent).
