@@ -55,8 +55,8 @@ impl SessionStore {
 /// Answers a query on the session's keys. A query for one concrete frame key
 /// (`urs/<cell>/session/<s>/frame/<worker>/<object>/<view>`) is a worker asking again for a frame
 /// it received damaged: it gets the frame from the session's buffer, at most `max_attempts` times
-/// per frame and worker ([`Dispatcher::resend`]). Any
-/// other query (a consensus catching up) gets the session's state; frames are never part of it.
+/// per frame and worker ([`Dispatcher::resend`]). Any other query (a consensus catching up) gets
+/// the session's state; frames are never part of it.
 pub async fn answer_query(
     query: &Query,
     store: &SessionStore,

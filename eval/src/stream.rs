@@ -625,6 +625,23 @@ fn recluster(
         .collect()
 }
 
+/// The number of clusters the classes call for ([`StreamMethod::Oracle`]): the bins in use plus
+/// the session's classes (`truth`) that are not the majority of any bin (`held`: the classes
+/// placed in each bin).
+fn oracle_clusters(held: &[BTreeMap<usize, usize>], truth: &[usize]) -> usize {
+    let majority: BTreeSet<usize> = held
+        .iter()
+        .filter_map(|h| h.iter().max_by_key(|(c, n)| (**n, std::cmp::Reverse(**c))))
+        .map(|(c, _)| *c)
+        .collect();
+    let new_kinds: BTreeSet<usize> = truth
+        .iter()
+        .filter(|c| !majority.contains(c))
+        .copied()
+        .collect();
+    held.iter().filter(|h| !h.is_empty()).count() + new_kinds.len()
+}
+
 /// One shuffle: (final NMI, final purity, mean session NMI, memory-off final NMI, sessions).
 type OneStream = (f64, f64, f64, f64, usize);
 
@@ -651,17 +668,11 @@ fn one_stream(
         let sub: Vec<Vec<&[f32]>> = chunk.iter().map(|&o| objects[o].clone()).collect();
         let sub_truth: Vec<usize> = chunk.iter().map(|&o| truth[o]).collect();
         let session_seed = seed.wrapping_mul(1_000_003).wrapping_add(s as u64);
-        let majority: BTreeSet<usize> = held
-            .iter()
-            .filter_map(|h| h.iter().max_by_key(|(c, n)| (**n, std::cmp::Reverse(**c))))
-            .map(|(c, _)| *c)
-            .collect();
-        let new_kinds: BTreeSet<usize> = sub_truth
-            .iter()
-            .filter(|c| !majority.contains(c))
-            .copied()
-            .collect();
-        let in_use = held.iter().filter(|h| !h.is_empty()).count();
+        let oracle = if cfg.method == StreamMethod::Oracle {
+            oracle_clusters(&held, &sub_truth)
+        } else {
+            0
+        };
         let bins = if cfg.first_by_class && s == 0 {
             let mut named: BTreeMap<usize, usize> = BTreeMap::new();
             sub_truth
@@ -672,7 +683,7 @@ fn one_stream(
                 })
                 .collect()
         } else {
-            with_memory(&sub, &memory, cfg, session_seed, in_use + new_kinds.len())?
+            with_memory(&sub, &memory, cfg, session_seed, oracle)?
         };
         // The holding area: objects alone in a bin that was empty wait for the next session.
         let mut keep = vec![true; chunk.len()];
