@@ -11,9 +11,12 @@
 //!   not answered yet gets at most [`PROBATION_FRAMES`] frames in flight (one more per answer, up
 //!   to its capacity), so a ghost token cannot draw every frame;
 //! - a worker whose frames time out [`MAX_STRIKES`] times without an answer in between is taken
-//!   out of dispatch (benched) and its frames go to the others (when no other is left, the
-//!   benched come back on probation); a late answer from it puts it
-//!   back;
+//!   out of dispatch (benched) and its frames go to the others. When no other is left, the
+//!   benched come back on probation (slow behind a flood, or a real worker whose first frames
+//!   were lost, say); while one that came back has answered no frame of the session, its
+//!   timeouts are not charged as attempts (up to `max_attempts` such refunds per frame, shared
+//!   with departures), so a ghost that takes frames and never answers cannot spend a frame's
+//!   attempts while the real workers are away. A late answer puts a benched worker back;
 //! - a worker is known by its id, and may hold several tokens (one per announced capacity, at
 //!   most [`MAX_TOKENS_PER_WORKER`]): it leaves only when its last token goes, so a forged token
 //!   under a real worker's id that comes and goes does not take the worker's frames away;
@@ -201,6 +204,11 @@ pub struct Dispatcher {
     known: BTreeSet<ViewRef>,
     /// The workers each frame was sent to.
     sent_to: BTreeMap<ViewRef, BTreeSet<String>>,
+    /// The workers that answered a frame of the session (at most those frames were sent to).
+    answered: BTreeSet<String>,
+    /// The workers that came back from the bench because no other was left (at most
+    /// [`MAX_WORKERS`]): their timeouts are refunded until they answer.
+    returned: BTreeSet<String>,
     /// Times each worker was sent a frame again on its request ([`Dispatcher::resend`]; at
     /// most the session's views x the workers that asked, each at most `max_attempts`).
     resent: BTreeMap<(ViewRef, String), u32>,
@@ -246,6 +254,8 @@ impl Dispatcher {
             gone: BTreeMap::new(),
             known,
             sent_to: BTreeMap::new(),
+            answered: BTreeSet::new(),
+            returned: BTreeSet::new(),
             resent: BTreeMap::new(),
             pending,
             in_flight: BTreeMap::new(),
@@ -374,12 +384,20 @@ impl Dispatcher {
     fn give_back(&mut self, lost: &[ViewRef], refund: bool) {
         for v in lost.iter().rev() {
             self.requeue(*v);
-            if refund && !self.done.contains(v) {
-                let r = self.refunded.entry(*v).or_insert(0);
-                if *r < self.limits.max_attempts {
-                    *r += 1;
-                }
+            if refund {
+                self.refund(*v);
             }
+        }
+    }
+
+    /// One dispatch of `view` not charged (at most `max_attempts` per frame).
+    fn refund(&mut self, view: ViewRef) {
+        if self.done.contains(&view) {
+            return;
+        }
+        let r = self.refunded.entry(view).or_insert(0);
+        if *r < self.limits.max_attempts {
+            *r += 1;
         }
     }
 
@@ -478,6 +496,9 @@ impl Dispatcher {
             self.unbench(worker, b);
         }
         self.gone.remove(worker);
+        if !self.answered.contains(worker) {
+            self.answered.insert(worker.to_string());
+        }
         if let Some(w) = self.workers.get_mut(worker) {
             w.strikes = 0;
             w.answered = w.answered.saturating_add(1);
@@ -544,6 +565,9 @@ impl Dispatcher {
         let mut late = late;
         for l in &mut late {
             self.requeue(l.view);
+            if self.returned.contains(&l.worker) && !self.answered.contains(&l.worker) {
+                self.refund(l.view);
+            }
             let Some(w) = self.workers.get_mut(&l.worker) else {
                 continue;
             };
@@ -556,7 +580,8 @@ impl Dispatcher {
         }
         // Benching only prefers the workers that answer: with none of them left (every worker
         // slow behind a flood, say), the benched ones whose tokens are up come back on
-        // probation rather than the session waiting for a worker that is there.
+        // probation rather than the session waiting for a worker that is there (their timeouts
+        // refunded until they answer).
         if self.workers.is_empty() {
             let alive: Vec<String> = self
                 .benched
@@ -566,7 +591,12 @@ impl Dispatcher {
                 .collect();
             for id in alive {
                 if let Some(b) = self.benched.remove(&id) {
-                    self.unbench(&id, b);
+                    if self.unbench(&id, b)
+                        && !self.answered.contains(&id)
+                        && self.returned.len() < MAX_WORKERS
+                    {
+                        self.returned.insert(id);
+                    }
                 }
             }
         }
@@ -610,6 +640,15 @@ mod tests {
             d.worker_joined(id, *cap);
         }
         (d, clock)
+    }
+
+    /// The views of `assigned` that went to `worker`.
+    fn views_of(assigned: &[(ViewRef, String)], worker: &str) -> Vec<ViewRef> {
+        assigned
+            .iter()
+            .filter(|(_, w)| w == worker)
+            .map(|(v, _)| *v)
+            .collect()
     }
 
     fn drain(d: &mut Dispatcher) -> Vec<(ViewRef, String)> {
@@ -782,11 +821,7 @@ mod tests {
         let views: Vec<ViewRef> = (0..6).map(|i| v(i, 0)).collect();
         let (mut d, clock) = dispatcher(&views, &[("silent", 8), ("w", 2)]);
         let first = drain(&mut d);
-        let silent: Vec<ViewRef> = first
-            .iter()
-            .filter(|(_, w)| w == "silent")
-            .map(|(v, _)| *v)
-            .collect();
+        let silent = views_of(&first, "silent");
         assert_eq!(silent.len() as u32, PROBATION_FRAMES);
         for (view, w) in &first {
             if w == "w" {
@@ -810,11 +845,16 @@ mod tests {
     }
 
     #[test]
-    fn when_every_worker_is_benched_they_come_back_on_probation() {
-        let views: Vec<ViewRef> = (0..6).map(|i| v(i, 0)).collect();
+    fn when_every_worker_is_benched_those_that_answered_come_back_on_probation() {
+        let views: Vec<ViewRef> = (0..8).map(|i| v(i, 0)).collect();
         let (mut d, clock) = dispatcher(&views, &[("a", 8), ("b", 8)]);
         let first = drain(&mut d);
         assert!(!first.is_empty());
+        // Each answers one frame, then falls behind.
+        for worker in ["a", "b"] {
+            let (view, _) = first.iter().find(|(_, w)| w == worker).unwrap();
+            assert_eq!(d.ack(*view, worker), Ack::Accepted);
+        }
         clock.advance(Duration::from_millis(101));
         let late = d.tick().unwrap();
         assert!(late.iter().any(|l| l.benched), "{late:?}");
@@ -827,6 +867,48 @@ mod tests {
         assert!(d.tick().is_ok());
     }
 
+    #[test]
+    fn a_ghost_back_from_the_bench_spends_no_attempts_while_the_real_worker_is_away() {
+        let views: Vec<ViewRef> = (0..6).map(|i| v(i, 0)).collect();
+        let (mut d, clock) = dispatcher(&views, &[("ghost", 64), ("real", 1)]);
+        let first = drain(&mut d);
+        let to_real = views_of(&first, "real");
+        assert_eq!(to_real.len(), 1, "{first:?}");
+        assert_eq!(d.ack(to_real[0], "real"), Ack::Accepted);
+        // The ghost's frames time out: benched; the real worker takes the next frame, then
+        // leaves.
+        clock.advance(Duration::from_millis(101));
+        d.tick().unwrap();
+        assert_eq!(d.benched(), vec!["ghost".to_string()]);
+        assert_eq!(drain(&mut d).len(), 1);
+        d.worker_left("real", 1);
+        // The ghost comes back on probation and times out twice more: charged, that would spend
+        // the first frame's 3 attempts (ghost, real, ghost, ghost: the real worker's departure
+        // was refunded), and its next dispatch would give up (`drain` unwraps).
+        for _ in 0..2 {
+            d.tick().unwrap();
+            let got = drain(&mut d);
+            assert!(got.iter().all(|(_, w)| w == "ghost"), "{got:?}");
+            clock.advance(Duration::from_millis(401));
+        }
+        d.tick().unwrap();
+        // The real worker comes back: the ghost is benched again and the real one gets the
+        // frames until every one is done.
+        d.worker_joined("real", 1);
+        for _ in 0..50 {
+            for (view, worker) in drain(&mut d) {
+                if worker == "real" {
+                    d.ack(view, "real");
+                }
+            }
+            if d.is_done() {
+                break;
+            }
+            clock.advance(Duration::from_millis(401));
+            d.tick().unwrap();
+        }
+        assert!(d.is_done(), "{d:?}");
+    }
     #[test]
     fn no_worker_for_too_long_is_an_error_and_a_join_resets_the_wait() {
         let (mut d, clock) = dispatcher(&[v(0, 0)], &[]);
