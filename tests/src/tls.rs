@@ -90,10 +90,21 @@ pub struct TlsRouter {
     pub port: u16,
     ca: Ca,
     procs: Mutex<Vec<(String, Proc)>>,
+    /// The sessions [`TlsRouter::client_for`] opened, closed on drop while the router still
+    /// runs: a QUIC client that closes after its router is gone waits for its idle timeout.
+    clients: Mutex<Vec<Session>>,
 }
 
 impl Drop for TlsRouter {
     fn drop(&mut self) {
+        let clients = self.clients.lock().map(|mut c| std::mem::take(&mut *c));
+        if let (Ok(clients), Ok(rt)) = (clients, tokio::runtime::Handle::try_current()) {
+            if !clients.is_empty()
+                && rt.runtime_flavor() == tokio::runtime::RuntimeFlavor::MultiThread
+            {
+                tokio::task::block_in_place(|| rt.block_on(close_all(clients)));
+            }
+        }
         let names: Vec<String> = self
             .procs
             .lock()
@@ -147,6 +158,7 @@ impl TlsRouter {
             port,
             ca,
             procs: Mutex::new(Vec::new()),
+            clients: Mutex::new(Vec::new()),
         };
         router.spawn(
             "router",
@@ -263,10 +275,25 @@ impl TlsRouter {
 
     /// A Zenoh session with `bus`; panics if it does not open within 60 s.
     pub async fn client_for(&self, bus: BusConfig) -> Session {
-        tokio::time::timeout(Duration::from_secs(60), urs_bus::open(&bus))
+        let session = tokio::time::timeout(Duration::from_secs(60), urs_bus::open(&bus))
             .await
             .expect("opening a session took more than 60 s")
-            .unwrap_or_else(|e| panic!("a client session opens: {e}"))
+            .unwrap_or_else(|e| panic!("a client session opens: {e}"));
+        if let Ok(mut clients) = self.clients.lock() {
+            clients.push(session.clone());
+        }
+        session
+    }
+
+    /// Closes the sessions [`TlsRouter::client_for`] opened (also done on drop): a test that
+    /// stops the router itself calls it first.
+    pub async fn close_clients(&self) {
+        let clients = self
+            .clients
+            .lock()
+            .map(|mut c| std::mem::take(&mut *c))
+            .unwrap_or_default();
+        close_all(clients).await;
     }
 
     /// `node <kind> --zenoh-config <id's config> --connect <router> --cell <cell>` and `extra`:
@@ -387,5 +414,12 @@ pub fn test_link() -> Link {
     match std::env::var("URS_TEST_LINK").as_deref() {
         Ok("tls") => Link::Tls,
         _ => Link::default(),
+    }
+}
+
+/// Closes `sessions`, each within 2 s.
+async fn close_all(sessions: Vec<Session>) {
+    for s in sessions {
+        let _ = urs_bus::close_within(s, Duration::from_secs(2)).await;
     }
 }
