@@ -170,6 +170,30 @@
 //!       (camera-edge did not hear consensus's and arm0's node tokens within 30 s). The router's
 //!       one QUIC endpoint does every link's UDP and encryption on one task: the flood saturates
 //!       it where TCP's kernel-side segmentation did not. `URS_TEST_LINK=tls` runs it over TLS.
+//!   - 2026-12-24 (session 14), QUIC, 100 000 per kind, 5 runs, alone on the machine; none passed
+//!     whole. What ended each:
+//!     1. `fl2`: the router closed worker-1's transport ("expired after 3000 milliseconds": its
+//!        3 s lease), camera-edge heard worker-1 leave, and the frames went to the attacker's
+//!        benched `worker-2` (back on probation, no other worker being left) until their 5
+//!        attempts ran out. Since 8768dbf a worker back from the bench that has answered no
+//!        frame of the session has its timeouts refunded (at most `max_attempts` per frame).
+//!     2. `fl2` (before 8768dbf too): the arm executed the session at once, but its
+//!        `session_complete` status and the replies to camera-edge's status queries (every 2 s,
+//!        2 s timeout) did not reach camera-edge in 30 s, behind the arm certificate's 100 000
+//!        statuses on the same key.
+//!     3. `fl2`: camera-edge did not hear consensus's and arm0's node tokens within 30 s.
+//!     4. `fl1` to `fl104` executed (fl1-fl3 in 11-28 s, most later ones in 0.2-0.4 s), then
+//!        `fl105`: worker-1, its token up, answered none of its frames in 10 dispatches (the
+//!        refunds of 8768dbf) and its log says nothing after `fl88`. Not diagnosed.
+//!        CPU over the run (`/proc/<pid>/stat`, 160 s): this test process (the attacker and the
+//!        observer) 144 s, the router 97 s, camera-edge 5.3 s, consensus 2.6 s, arm-bridge
+//!        1.8 s, the worker 0.5 s. The nodes starve for input, not for CPU: the router, which
+//!        shares the 2 cores with the attacker, is the bottleneck.
+//!     5. The cell's processes reniced to -10 (the attacker's process at 0): `fl2`, the node
+//!        tokens again (3).
+//!     The defaults' 30 s waits and 3 s lease end these sessions; on a router of its own, as a
+//!     site deploys it, the attacker would not share its CPU. Not measured here: this machine
+//!     has 2 cores.
 #![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
 
 use std::collections::{BTreeMap, HashSet, VecDeque};
