@@ -191,9 +191,9 @@
 //!        shares the 2 cores with the attacker, is the bottleneck.
 //!     5. The cell's processes reniced to -10 (the attacker's process at 0): `fl2`, the node
 //!        tokens again (3).
-//!     The defaults' 30 s waits and 3 s lease end these sessions; on a router of its own, as a
-//!     site deploys it, the attacker would not share its CPU. Not measured here: this machine
-//!     has 2 cores.
+//!     6. In all five, the defaults' 30 s waits and 3 s lease ended the session. On a router of
+//!        its own, as a site deploys it, the attacker would not share the router's CPU; not
+//!        measured here (this machine has 2 cores).
 #![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
 
 use std::collections::{BTreeMap, HashSet, VecDeque};
