@@ -160,15 +160,16 @@ impl TlsRouter {
             procs: Mutex::new(Vec::new()),
             clients: Mutex::new(Vec::new()),
         };
-        router.spawn(
-            "router",
-            &[
-                "node".into(),
-                "router".into(),
-                "--zenoh-config".into(),
-                config_path.display().to_string(),
-            ],
-        );
+        let mut args = vec![
+            "node".into(),
+            "router".into(),
+            "--zenoh-config".into(),
+            config_path.display().to_string(),
+        ];
+        if let Some(lease) = test_lease_ms() {
+            args.extend(["--lease-ms".to_string(), lease.to_string()]);
+        }
+        router.spawn("router", &args);
         router
     }
 
@@ -260,11 +261,13 @@ impl TlsRouter {
 
     /// A [`BusConfig`] with any client configuration (`config_for_cn`, `rogue_config`, ...).
     pub fn bus_for(&self, config: PathBuf) -> BusConfig {
+        let defaults = BusConfig::default();
         BusConfig {
             config_file: Some(config),
             connect: vec![self.endpoint()],
             connect_timeout_ms: -1,
-            ..BusConfig::default()
+            lease_ms: test_lease_ms().unwrap_or(defaults.lease_ms),
+            ..defaults
         }
     }
 
@@ -297,7 +300,8 @@ impl TlsRouter {
     }
 
     /// `node <kind> --zenoh-config <id's config> --connect <router> --cell <cell>` and `extra`:
-    /// the arguments of `urs` for a node of the site.
+    /// the arguments of `urs` for a node of the site (and `--lease-ms <URS_TEST_LEASE_MS>` when
+    /// that is set, to try another link lease).
     pub fn node_args(
         &self,
         kind: &str,
@@ -316,6 +320,9 @@ impl TlsRouter {
             "--cell".into(),
             cell.to_string(),
         ];
+        if let Some(lease) = test_lease_ms() {
+            args.extend(["--lease-ms".to_string(), lease.to_string()]);
+        }
         args.extend(extra.iter().map(|s| s.to_string()));
         args
     }
@@ -336,8 +343,8 @@ impl TlsRouter {
     }
 
     /// Starts `urs <args>` as process `name`: stderr appended to `<dir>/<name>.log` (`RUST_LOG`
-    /// `info,zenoh=warn`; the router also logs the ACL's subject matching and its links'
-    /// failures), stdout to
+    /// `info,zenoh=warn`, or `URS_TEST_NODE_LOG`; the router also logs the ACL's subject matching
+    /// and its links' failures, or `URS_TEST_ROUTER_LOG`), stdout to
     /// `<dir>/<name>.out`.
     pub fn spawn(&self, name: &str, args: &[String]) {
         self.spawn_with(name, args, false);
@@ -364,14 +371,19 @@ impl TlsRouter {
             Stdio::from(open("out"))
         };
         // The router also logs why a link failed (debug in zenoh: a few lines per link);
-        // `URS_TEST_ROUTER_LOG` replaces its filter.
-        let filter = match std::env::var("URS_TEST_ROUTER_LOG") {
-            Ok(f) if name == "router" => f,
-            _ if name == "router" => concat!(
+        // `URS_TEST_ROUTER_LOG` replaces its filter, `URS_TEST_NODE_LOG` the other processes'.
+        let filter = match (
+            name,
+            std::env::var("URS_TEST_ROUTER_LOG"),
+            std::env::var("URS_TEST_NODE_LOG"),
+        ) {
+            ("router", Ok(f), _) => f,
+            ("router", _, _) => concat!(
                 "info,zenoh=warn,zenoh::net::routing::interceptor::access_control=info,",
                 "zenoh_transport::unicast::universal::link=debug"
             )
             .into(),
+            (_, _, Ok(f)) => f,
             _ => "info,zenoh=warn".to_string(),
         };
         // In a Proc at once: killed and reaped when dropped, whatever happens next.
@@ -422,4 +434,10 @@ async fn close_all(sessions: Vec<Session>) {
     for s in sessions {
         let _ = urs_bus::close_within(s, Duration::from_secs(2)).await;
     }
+}
+
+/// `URS_TEST_LEASE_MS`: a link lease for the router, the nodes and this process's sessions, in
+/// place of the default ([`urs_bus::DEFAULT_LEASE_MS`]), to try another one.
+fn test_lease_ms() -> Option<u64> {
+    std::env::var("URS_TEST_LEASE_MS").ok()?.parse().ok()
 }
