@@ -194,6 +194,24 @@
 //!     6. In all five, the defaults' 30 s waits and 3 s lease ended the session. On a router of
 //!        its own, as a site deploys it, the attacker would not share the router's CPU; not
 //!        measured here (this machine has 2 cores).
+//!
+//!     Then with the links' debug logs (`URS_TEST_NODE_LOG="info,zenoh=warn,zenoh_transport=debug"`):
+//!     `fl1`-`fl4` executed, `fl5` failed on the node tokens as in run 3, and the log says why. The
+//!     new camera-edge's link was up 6.4 s after it first tried; the router then expired it
+//!     ("expired after 3000 milliseconds": nothing read from it for 3 s, keep-alives included),
+//!     camera-edge reconnected, and it went the same way every ~10 s, so its liveliness
+//!     subscription's history never arrived whole. A fresh client sends nothing but keep-alives;
+//!     the router, behind on its QUIC endpoint, did not read them in time.
+//!     With Zenoh's default lease instead (`URS_TEST_LEASE_MS=10000`: router, nodes and this
+//!     test's sessions), 2 runs:
+//!     - all 2 200 000 messages sent in 373 s and every one of the 323 sessions run meanwhile
+//!       executed (`fl1`-`fl5` in 15-42 s, later ones in 0.2-0.9 s). The run then failed the
+//!       delivery check (the observer saw 31 690 of 100 000 frames: its own link), before the
+//!       memory and SIGINT checks.
+//!     - `fl1` failed: "no decision within 30000 ms".
+//!
+//!     The 3 s lease is the product's default (`urs_bus::DEFAULT_LEASE_MS`) and was not changed:
+//!     the multi-process and chaos tests were not run with another one.
 #![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
 
 use std::collections::{BTreeMap, HashSet, VecDeque};
