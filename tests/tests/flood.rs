@@ -179,8 +179,8 @@
 //!        frame of the session has its timeouts refunded (at most `max_attempts` per frame).
 //!     2. `fl2` (before 8768dbf too): the arm executed the session at once, but its
 //!        `session_complete` status and the replies to camera-edge's status queries (every 2 s,
-//!        2 s timeout) did not reach camera-edge in 30 s, behind the arm certificate's 100 000
-//!        statuses on the same key.
+//!        2 s timeout) did not reach camera-edge in 30 s, most likely behind the arm
+//!        certificate's 100 000 statuses on the same key (not shown).
 //!     3. `fl2`: camera-edge did not hear consensus's and arm0's node tokens within 30 s.
 //!     4. `fl1` to `fl104` executed (fl1-fl3 in 11-28 s, most later ones in 0.2-0.4 s), then
 //!        `fl105`: worker-1, its token up, answered none of its frames in 10 dispatches (the
