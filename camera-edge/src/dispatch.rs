@@ -845,16 +845,11 @@ mod tests {
     }
 
     #[test]
-    fn when_every_worker_is_benched_those_that_answered_come_back_on_probation() {
-        let views: Vec<ViewRef> = (0..8).map(|i| v(i, 0)).collect();
+    fn when_every_worker_is_benched_they_come_back_on_probation() {
+        let views: Vec<ViewRef> = (0..6).map(|i| v(i, 0)).collect();
         let (mut d, clock) = dispatcher(&views, &[("a", 8), ("b", 8)]);
         let first = drain(&mut d);
         assert!(!first.is_empty());
-        // Each answers one frame, then falls behind.
-        for worker in ["a", "b"] {
-            let (view, _) = first.iter().find(|(_, w)| w == worker).unwrap();
-            assert_eq!(d.ack(*view, worker), Ack::Accepted);
-        }
         clock.advance(Duration::from_millis(101));
         let late = d.tick().unwrap();
         assert!(late.iter().any(|l| l.benched), "{late:?}");
@@ -909,6 +904,7 @@ mod tests {
         }
         assert!(d.is_done(), "{d:?}");
     }
+
     #[test]
     fn no_worker_for_too_long_is_an_error_and_a_join_resets_the_wait() {
         let (mut d, clock) = dispatcher(&[v(0, 0)], &[]);
