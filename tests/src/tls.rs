@@ -97,8 +97,8 @@ pub struct TlsRouter {
 
 impl Drop for TlsRouter {
     fn drop(&mut self) {
-        let clients = self.clients.lock().map(|mut c| std::mem::take(&mut *c));
-        if let (Ok(clients), Ok(rt)) = (clients, tokio::runtime::Handle::try_current()) {
+        let clients = self.take_clients();
+        if let Ok(rt) = tokio::runtime::Handle::try_current() {
             if !clients.is_empty()
                 && rt.runtime_flavor() == tokio::runtime::RuntimeFlavor::MultiThread
             {
@@ -166,9 +166,7 @@ impl TlsRouter {
             "--zenoh-config".into(),
             config_path.display().to_string(),
         ];
-        if let Some(lease) = test_lease_ms() {
-            args.extend(["--lease-ms".to_string(), lease.to_string()]);
-        }
+        args.extend(lease_args());
         router.spawn("router", &args);
         router
     }
@@ -291,12 +289,15 @@ impl TlsRouter {
     /// Closes the sessions [`TlsRouter::client_for`] opened (also done on drop): a test that
     /// stops the router itself calls it first.
     pub async fn close_clients(&self) {
-        let clients = self
-            .clients
+        close_all(self.take_clients()).await;
+    }
+
+    /// The sessions opened so far, forgotten here.
+    fn take_clients(&self) -> Vec<Session> {
+        self.clients
             .lock()
             .map(|mut c| std::mem::take(&mut *c))
-            .unwrap_or_default();
-        close_all(clients).await;
+            .unwrap_or_default()
     }
 
     /// `node <kind> --zenoh-config <id's config> --connect <router> --cell <cell>` and `extra`:
@@ -320,9 +321,7 @@ impl TlsRouter {
             "--cell".into(),
             cell.to_string(),
         ];
-        if let Some(lease) = test_lease_ms() {
-            args.extend(["--lease-ms".to_string(), lease.to_string()]);
-        }
+        args.extend(lease_args());
         args.extend(extra.iter().map(|s| s.to_string()));
         args
     }
@@ -440,4 +439,11 @@ async fn close_all(sessions: Vec<Session>) {
 /// place of the default ([`urs_bus::DEFAULT_LEASE_MS`]), to try another one.
 fn test_lease_ms() -> Option<u64> {
     std::env::var("URS_TEST_LEASE_MS").ok()?.parse().ok()
+}
+
+/// `--lease-ms <URS_TEST_LEASE_MS>` for a process of the cell, when it is set.
+fn lease_args() -> Vec<String> {
+    test_lease_ms()
+        .map(|lease| vec!["--lease-ms".to_string(), lease.to_string()])
+        .unwrap_or_default()
 }

@@ -1337,7 +1337,6 @@ async fn a_flood_of_garbage_on_every_key_kind_neither_stops_sessions_nor_grows_m
 
     // Every node stops on SIGINT within a second. The test's own sessions close first, while
     // the router runs (a QUIC client closing after its router stopped waits ~10 s).
-    drop(sessions);
     cell.tls.close_clients().await;
     let mut stops = Vec::new();
     for name in ["worker", "consensus", "arm-bridge"] {
