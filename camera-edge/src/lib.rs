@@ -2,9 +2,12 @@
 //!
 //! Out: `urs/<cell>/config/camera-edge/<session>` ([`urs_protocol::NodeConfig`], its
 //! [`CameraConfig`]), `urs/<cell>/session/<s>/manifest` ([`urs_protocol::SessionManifest`]), then
-//! every view as a [`urs_protocol::Frame`] on `urs/<cell>/session/<s>/frame/<worker>/<object>/<view>`.
+//! every view as a [`urs_protocol::Frame`] on `urs/<cell>/session/<s>/frame/<worker>/<object>/<view>`,
+//! and for each view the answer it took ([`urs_protocol::ViewAccepted`] on
+//! `urs/<cell>/session/<s>/accepted/<object>/<view>`: consensus uses no other).
 //! In: the liveliness tokens of the workers (`urs/<cell>/worker/<id>/<capacity>`) and, as
-//! acknowledgements, the session's features and rejections.
+//! acknowledgements, the session's features and rejections (`.../features/<worker>/<o>/<v>`,
+//! `.../rejected/<worker>/<o>/<v>`), each taken only from a worker its frame was sent to.
 //!
 //! Zenoh has no work queue, so camera-edge is the dispatcher: each frame goes to one live worker
 //! with free capacity; it stays in camera-edge's buffer until its features (or a rejection) come

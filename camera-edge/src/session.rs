@@ -26,7 +26,9 @@ use urs_bus::zenoh::Session;
 use urs_bus::{publish_with_retry, Counters};
 use urs_core::{SharedClock, SystemClock};
 use urs_protocol::keys::select;
-use urs_protocol::{decode_keyed, limits, ErrorCode, Inbound, Key, SessionManifest, ViewRef};
+use urs_protocol::{
+    decode_keyed, encode, limits, ErrorCode, Inbound, Key, SessionManifest, ViewAccepted, ViewRef,
+};
 
 use crate::config::CameraConfig;
 use crate::counters;
@@ -157,7 +159,9 @@ struct Answer {
 }
 
 /// The answer `(key, bytes)` holds, when it is a small, well-formed features or rejection
-/// message of session `sid` about one of its `views`; counted when it is not well formed
+/// message of session `sid` about one of its `views`, on a key that names the worker (the body
+/// names the same one: [`decode_keyed`]; a router's ACL binds that key segment to the worker's
+/// certificate); counted when it is not well formed
 /// ([`counters::BAD_OUTCOMES`]) or names another session ([`counters::BAD_ACKS`]).
 fn answer(
     sid: &str,
@@ -171,7 +175,12 @@ fn answer(
         return None;
     }
     let (session, answer) = match decode_keyed(key, bytes) {
-        Ok((_, Inbound::Features(f))) => (
+        Ok((
+            Key::Features {
+                worker: Some(_), ..
+            },
+            Inbound::Features(f),
+        )) => (
             f.session,
             Answer {
                 view: ViewRef {
@@ -182,7 +191,12 @@ fn answer(
                 rejected: None,
             },
         ),
-        Ok((_, Inbound::Rejected(r))) => (
+        Ok((
+            Key::FrameRejected {
+                worker: Some(_), ..
+            },
+            Inbound::Rejected(r),
+        )) => (
             r.session,
             Answer {
                 view: ViewRef {
@@ -373,7 +387,7 @@ impl Run<'_> {
     async fn handle(&mut self, event: Event) -> bool {
         match event {
             Event::Token(m) => self.on_worker_token(&m),
-            Event::Result(m) => self.on_result(m),
+            Event::Result(m) => self.on_result(m).await,
             Event::Outcome(m) => on_message(&mut self.lifecycle, &m.item),
             Event::Asked(message) => on_message(&mut self.lifecycle, &message),
             Event::Manifest(m) => self.on_manifest(m).await,
@@ -435,8 +449,10 @@ impl Run<'_> {
     }
 
     /// A features or rejection sample: the acknowledgement of one frame of this session, if it
-    /// is about one of its views and comes from a worker that frame was sent to.
-    fn on_result(&mut self, sample: Received<Answer>) {
+    /// is about one of its views and comes from a worker that frame was sent to. The first such
+    /// answer of a view is the one taken: consensus is told which ([`ViewAccepted`]) and uses no
+    /// other, and the state queryable serves both.
+    async fn on_result(&mut self, sample: Received<Answer>) {
         let Answer {
             view,
             worker,
@@ -464,6 +480,7 @@ impl Run<'_> {
             }
         }
         self.store.push(sample.key, sample.bytes);
+        self.accept(view, &worker, rejected.is_some()).await;
         match rejected {
             None => *self.report.per_worker.entry(worker).or_default() += 1,
             Some(reason) => {
@@ -476,6 +493,44 @@ impl Run<'_> {
                 );
                 self.report.rejected.push(view);
             }
+        }
+    }
+
+    /// Tells consensus which answer was taken for `view` (and keeps it for the state queryable).
+    /// A publish that fails after its retries is logged: consensus then has the view's answer
+    /// from the state it asks for when the session's inputs stop.
+    async fn accept(&mut self, view: ViewRef, worker: &str, rejected: bool) {
+        let key = Key::Accepted {
+            cell: self.cell.clone(),
+            session: self.sid.clone(),
+            object: view.object,
+            view: view.view,
+        };
+        let message = ViewAccepted {
+            session: self.sid.clone(),
+            object: view.object,
+            view: view.view,
+            worker: worker.to_string(),
+            rejected,
+        };
+        match encode(&message) {
+            Ok(bytes) => self.store.push(key.to_string(), bytes),
+            Err(e) => {
+                warn!(
+                    object = view.object,
+                    view = view.view,
+                    "acceptance not encoded: {e}"
+                );
+                return;
+            }
+        }
+        if let Err(e) = publish_with_retry(self.session, &key, &message, self.counters).await {
+            warn!(
+                object = view.object,
+                view = view.view,
+                worker,
+                "acceptance not published (consensus will have it from the session's state): {e}"
+            );
         }
     }
 

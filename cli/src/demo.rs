@@ -283,7 +283,7 @@ pub async fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
             .context("--stop-worker-after needs at least one worker")?;
         let watcher = local.peer().await?;
         let sub = watcher
-            .declare_subscriber(format!("urs/{cell}/session/{sid}/features/*/*"))
+            .declare_subscriber(format!("urs/{cell}/session/{sid}/features/*/*/*"))
             .await
             .map_err(|e| anyhow::anyhow!("fault injector: {e}"))?;
         let narrate_fault = narrate;

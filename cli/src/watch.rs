@@ -312,7 +312,8 @@ pub async fn run(bus: &BusConfig, args: &WatchArgs) -> anyhow::Result<Ending> {
             | Inbound::ViewReply(_)
             | Inbound::NodeConfig(_)
             | Inbound::BinMemory(_)
-            | Inbound::BinsEmptied(_) => None,
+            | Inbound::BinsEmptied(_)
+            | Inbound::Accepted(_) => None,
         };
         let Some(event) = event else { continue };
         let session_of = match &event {

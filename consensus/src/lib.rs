@@ -2,7 +2,9 @@
 //! of every object (agglomerative clustering for one view per object, MVEC for several). The rules
 //! and the decision live in `urs-decide`; this crate only wires them to the bus.
 //!
-//! In: `urs/<cell>/session/*/manifest`, `.../features/*/*`, `.../rejected/*/*`, each checked by
+//! In: `urs/<cell>/session/*/manifest`, `.../features/<worker>/*/*`, and camera-edge's
+//! `.../accepted/*/*` (the answer it took for each view: a view's features count only from the
+//! worker named there, and a rejection only as it says so), each checked by
 //! [`urs_protocol::decode_keyed`] (the key and the body must agree).
 //! Out: `urs/<cell>/session/<s>/decision` ([`urs_protocol::Decision`]) once every view is in, or
 //! `urs/<cell>/session/<s>/error` ([`urs_protocol::SessionError`]) when the session times out or
@@ -12,9 +14,10 @@
 //! Decisions run on the blocking pool, never on the event loop: a heavy session does not delay
 //! the inputs of the others, and a stopping node cancels the decisions under way.
 //!
-//! Recovery: camera-edge serves the state of each session it runs (manifest, features and
-//! rejections received so far) as a queryable. A consensus that starts in the middle of sessions
-//! (a restart after a crash) asks for the state of every open session of its cell; one whose
+//! Recovery: camera-edge serves the state of each session it runs (manifest, and the answers it
+//! took so far: features, rejections and its acceptances of them) as a queryable. A consensus
+//! that starts in the middle of sessions (a restart after a crash) asks for the state of every
+//! open session of its cell; one whose
 //! inputs stop coming (a link that went down) is asked again every `requery_ms`. What comes back
 //! goes through the same checks as live messages, so nothing is counted twice. In turn, consensus
 //! serves the manifest and the decision of each session it decided for `serve_decided_ms`, on
@@ -130,7 +133,7 @@ pub async fn run_with_clock(
     let emptied = subscribe(select::bins_emptied(&cell)).await?;
     let arm_status = subscribe(select::arm_status(&cell)).await?;
     let features = subscribe(select::features(&cell)).await?;
-    let rejections = subscribe(select::rejections(&cell)).await?;
+    let acceptances = subscribe(select::acceptances(&cell)).await?;
     let served = Served::new(
         clock.clone(),
         Duration::from_millis(config.serve_decided_ms),
@@ -196,19 +199,19 @@ pub async fn run_with_clock(
                 Ok(s) => shell.inbound(&mut table, s.key_expr().as_str(), &s.payload().to_bytes()),
                 Err(_) => break,
             },
-            s = rejections.recv_async() => match s {
+            s = acceptances.recv_async() => match s {
                 Ok(s) => shell.inbound(&mut table, s.key_expr().as_str(), &s.payload().to_bytes()),
                 Err(_) => break,
             },
             Some((key, message)) = recover_rx.recv() => {
                 counters.incr(counters::RECOVERED);
-                // Camera-edge serves the manifests, features and rejections of open sessions,
+                // Camera-edge serves the manifests, features and acceptances of open sessions,
                 // another consensus the manifests and decisions of decided ones (which close them
                 // here too); the query takes nothing else.
                 match key {
                     Key::Manifest { .. }
-                    | Key::Features { .. }
-                    | Key::FrameRejected { .. }
+                    | Key::Features { worker: Some(_), .. }
+                    | Key::Accepted { .. }
                     | Key::Decision { .. } => table.on_inbound(message).into_iter().collect(),
                     _ => Vec::new(),
                 }

@@ -260,7 +260,7 @@ impl Shell {
                 &[
                     MessageKind::Manifest,
                     MessageKind::Features,
-                    MessageKind::FrameRejected,
+                    MessageKind::Accepted,
                     MessageKind::Decision,
                 ],
                 bounds,

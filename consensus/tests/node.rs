@@ -69,10 +69,26 @@ async fn publish_session(hub: &urs_bus::zenoh::Session, m: &SessionManifest) {
             let key = Key::Features {
                 cell: CELL.into(),
                 session: m.session.clone(),
+                worker: Some(f.worker.clone()),
                 object: o.id,
                 view,
             };
             publish(hub, &key, &f).await.expect("features published");
+            // Camera-edge's acceptance of w0's answer: what makes consensus use it.
+            let key = Key::Accepted {
+                cell: CELL.into(),
+                session: m.session.clone(),
+                object: o.id,
+                view,
+            };
+            let a = urs_protocol::ViewAccepted {
+                session: m.session.clone(),
+                object: o.id,
+                view,
+                worker: f.worker.clone(),
+                rejected: false,
+            };
+            publish(hub, &key, &a).await.expect("acceptance published");
         }
     }
 }

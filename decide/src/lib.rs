@@ -3,7 +3,7 @@
 //!
 //! * [`decide`] turns a manifest and its features into a [`urs_protocol::Decision`]: single-view
 //!   agglomerative clustering or MVEC, seeded from the manifest, deterministic bit for bit.
-//! * [`SessionTable`] gathers a session's inputs as they arrive (manifest, features, rejections,
+//! * [`SessionTable`] gathers a session's inputs as they arrive (manifest, features, acceptances,
 //!   in any order, with duplicates and late messages) and says, as [`Action`]s, when a session is
 //!   ready to decide, has timed out, or should be asked for again. It reads an injected
 //!   [`urs_core::Clock`], so its timeouts are tested in simulated time. Session ids are unique
@@ -26,6 +26,6 @@ pub use limits::{DecisionCost, OverLimit, SessionLimits};
 pub use table::{
     counters, feature_bytes, manifest_digest, refused_reuse, Action, Finished, Outcome, Ready,
     SessionTable, TableConfig, ASKED_INTERVAL, ASKED_PER_INTERVAL, DEFAULT_MAX_FEATURE_BYTES,
-    DEFAULT_MAX_ORPHAN_BYTES, FINISHED_MEMORY, IDLE_MANIFEST_GRACE, MAX_SPACES,
+    DEFAULT_MAX_ORPHAN_BYTES, FINISHED_MEMORY, IDLE_MANIFEST_GRACE, MAX_CANDIDATES, MAX_SPACES,
     ORPHAN_FEATURES_LIMIT, REUSED_ID_PREFIX,
 };

@@ -2,6 +2,13 @@
 //! is complete, stalled or expired. No I/O and no timer: the node feeds it what arrives and calls
 //! [`SessionTable::tick`] now and then, and does what the returned [`Action`]s say. Time is read
 //! from the injected clock (monotonic), so every timeout is testable in simulated time.
+//!
+//! Whose answer counts: a view's features (or its rejection) count only once camera-edge has
+//! named the answer it took for that view ([`ViewAccepted`]: the worker it sent the frame to, and
+//! whether that worker rejected it). Features that come before their view is named wait as
+//! candidates (at most [`MAX_CANDIDATES`] workers per view); when it is named, the named worker's
+//! are taken and the others dropped ([`counters::NOT_ACCEPTED`]). A worker certificate can
+//! therefore not answer for a view it was never sent, nor end a view with a forged rejection.
 
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::time::Duration;
@@ -10,7 +17,7 @@ use sha2::{Digest, Sha256};
 use tracing::{info, warn};
 use urs_core::{Counters, SharedClock};
 use urs_protocol::{
-    ErrorCode, Features, FrameRejected, Inbound, SessionError, SessionManifest, ViewRef,
+    ErrorCode, Features, Inbound, SessionError, SessionManifest, ViewAccepted, ViewRef,
 };
 
 use crate::limits::SessionLimits;
@@ -39,11 +46,17 @@ pub mod counters {
     pub const SHED: &str = "features_shed";
     /// Sessions without a manifest dropped whole to make room (bytes or session count).
     pub const ORPHANS_SHED: &str = "orphan_sessions_shed";
-    /// Sessions with a manifest and no input at all since, for longer than
+    /// Sessions with a manifest and no view accepted since, for longer than
     /// [`super::IDLE_MANIFEST_GRACE`], dropped whole to make room for a new manifest.
     pub const IDLE_SHED: &str = "idle_sessions_shed";
     /// Features received twice (a retried frame); the first is kept.
     pub const DUPLICATE: &str = "features_duplicate";
+    /// Features from a worker other than the one camera-edge took the view's answer from
+    /// ([`urs_protocol::ViewAccepted`]), or for a view it took a rejection for: not used.
+    pub const NOT_ACCEPTED: &str = "features_not_accepted";
+    /// Acceptances for a view already named with another worker or outcome (only a camera
+    /// certificate can publish them): the first stands.
+    pub const CONFLICTING_ACCEPTANCE: &str = "acceptances_conflicting";
     /// Messages for a session already decided or failed.
     pub const LATE: &str = "messages_after_decision";
     /// Manifests refused (a different manifest under a known session id, another cell, or too
@@ -67,10 +80,10 @@ pub mod counters {
 /// Decided or failed sessions remembered, to drop their late messages.
 pub const FINISHED_MEMORY: usize = 4096;
 
-/// How long a session with a manifest and no feature or rejection yet is safe from being shed
-/// for a new manifest when the table is full: a real session's first answer comes well within
-/// it (a worker's first frame), a forged manifest (a stolen camera certificate's flood) never
-/// gets one, so a flood of them cannot keep a real session out for long (the oldest idle one
+/// How long a session with a manifest and no view accepted yet is safe from being shed for a
+/// new manifest when the table is full: a real session's first acceptance comes well within it
+/// (camera-edge's word on a worker's first answer), a forged manifest (a stolen camera
+/// certificate's flood) never gets one (a worker certificate's features for it do not count), so a flood of them cannot keep a real session out for long (the oldest idle one
 /// makes room), nor push out a real session that has started.
 pub const IDLE_MANIFEST_GRACE: Duration = Duration::from_secs(1);
 /// Features kept for a session whose manifest has not come yet.
@@ -79,6 +92,11 @@ pub const ORPHAN_FEATURES_LIMIT: usize = 4096;
 /// the session is decided in the first that covers every view, never in the one of the first
 /// vector seen.
 pub const MAX_SPACES: usize = 4;
+/// Workers whose features for one view wait for camera-edge to name the one it took: a frame
+/// goes to a new worker only when the last did not answer in time (`max_attempts`, 5 by
+/// default), so a real view has a few at most; more are dropped ([`counters::SHED`]) and the
+/// view's answer comes again with the session's state (camera-edge serves the one it took).
+pub const MAX_CANDIDATES: usize = 8;
 /// Default of [`TableConfig::max_orphan_bytes`]: 64 MiB.
 pub const DEFAULT_MAX_ORPHAN_BYTES: usize = 64 << 20;
 /// Default of [`TableConfig::max_feature_bytes`]: 1 GiB.
@@ -167,8 +185,14 @@ struct SessionState {
     manifest: Option<SessionManifest>,
     /// The features received, per feature space, in the order the spaces were first seen.
     spaces: Vec<Space>,
-    /// [`feature_bytes`] of every vector held.
+    /// Features of views camera-edge has not named the answer of yet, per view (at most
+    /// [`MAX_CANDIDATES`] each, one per worker and feature space).
+    candidates: BTreeMap<ViewRef, Vec<Features>>,
+    /// The answer camera-edge took for each view: the worker, and whether it was a rejection.
+    accepted: BTreeMap<ViewRef, (String, bool)>,
+    /// [`feature_bytes`] of every vector held (candidates included).
     bytes: usize,
+    /// Views whose accepted answer is a rejection.
     rejected: BTreeSet<ViewRef>,
     first_seen: Duration,
     manifest_at: Option<Duration>,
@@ -184,6 +208,8 @@ impl SessionState {
         Self {
             manifest: None,
             spaces: Vec::new(),
+            candidates: BTreeMap::new(),
+            accepted: BTreeMap::new(),
             bytes: 0,
             rejected: BTreeSet::new(),
             first_seen: now,
@@ -193,13 +219,17 @@ impl SessionState {
         }
     }
 
-    /// Vectors held, all spaces together.
+    /// Vectors held, all spaces and candidates together.
     fn feature_count(&self) -> usize {
-        self.spaces.iter().map(|s| s.features.len()).sum()
+        self.spaces.iter().map(|s| s.features.len()).sum::<usize>()
+            + self.candidates.values().map(Vec::len).sum::<usize>()
     }
 
-    fn has_view(&self, view: &ViewRef) -> bool {
-        self.spaces.iter().any(|s| s.features.contains_key(view))
+    /// Whether `view` is one of the manifest's (true while there is no manifest yet).
+    fn lists(&self, view: &ViewRef) -> bool {
+        self.manifest
+            .as_ref()
+            .is_none_or(|m| m.object(view.object).is_some_and(|o| view.view < o.views))
     }
 
     /// The views of the manifest neither rejected nor in `space` (all of them for `None`).
@@ -271,13 +301,67 @@ impl SessionState {
             );
         }
         self.bytes = 0;
+        self.candidates.clear();
         chosen.features
+    }
+
+    /// Camera-edge named the answer it took for a view: the named worker's features waiting for
+    /// it are taken (or the view counts as rejected), the other workers' dropped. `room` is how
+    /// many bytes the table lets the session add.
+    fn note(&mut self, a: &ViewAccepted, room: usize, counters: &Counters) {
+        let view = ViewRef {
+            object: a.object,
+            view: a.view,
+        };
+        if !self.lists(&view) {
+            counters.incr(counters::UNKNOWN_VIEW);
+            warn!(
+                session = a.session,
+                object = a.object,
+                view = a.view,
+                "an acceptance for a view the manifest does not list"
+            );
+            return;
+        }
+        if let Some(first) = self.accepted.get(&view) {
+            if first.0 != a.worker || first.1 != a.rejected {
+                counters.incr(counters::CONFLICTING_ACCEPTANCE);
+                warn!(
+                    session = a.session,
+                    object = a.object,
+                    view = a.view,
+                    first = first.0,
+                    worker = a.worker,
+                    "a second, different acceptance for a view; the first stands"
+                );
+            }
+            return;
+        }
+        if self.manifest.is_none() && self.accepted.len() >= ORPHAN_FEATURES_LIMIT {
+            counters.incr(counters::UNKNOWN_SESSION);
+            return;
+        }
+        self.accepted.insert(view, (a.worker.clone(), a.rejected));
+        let waiting = self.candidates.remove(&view).unwrap_or_default();
+        let freed: usize = waiting.iter().map(feature_bytes).sum();
+        self.bytes = self.bytes.saturating_sub(freed);
+        if a.rejected {
+            self.rejected.insert(view);
+        }
+        for f in waiting {
+            if !a.rejected && f.worker == a.worker {
+                self.accept(f, room.saturating_add(freed), counters);
+            } else {
+                counters.incr(counters::NOT_ACCEPTED);
+            }
+        }
     }
 
     /// Drops every vector held (the session is shed), returning how many.
     fn drop_features(&mut self) -> usize {
         let n = self.feature_count();
         self.spaces.clear();
+        self.candidates.clear();
         self.bytes = 0;
         n
     }
@@ -307,9 +391,38 @@ impl SessionState {
                 }
             }
         }
-        if self.rejected.contains(&view) {
-            counters.incr(counters::DUPLICATE);
-            return;
+        match self.accepted.get(&view) {
+            Some((worker, false)) if *worker == f.worker => {}
+            Some(_) => {
+                counters.incr(counters::NOT_ACCEPTED);
+                return;
+            }
+            None => {
+                let waiting = self.candidates.get(&view);
+                // One per worker and feature space: a worker's vector of another size or model
+                // for the view is kept beside it, as the spaces keep them (`complete_space`).
+                let same = |x: &Features| {
+                    x.worker == f.worker
+                        && x.values.len() == f.values.len()
+                        && x.model_id == f.model_id
+                        && x.model_sha256 == f.model_sha256
+                };
+                if waiting.is_some_and(|c| c.iter().any(same)) {
+                    counters.incr(counters::DUPLICATE);
+                    return;
+                }
+                if waiting.is_some_and(|c| c.len() >= MAX_CANDIDATES) {
+                    counters.incr(counters::SHED);
+                    warn!(
+                        session = f.session,
+                        object = f.object,
+                        view = f.view,
+                        worker = f.worker,
+                        "features of more than {MAX_CANDIDATES} workers wait for this view's acceptance; dropped"
+                    );
+                    return;
+                }
+            }
         }
         let size = feature_bytes(&f);
         if size > room {
@@ -319,6 +432,12 @@ impl SessionState {
                 bytes = size,
                 "features over the table's byte bound; dropped"
             );
+            return;
+        }
+        if !self.accepted.contains_key(&view) {
+            // Not named yet: it waits for camera-edge's acceptance of the view.
+            self.candidates.entry(view).or_default().push(f);
+            self.bytes += size;
             return;
         }
         // The feature space is never fixed by the first vector seen: each space a vector
@@ -590,7 +709,7 @@ impl SessionTable {
         match message {
             Inbound::Manifest(m) => self.on_manifest(m),
             Inbound::Features(f) => self.on_features(f),
-            Inbound::Rejected(r) => self.on_rejected(r),
+            Inbound::Accepted(a) => self.on_accepted(a),
             Inbound::Decision(d) => {
                 self.on_decided(&d.session);
                 None
@@ -688,10 +807,18 @@ impl SessionTable {
         let early: Vec<Features> = std::mem::take(&mut s.spaces)
             .into_iter()
             .flat_map(|space| space.features.into_values())
+            .chain(std::mem::take(&mut s.candidates).into_values().flatten())
             .collect();
         s.bytes = 0;
         s.manifest = Some(m);
         s.manifest_at = Some(now);
+        // Acceptances that came before the manifest, for views it does not list, go.
+        let unlisted: Vec<ViewRef> = s.accepted.keys().filter(|v| !s.lists(v)).copied().collect();
+        for v in unlisted {
+            s.accepted.remove(&v);
+            s.rejected.remove(&v);
+            counters.incr(counters::UNKNOWN_VIEW);
+        }
         for f in early {
             let room = room.saturating_sub(s.bytes);
             s.accept(f, room, &counters);
@@ -791,8 +918,8 @@ impl SessionTable {
     /// [`SessionTable::session_mut`] for a manifest: when the table is full, the oldest
     /// session without a manifest makes room (a flood of orphan sessions cannot keep a real
     /// session out); failing that, the session whose manifest came longest ago, past
-    /// [`IDLE_MANIFEST_GRACE`], with no feature nor rejection since (a flood of forged
-    /// manifests cannot hold the table).
+    /// [`IDLE_MANIFEST_GRACE`], with no view accepted since (a flood of forged manifests, or
+    /// of a worker certificate's features for them, cannot hold the table).
     fn session_mut_for_manifest(&mut self, id: &str) -> Option<&mut SessionState> {
         if !self.sessions.contains_key(id) && self.sessions.len() >= self.config.max_sessions {
             let oldest = self
@@ -811,7 +938,7 @@ impl SessionTable {
     }
 
     /// Drops the session whose manifest came longest ago, past [`IDLE_MANIFEST_GRACE`], that
-    /// had no input since (no feature, no rejection; not one open again to serve a decision).
+    /// had no view accepted since (not one open again to serve a decision).
     fn shed_idle(&mut self) {
         let now = self.clock.monotonic();
         let idle = self
@@ -819,8 +946,7 @@ impl SessionTable {
             .iter()
             .filter(|(_, s)| {
                 s.redecide.is_none()
-                    && s.spaces.is_empty()
-                    && s.rejected.is_empty()
+                    && s.accepted.is_empty()
                     && s.manifest_at
                         .is_some_and(|t| now.saturating_sub(t) > IDLE_MANIFEST_GRACE)
             })
@@ -836,17 +962,13 @@ impl SessionTable {
         }
     }
 
-    /// A frame a worker rejected: the view counts as in, without features.
-    pub fn on_rejected(&mut self, r: FrameRejected) -> Option<Action> {
-        let id = r.session.clone();
-        let s = self.session_mut(&id)?;
-        let view = ViewRef {
-            object: r.object,
-            view: r.view,
-        };
-        if !s.has_view(&view) {
-            s.rejected.insert(view);
-        }
+    /// Camera-edge took this answer for a view: the named worker's features count (or, for a
+    /// rejection, the view counts as in without features); every other worker's are dropped.
+    pub fn on_accepted(&mut self, a: ViewAccepted) -> Option<Action> {
+        let id = a.session.clone();
+        let counters = self.counters.clone();
+        let room = self.feature_room(&id);
+        self.session_mut(&id)?.note(&a, room, &counters);
         self.take_if_complete(&id)
     }
 

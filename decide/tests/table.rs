@@ -9,7 +9,8 @@ use urs_decide::{
     REUSED_ID_PREFIX,
 };
 use urs_protocol::{
-    ClusteringSpec, ErrorCode, Features, FrameRejected, ObjectSpec, Pose, SessionManifest, ViewRef,
+    ClusteringSpec, ErrorCode, Features, FrameRejected, ObjectSpec, Pose, SessionManifest,
+    ViewAccepted, ViewRef,
 };
 
 const CELL: &str = "cell0";
@@ -61,6 +62,29 @@ fn rejected(session: &str, object: u32, view: u32) -> FrameRejected {
     }
 }
 
+/// What camera-edge says when it takes `worker`'s answer for a view.
+fn accepted(session: &str, object: u32, view: u32, worker: &str, rejected: bool) -> ViewAccepted {
+    ViewAccepted {
+        session: session.into(),
+        object,
+        view,
+        worker: worker.into(),
+        rejected,
+    }
+}
+
+/// A worker's features, then camera-edge's acceptance of them: how a view comes in.
+fn answer(table: &mut SessionTable, f: Features) -> Option<Action> {
+    let a = accepted(&f.session, f.object, f.view, &f.worker, false);
+    let first = table.on_features(f);
+    first.or_else(|| table.on_accepted(a))
+}
+
+/// A worker's rejection as camera-edge takes it: the view is in, without features.
+fn reject(table: &mut SessionTable, r: FrameRejected) -> Option<Action> {
+    table.on_accepted(accepted(&r.session, r.object, r.view, &r.worker, true))
+}
+
 struct Fixture {
     clock: Arc<ManualClock>,
     counters: Counters,
@@ -101,7 +125,7 @@ fn a_complete_session_is_decided_once_whatever_the_order() {
     let mut f = fixture(None);
     // Features before the manifest are kept and checked when it comes.
     assert_eq!(
-        f.table.on_features(features("s", 1, 0, vec![1.0, 0.0])),
+        answer(&mut f.table, features("s", 1, 0, vec![1.0, 0.0])),
         None
     );
     assert_eq!(f.table.on_manifest(manifest("s", &[1, 2])), None);
@@ -112,14 +136,14 @@ fn a_complete_session_is_decided_once_whatever_the_order() {
             ViewRef { object: 1, view: 1 }
         ]
     );
-    assert_eq!(f.table.on_rejected(rejected("s", 1, 1)), None);
+    assert_eq!(reject(&mut f.table, rejected("s", 1, 1)), None);
     // A retried frame: counted, the first kept.
     assert_eq!(
-        f.table.on_features(features("s", 1, 0, vec![9.0, 9.0])),
+        answer(&mut f.table, features("s", 1, 0, vec![9.0, 9.0])),
         None
     );
     assert_eq!(f.counters.get(counters::DUPLICATE), 1);
-    let Some(Action::Decide(ready)) = f.table.on_features(features("s", 0, 0, vec![0.0, 1.0]))
+    let Some(Action::Decide(ready)) = answer(&mut f.table, features("s", 0, 0, vec![0.0, 1.0]))
     else {
         panic!("the last view completes the session");
     };
@@ -139,11 +163,11 @@ fn late_messages_after_a_decision_are_counted_and_dropped() {
     let mut f = fixture(None);
     f.table.on_manifest(manifest("s", &[1]));
     assert!(matches!(
-        f.table.on_features(features("s", 0, 0, vec![1.0])),
+        answer(&mut f.table, features("s", 0, 0, vec![1.0])),
         Some(Action::Decide(_))
     ));
     assert_eq!(f.table.on_features(features("s", 0, 0, vec![1.0])), None);
-    assert_eq!(f.table.on_rejected(rejected("s", 0, 0)), None);
+    assert_eq!(reject(&mut f.table, rejected("s", 0, 0)), None);
     assert_eq!(f.table.on_manifest(manifest("s", &[1])), None);
     assert_eq!(f.counters.get(counters::LATE), 3);
     assert_eq!(f.table.open_sessions(), 0, "a late message opens nothing");
@@ -157,7 +181,7 @@ fn a_different_manifest_under_an_open_session_fails_it() {
     // The same manifest again (a recovery answer) is no news.
     assert_eq!(f.table.on_manifest(manifest("s", &[1, 1])), None);
     assert_eq!(f.counters.get(counters::MANIFEST_REFUSED), 0);
-    f.table.on_features(features("s", 0, 0, vec![1.0]));
+    answer(&mut f.table, features("s", 0, 0, vec![1.0]));
     // Another camera-edge under the same id: the features of the two cannot be told apart.
     let mut second = manifest("s", &[1]);
     second.created_ns = 2;
@@ -193,9 +217,9 @@ fn a_different_manifest_under_an_open_session_fails_it() {
 fn a_reused_id_is_refused_at_once_and_the_decided_session_stands() {
     let mut f = fixture(None);
     f.table.on_manifest(manifest("s", &[1, 1]));
-    f.table.on_features(features("s", 0, 0, vec![1.0]));
+    answer(&mut f.table, features("s", 0, 0, vec![1.0]));
     assert!(matches!(
-        f.table.on_features(features("s", 1, 0, vec![2.0])),
+        answer(&mut f.table, features("s", 1, 0, vec![2.0])),
         Some(Action::Decide(_))
     ));
     let first = f.table.finished("s").cloned().expect("remembered");
@@ -249,7 +273,7 @@ fn the_memory_of_finished_ids_survives_a_restart_through_its_record() {
     let mut f = fixture(None);
     f.table.on_manifest(manifest("s", &[1]));
     assert!(matches!(
-        f.table.on_features(features("s", 0, 0, vec![1.0])),
+        answer(&mut f.table, features("s", 0, 0, vec![1.0])),
         Some(Action::Decide(_))
     ));
     let line = f.table.finished("s").expect("remembered").to_line();
@@ -275,7 +299,7 @@ fn the_memory_of_finished_ids_survives_a_restart_through_its_record() {
     // so that the decision is served again.
     assert_eq!(g.table.on_manifest(manifest("s", &[1])), None);
     assert!(matches!(
-        g.table.on_features(features("s", 0, 0, vec![1.0])),
+        answer(&mut g.table, features("s", 0, 0, vec![1.0])),
         Some(Action::Decide(_))
     ));
     assert_eq!(g.table.on_manifest(manifest("s", &[1])), None, "once");
@@ -326,7 +350,7 @@ fn a_manifest_over_the_limits_fails_up_front_with_the_numbers() {
     assert_eq!(f.counters.get(counters::OVER_LIMITS), 1);
     assert!(f.table.is_finished("heavy"));
     assert_eq!(
-        f.table.on_features(features("heavy", 0, 0, vec![1.0])),
+        answer(&mut f.table, features("heavy", 0, 0, vec![1.0])),
         None
     );
     // The sample (28 x 4, N = 1000) and a COIL-20-sized session (1440 x 1) are accepted.
@@ -353,7 +377,7 @@ fn a_manifest_over_the_limits_fails_up_front_with_the_numbers() {
 fn a_session_timeout_publishes_the_error_with_the_missing_views() {
     let mut f = fixture(None);
     f.table.on_manifest(manifest("s", &[2, 1]));
-    f.table.on_features(features("s", 0, 1, vec![1.0]));
+    answer(&mut f.table, features("s", 0, 1, vec![1.0]));
     f.clock.advance(Duration::from_secs(120));
     assert!(f.table.tick().is_empty(), "not past the timeout yet");
     f.clock.advance(Duration::from_millis(1));
@@ -383,8 +407,8 @@ fn a_session_timeout_publishes_the_error_with_the_missing_views() {
 #[test]
 fn orphan_features_are_dropped_after_the_orphan_timeout() {
     let mut f = fixture(None);
-    f.table.on_features(features("o", 0, 0, vec![1.0]));
-    f.table.on_features(features("o", 1, 0, vec![1.0]));
+    answer(&mut f.table, features("o", 0, 0, vec![1.0]));
+    answer(&mut f.table, features("o", 1, 0, vec![1.0]));
     f.clock.advance(Duration::from_secs(30));
     assert!(f.table.tick().is_empty());
     assert_eq!(f.table.open_sessions(), 1, "kept until the orphan timeout");
@@ -403,7 +427,7 @@ fn a_stalled_session_is_asked_again_once_per_requery_interval() {
     let mut f = fixture(Some(Duration::from_secs(5)));
     f.table.on_manifest(manifest("s", &[1, 1]));
     // A session without its manifest is never asked for: camera-edge would not know it.
-    f.table.on_features(features("orphan", 0, 0, vec![1.0]));
+    answer(&mut f.table, features("orphan", 0, 0, vec![1.0]));
     f.clock.advance(Duration::from_secs(5));
     assert!(f.table.tick().is_empty(), "quiet for exactly 5 s: not yet");
     f.clock.advance(Duration::from_millis(1));
@@ -417,7 +441,7 @@ fn a_stalled_session_is_asked_again_once_per_requery_interval() {
     f.clock.advance(Duration::from_secs(3));
     assert!(f.table.tick().is_empty());
     // Input restarts the interval.
-    f.table.on_features(features("s", 0, 0, vec![1.0]));
+    answer(&mut f.table, features("s", 0, 0, vec![1.0]));
     f.clock.advance(Duration::from_secs(5));
     assert!(f.table.tick().is_empty());
     f.clock.advance(Duration::from_millis(1));
@@ -445,19 +469,22 @@ fn requery_disabled_never_asks() {
 fn bad_features_are_refused_and_counted() {
     let mut f = fixture(None);
     f.table.on_manifest(manifest("s", &[1, 1, 1]));
-    f.table.on_features(features("s", 0, 0, vec![1.0, 2.0]));
+    answer(&mut f.table, features("s", 0, 0, vec![1.0, 2.0]));
     f.table.on_features(features("s", 1, 3, vec![1.0, 2.0]));
     f.table.on_features(features("s", 7, 0, vec![1.0, 2.0]));
     assert_eq!(f.counters.get(counters::UNKNOWN_VIEW), 2);
+    // Camera-edge never takes an answer for them either; if it did, that would be refused too.
+    f.table.on_accepted(accepted("s", 7, 0, "w0", false));
+    assert_eq!(f.counters.get(counters::UNKNOWN_VIEW), 3);
     // Another dimension and another model each collect their own views: neither is refused
     // before the session is decided in the space that covers it.
-    f.table.on_features(features("s", 1, 0, vec![1.0]));
+    answer(&mut f.table, features("s", 1, 0, vec![1.0]));
     let mut other = features("s", 1, 0, vec![1.0, 2.0]);
     other.model_sha256 = "cd".into();
-    f.table.on_features(other);
+    answer(&mut f.table, other);
     assert_eq!(f.table.missing("s").len(), 2);
-    f.table.on_features(features("s", 1, 0, vec![3.0, 4.0]));
-    let Some(Action::Decide(ready)) = f.table.on_features(features("s", 2, 0, vec![5.0, 6.0]))
+    answer(&mut f.table, features("s", 1, 0, vec![3.0, 4.0]));
+    let Some(Action::Decide(ready)) = answer(&mut f.table, features("s", 2, 0, vec![5.0, 6.0]))
     else {
         panic!("decided in the 2-dim space of model ab");
     };
@@ -474,13 +501,13 @@ fn bad_features_are_refused_and_counted() {
 fn a_vector_of_another_dimension_sent_first_does_not_fix_the_sessions_dimension() {
     let mut f = fixture(None);
     // The forged 8-dim vector comes first, before the manifest and before any real one.
-    f.table.on_features(features("s", 0, 0, vec![0.5; 8]));
+    answer(&mut f.table, features("s", 0, 0, vec![0.5; 8]));
     f.table.on_manifest(manifest("s", &[1, 1]));
     assert_eq!(
-        f.table.on_features(features("s", 0, 0, vec![1.0; 32])),
+        answer(&mut f.table, features("s", 0, 0, vec![1.0; 32])),
         None
     );
-    let Some(Action::Decide(ready)) = f.table.on_features(features("s", 1, 0, vec![2.0; 32]))
+    let Some(Action::Decide(ready)) = answer(&mut f.table, features("s", 1, 0, vec![2.0; 32]))
     else {
         panic!("the real features decide the session");
     };
@@ -494,7 +521,7 @@ fn a_vector_of_another_dimension_sent_first_does_not_fix_the_sessions_dimension(
     let mut g = fixture(None);
     g.table.on_manifest(manifest("t", &[1, 1]));
     for dim in 1..=urs_decide::MAX_SPACES + 2 {
-        g.table.on_features(features("t", 0, 0, vec![1.0; dim]));
+        answer(&mut g.table, features("t", 0, 0, vec![1.0; dim]));
     }
     assert_eq!(g.counters.get(counters::WRONG_DIM), 2);
 }
@@ -525,7 +552,7 @@ fn orphan_features_are_bounded_in_bytes_and_shed_oldest_first() {
     assert!(f.table.open_sessions() <= 4);
     assert_eq!(f.table.on_manifest(manifest("real", &[1])), None);
     assert!(matches!(
-        f.table.on_features(features("real", 0, 0, vec![1.0])),
+        answer(&mut f.table, features("real", 0, 0, vec![1.0])),
         Some(Action::Decide(_))
     ));
 }
@@ -569,7 +596,7 @@ fn too_many_sessions_are_refused() {
     assert_eq!(f.counters.get(counters::MANIFEST_REFUSED), 2);
     // A known session still gets its input.
     assert!(matches!(
-        f.table.on_features(features("s0", 0, 0, vec![1.0])),
+        answer(&mut f.table, features("s0", 0, 0, vec![1.0])),
         Some(Action::Decide(_))
     ));
 }
@@ -580,7 +607,10 @@ fn forged_manifests_cannot_hold_the_table() {
     // A real session that has started (a feature in), then a flood of manifests that never
     // get any input.
     f.table.on_manifest(manifest("real", &[2]));
-    assert_eq!(f.table.on_features(features("real", 0, 0, vec![1.0])), None);
+    assert_eq!(
+        answer(&mut f.table, features("real", 0, 0, vec![1.0])),
+        None
+    );
     for i in 0..3 {
         f.table.on_manifest(manifest(&format!("forged{i}"), &[1]));
     }
@@ -603,11 +633,11 @@ fn forged_manifests_cannot_hold_the_table() {
         .advance(urs_decide::IDLE_MANIFEST_GRACE + Duration::from_millis(1));
     assert_eq!(f.table.on_manifest(manifest("late_real", &[1])), None);
     assert!(matches!(
-        f.table.on_features(features("real", 0, 1, vec![1.0])),
+        answer(&mut f.table, features("real", 0, 1, vec![1.0])),
         Some(Action::Decide(_))
     ));
     assert!(matches!(
-        f.table.on_features(features("late_real", 0, 0, vec![1.0])),
+        answer(&mut f.table, features("late_real", 0, 0, vec![1.0])),
         Some(Action::Decide(_))
     ));
 }
@@ -645,7 +675,7 @@ fn a_session_asked_for_and_unknown_is_queried_boundedly() {
     f.table.on_decided("done");
     assert_eq!(f.table.on_asked("done"), None);
     // An orphan (features, no manifest) is asked for.
-    f.table.on_features(features("orphan", 0, 0, vec![1.0]));
+    answer(&mut f.table, features("orphan", 0, 0, vec![1.0]));
     assert!(f.table.on_asked("orphan").is_some());
     // Ever new ids: at most ASKED_PER_INTERVAL per interval.
     let asked = (0..100)
@@ -654,4 +684,107 @@ fn a_session_asked_for_and_unknown_is_queried_boundedly() {
     assert_eq!(asked, urs_decide::ASKED_PER_INTERVAL - 2);
     f.clock.advance(urs_decide::ASKED_INTERVAL);
     assert!(f.table.on_asked("x99").is_some());
+}
+
+/// A worker's features, as `worker` sends them.
+fn features_of(worker: &str, session: &str, object: u32, view: u32, values: Vec<f32>) -> Features {
+    Features {
+        worker: worker.into(),
+        ..features(session, object, view, values)
+    }
+}
+
+#[test]
+fn only_the_answer_camera_edge_took_counts_whatever_the_order() {
+    let mut f = fixture(None);
+    f.table.on_manifest(manifest("s", &[2]));
+    // A worker certificate answers first for both views, which were sent to w0.
+    assert_eq!(
+        f.table
+            .on_features(features_of("ghost", "s", 0, 0, vec![9.0, 9.0])),
+        None
+    );
+    assert_eq!(
+        f.table
+            .on_features(features_of("ghost", "s", 0, 1, vec![9.0, 9.0])),
+        None
+    );
+    assert_eq!(f.table.missing("s").len(), 2, "no view is in on its word");
+    // View 0: w0's features, then camera-edge names w0.
+    assert_eq!(
+        f.table.on_features(features("s", 0, 0, vec![1.0, 0.0])),
+        None
+    );
+    assert_eq!(f.table.on_accepted(accepted("s", 0, 0, "w0", false)), None);
+    assert_eq!(f.counters.get(counters::NOT_ACCEPTED), 1, "ghost's view 0");
+    // View 1: camera-edge names w0 before w0's features come; ghost's again is refused at once.
+    assert_eq!(f.table.on_accepted(accepted("s", 0, 1, "w0", false)), None);
+    assert_eq!(f.counters.get(counters::NOT_ACCEPTED), 2, "ghost's view 1");
+    assert_eq!(
+        f.table
+            .on_features(features_of("ghost", "s", 0, 1, vec![9.0, 9.0])),
+        None
+    );
+    assert_eq!(f.counters.get(counters::NOT_ACCEPTED), 3);
+    // A second acceptance naming another worker (a forged one) changes nothing.
+    assert_eq!(
+        f.table.on_accepted(accepted("s", 0, 1, "ghost", false)),
+        None
+    );
+    assert_eq!(f.counters.get(counters::CONFLICTING_ACCEPTANCE), 1);
+    let Some(Action::Decide(ready)) = f.table.on_features(features("s", 0, 1, vec![0.0, 1.0]))
+    else {
+        panic!("w0's last view completes the session");
+    };
+    assert!(ready.features.values().all(|v| v.worker == "w0"));
+    assert_eq!(
+        ready.features[&ViewRef { object: 0, view: 1 }].values,
+        vec![0.0, 1.0]
+    );
+}
+
+#[test]
+fn a_workers_rejection_counts_only_as_camera_edge_takes_it() {
+    let mut f = fixture(None);
+    f.table.on_manifest(manifest("s", &[1, 1]));
+    // A rejection on the bus is not an answer: only an acceptance that says so ends a view.
+    assert_eq!(
+        f.table
+            .on_inbound(urs_protocol::Inbound::Rejected(rejected("s", 0, 0))),
+        None
+    );
+    assert_eq!(f.table.missing("s").len(), 2);
+    assert_eq!(answer(&mut f.table, features("s", 1, 0, vec![1.0])), None);
+    // Camera-edge took ghost's rejection of view 0/0 (it sent ghost the frame): w0's features
+    // for it are not used, and the session is decided without the view.
+    f.table.on_features(features("s", 0, 0, vec![2.0]));
+    let Some(Action::Decide(ready)) = f.table.on_accepted(accepted("s", 0, 0, "ghost", true))
+    else {
+        panic!("the rejection completes the session");
+    };
+    assert_eq!(ready.features.len(), 1);
+    assert_eq!(f.counters.get(counters::NOT_ACCEPTED), 1);
+}
+
+#[test]
+fn features_waiting_for_their_acceptance_are_bounded_per_view() {
+    let mut f = fixture(None);
+    f.table.on_manifest(manifest("s", &[1]));
+    let n = urs_decide::MAX_CANDIDATES;
+    for i in 0..n + 3 {
+        f.table
+            .on_features(features_of(&format!("w{}", i + 1), "s", 0, 0, vec![1.0]));
+    }
+    assert_eq!(f.counters.get(counters::SHED), 3);
+    let size = urs_decide::feature_bytes(&features_of("w1", "s", 0, 0, vec![1.0]));
+    assert_eq!(f.table.feature_bytes(), n * size);
+    // The real worker's came too late to wait: the acceptance names it, and its features come
+    // again (a state query's answer from camera-edge), and are taken then.
+    f.table.on_accepted(accepted("s", 0, 0, "w0", false));
+    assert_eq!(f.counters.get(counters::NOT_ACCEPTED), n as u64);
+    assert_eq!(f.table.feature_bytes(), 0, "the others' bytes are freed");
+    assert!(matches!(
+        f.table.on_features(features("s", 0, 0, vec![1.0])),
+        Some(Action::Decide(_))
+    ));
 }

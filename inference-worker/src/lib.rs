@@ -271,6 +271,7 @@ pub async fn run(
                     let key = Key::Features {
                         cell: job.key.cell().to_string(),
                         session: job.frame.session,
+                        worker: Some(features.worker.clone()),
                         object: job.frame.object,
                         view: job.frame.view,
                     };

@@ -93,6 +93,7 @@ impl Outbox {
         let key = Key::FrameRejected {
             cell: cell.clone(),
             session: sid.clone(),
+            worker: Some(msg.worker.clone()),
             object: *object,
             view: *view,
         };

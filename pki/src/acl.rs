@@ -6,13 +6,16 @@
 //! put a certificate's name into a key expression, so where a key carries an identity the
 //! identity's own rules are generated from the description, one subject per certificate:
 //! - a worker subscribes to, re-fetches and receives only the frames addressed to it
-//!   (`.../frame/<worker>/...`), and declares only its own token (`urs/<c>/worker/<worker>/*`);
+//!   (`.../frame/<worker>/...`), publishes features and rejections only under its own name
+//!   (`.../features/<worker>/...`, `.../rejected/<worker>/...`), and declares only its own token
+//!   (`urs/<c>/worker/<worker>/*`);
 //! - an arm-bridge commands, reports and serves only its own arm (`urs/<c>/arm/<arm>/...`) and
 //!   follows only its own emergency stop.
 //!
-//! What the keys do not carry, the ACL cannot bind: features and rejections
-//! (`.../features/<o>/<v>`) name no worker, so any worker of the cell may publish them for any
-//! view; manifests and frames name no camera. Rules are allow-only, default deny; Zenoh
+//! What the keys do not carry, the ACL cannot bind: a worker may publish features under its own
+//! name for views it was never sent (camera-edge's acceptances, `.../accepted/<o>/<v>`, which
+//! only a camera may publish, tell consensus which answer counts); manifests and frames name no
+//! camera. Rules are allow-only, default deny; Zenoh
 //! allows a message when any subject of the sender allows it.
 //!
 //! Zenoh checks ingress (what a node sends or declares) and egress (what the router forwards to
@@ -105,8 +108,8 @@ const fn t(
 }
 
 const CAMERA_FOLLOWS: &[&str] = &[
-    "urs/{c}/session/*/features/*/*",
-    "urs/{c}/session/*/rejected/*/*",
+    "urs/{c}/session/*/features/*/*/*",
+    "urs/{c}/session/*/rejected/*/*/*",
     "urs/{c}/session/*/decision",
     "urs/{c}/session/*/error",
     "urs/{c}/arm/*/status",
@@ -133,6 +136,8 @@ const CAMERA: &[Template] = &[
         &[
             "urs/{c}/session/*/manifest",
             "urs/{c}/session/*/frame/*/*/*",
+            // The answer it took for each view: the one consensus uses.
+            "urs/{c}/session/*/accepted/*/*",
             // A session camera-edge gives up on (its own timeout, a restart mid-session).
             "urs/{c}/session/*/error",
         ],
@@ -152,8 +157,9 @@ const CAMERA: &[Template] = &[
         &["reply"],
         &[
             "urs/{c}/session/*/manifest",
-            "urs/{c}/session/*/features/*/*",
-            "urs/{c}/session/*/rejected/*/*",
+            "urs/{c}/session/*/features/*/*/*",
+            "urs/{c}/session/*/rejected/*/*/*",
+            "urs/{c}/session/*/accepted/*/*",
             "urs/{c}/session/*/frame/*/*/*",
         ],
     ),
@@ -179,7 +185,7 @@ const OWN_FRAMES: &[&str] = &["urs/{c}/session/*/frame/{id}/*/*"];
 
 /// An inference worker: takes the frames addressed to it and hears the cell's manifests (asks
 /// camera-edge for one it missed), asks camera-edge again for a frame that arrived damaged,
-/// publishes features and rejections, announces itself with its token.
+/// publishes features and rejections under its own name, announces itself with its token.
 const WORKER: &[Template] = &[
     t("frames", IN, &["declare_subscriber"], OWN_FRAMES),
     t("frames-receive", OUT, &["put"], OWN_FRAMES),
@@ -216,8 +222,8 @@ const WORKER: &[Template] = &[
         IN,
         &["put"],
         &[
-            "urs/{c}/session/*/features/*/*",
-            "urs/{c}/session/*/rejected/*/*",
+            "urs/{c}/session/*/features/{id}/*/*",
+            "urs/{c}/session/*/rejected/{id}/*/*",
         ],
     ),
     t(
@@ -242,14 +248,14 @@ const WORKER: &[Template] = &[
 
 const CONSENSUS_INPUTS: &[&str] = &[
     "urs/{c}/session/*/manifest",
-    "urs/{c}/session/*/features/*/*",
-    "urs/{c}/session/*/rejected/*/*",
+    "urs/{c}/session/*/features/*/*/*",
+    "urs/{c}/session/*/accepted/*/*",
     "urs/{c}/bins/**",
     // The arms' progress: what they did not place leaves the bin memory.
     "urs/{c}/arm/*/status",
 ];
 
-/// Consensus: the only role that decides; reads manifests, features and rejections, live or from
+/// Consensus: the only role that decides; reads manifests, features and acceptances, live or from
 /// camera-edge's session state, and the arms' status; serves the sessions it decided.
 const CONSENSUS: &[Template] = &[
     t("inputs", IN, &["declare_subscriber"], CONSENSUS_INPUTS),
@@ -783,6 +789,27 @@ mod tests {
             ["a.worker.w1", "a.worker.w2"]
         );
         assert_eq!(subject("a.worker.w2").cert_common_names, ["a.worker.w2"]);
+        // A worker publishes features and rejections under its own name only, and only a camera
+        // says which answer of a view counts.
+        assert_eq!(
+            rule("a.worker.w2.publish").key_exprs,
+            [
+                "urs/a/session/*/features/w2/*/*",
+                "urs/a/session/*/rejected/w2/*/*"
+            ]
+        );
+        for r in &acl.rules {
+            if r.flows == ["ingress"] && r.messages.contains(&"put") {
+                let accepted = r.key_exprs.iter().any(|k| k.contains("/accepted/"));
+                assert!(!accepted || r.id.contains(".camera."), "{}", r.id);
+                let features = r.key_exprs.iter().any(|k| k.contains("/features/"));
+                assert!(
+                    !features || r.key_exprs.iter().all(|k| !k.contains("/features/*/")),
+                    "{}: features under any worker's name",
+                    r.id
+                );
+            }
+        }
         // No rule anywhere lets anything but an operator say a bin was emptied, or anything but
         // consensus publish the bin memory, or anything but a camera ask a viewpoint.
         for r in &acl.rules {

@@ -53,11 +53,13 @@ pub enum MessageKind {
     BinMemory = 13,
     /// The operator emptied one bin or all of them ([`crate::BinsEmptied`]).
     BinsEmptied = 14,
+    /// The answer camera-edge took for a view ([`crate::ViewAccepted`]).
+    Accepted = 15,
 }
 
 impl MessageKind {
     /// All kinds, in kind-byte order.
-    pub const ALL: [MessageKind; 14] = [
+    pub const ALL: [MessageKind; 15] = [
         MessageKind::Manifest,
         MessageKind::Frame,
         MessageKind::Features,
@@ -72,6 +74,7 @@ impl MessageKind {
         MessageKind::NodeConfig,
         MessageKind::BinMemory,
         MessageKind::BinsEmptied,
+        MessageKind::Accepted,
     ];
 
     /// The kind of a header byte.
@@ -99,6 +102,7 @@ impl MessageKind {
             MessageKind::NodeConfig => "urs.NodeConfig",
             MessageKind::BinMemory => "urs.BinMemory",
             MessageKind::BinsEmptied => "urs.BinsEmptied",
+            MessageKind::Accepted => "urs.ViewAccepted",
         }
     }
 
@@ -262,5 +266,6 @@ pub fn schema_text(kind: MessageKind) -> &'static str {
         MessageKind::NodeConfig => "header: b\"URS\" u8 version=2 u8 kind=12; body: bincode 2 standard (varint)\nNodeConfig { cell: String, role: String, id: String, started_ns: u64, version: String, config_json: String }",
         MessageKind::BinMemory => "header: b\"URS\" u8 version=2 u8 kind=13; body: bincode 2 standard (varint)\nBinMemoryState { cell: String, version: u64, digest: String, cause: enum(session { session: String, used_version: u64 }, emptied { bin: Option<u32>, event: String }, restored), model_sha256: String, capacity: u32, seed: u64, bins: [BinSummary { placed: u64, items: u32, sessions: [String], centroid: [f32] }] }",
         MessageKind::BinsEmptied => "header: b\"URS\" u8 version=2 u8 kind=14; body: bincode 2 standard (varint)\nBinsEmptied { cell: String, bin: Option<u32>, event: String, operator: String, created_ns: u64 }",
+        MessageKind::Accepted => "header: b\"URS\" u8 version=2 u8 kind=15; body: bincode 2 standard (varint)\nViewAccepted { session: String, object: u32, view: u32, worker: String, rejected: bool }",
     }
 }

@@ -8,7 +8,7 @@ use crate::keys::Key;
 use crate::{
     decode, ArmCommand, ArmStatus, BinMemoryState, BinsEmptied, Decision, EStop, Features, Frame,
     FrameRejected, MessageKind, NodeConfig, ProtocolError, SessionError, SessionManifest,
-    ViewReply, ViewRequest,
+    ViewAccepted, ViewReply, ViewRequest,
 };
 
 /// A decoded, validated message of any kind.
@@ -42,6 +42,8 @@ pub enum Inbound {
     BinMemory(BinMemoryState),
     /// A bin (or every bin) emptied by the operator.
     BinsEmptied(BinsEmptied),
+    /// The answer camera-edge took for a view.
+    Accepted(ViewAccepted),
 }
 
 impl Inbound {
@@ -62,6 +64,7 @@ impl Inbound {
             Inbound::NodeConfig(_) => MessageKind::NodeConfig,
             Inbound::BinMemory(_) => MessageKind::BinMemory,
             Inbound::BinsEmptied(_) => MessageKind::BinsEmptied,
+            Inbound::Accepted(_) => MessageKind::Accepted,
         }
     }
 }
@@ -149,6 +152,7 @@ fn decode_for(parsed: &Key, key: &str, payload: &[u8]) -> Result<Inbound, Inboun
         Key::NodeConfig { .. } => Inbound::NodeConfig(decode(payload).map_err(err)?),
         Key::BinMemory { .. } => Inbound::BinMemory(decode(payload).map_err(err)?),
         Key::BinsEmptied { .. } => Inbound::BinsEmptied(decode(payload).map_err(err)?),
+        Key::Accepted { .. } => Inbound::Accepted(decode(payload).map_err(err)?),
         Key::Node { .. } | Key::Worker { .. } => {
             return Err(InboundError::NoMessage {
                 key: key.to_string(),
@@ -176,6 +180,12 @@ fn check_identity(parsed: &Key, key: &str, message: &Inbound) -> Result<(), Inbo
             object,
             view,
             ..
+        }
+        | Key::Accepted {
+            session,
+            object,
+            view,
+            ..
         } => (Some(session.as_str()), Some(*object), Some(*view)),
         Key::Manifest { session, .. }
         | Key::Decision { session, .. }
@@ -194,6 +204,19 @@ fn check_identity(parsed: &Key, key: &str, message: &Inbound) -> Result<(), Inbo
             same(key, "view", v, kv)?;
         }
         Ok(())
+    };
+    // The worker a features or rejection key names (a router's ACL binds it to the certificate)
+    // is the one its body names; a recorded key of the older layout names none.
+    let check_worker = |w: &str| -> Result<(), InboundError> {
+        match parsed {
+            Key::Features {
+                worker: Some(kw), ..
+            }
+            | Key::FrameRejected {
+                worker: Some(kw), ..
+            } => same(key, "worker", w, kw.as_str()),
+            _ => Ok(()),
+        }
     };
     let arm_of = || match parsed {
         Key::ArmCommand { arm, .. }
@@ -214,8 +237,15 @@ fn check_identity(parsed: &Key, key: &str, message: &Inbound) -> Result<(), Inbo
             check_sov(&m.session, None, None)
         }
         Inbound::Frame(f) => check_sov(&f.session, Some(f.object), Some(f.view)),
-        Inbound::Features(f) => check_sov(&f.session, Some(f.object), Some(f.view)),
-        Inbound::Rejected(r) => check_sov(&r.session, Some(r.object), Some(r.view)),
+        Inbound::Features(f) => {
+            check_sov(&f.session, Some(f.object), Some(f.view))?;
+            check_worker(&f.worker)
+        }
+        Inbound::Rejected(r) => {
+            check_sov(&r.session, Some(r.object), Some(r.view))?;
+            check_worker(&r.worker)
+        }
+        Inbound::Accepted(a) => check_sov(&a.session, Some(a.object), Some(a.view)),
         Inbound::Decision(d) => {
             same(key, "cell", d.cell.as_str(), cell)?;
             check_sov(&d.session, None, None)
@@ -279,18 +309,33 @@ mod tests {
     #[test]
     fn a_message_that_agrees_with_its_key_decodes() {
         let bytes = encode(&rejected("s1", 3, 1)).expect("encode");
-        let (key, msg) = decode_keyed("urs/c/session/s1/rejected/3/1", &bytes).expect("decodes");
+        let (key, msg) = decode_keyed("urs/c/session/s1/rejected/w0/3/1", &bytes).expect("decodes");
         assert!(matches!(key, Key::FrameRejected { .. }));
         assert_eq!(msg, Inbound::Rejected(rejected("s1", 3, 1)));
+        // A recorded key of the layout before keys named the worker.
+        let (key, _) = decode_keyed("urs/c/session/s1/rejected/3/1", &bytes).expect("decodes");
+        assert!(matches!(key, Key::FrameRejected { worker: None, .. }));
+    }
+
+    #[test]
+    fn a_body_that_names_another_worker_than_its_key_is_refused() {
+        let bytes = encode(&rejected("s1", 3, 1)).expect("encode");
+        assert!(matches!(
+            decode_keyed("urs/c/session/s1/rejected/w1/3/1", &bytes),
+            Err(InboundError::Mismatch {
+                field: "worker",
+                ..
+            })
+        ));
     }
 
     #[test]
     fn a_body_that_names_another_view_is_refused() {
         let bytes = encode(&rejected("s1", 3, 1)).expect("encode");
         for key in [
-            "urs/c/session/s2/rejected/3/1",
-            "urs/c/session/s1/rejected/4/1",
-            "urs/c/session/s1/rejected/3/0",
+            "urs/c/session/s2/rejected/w0/3/1",
+            "urs/c/session/s1/rejected/w0/4/1",
+            "urs/c/session/s1/rejected/w0/3/0",
         ] {
             assert!(
                 matches!(

@@ -3,8 +3,9 @@
 //! ```text
 //! urs/<cell>/session/<session>/manifest                        SessionManifest  camera-edge -> all
 //! urs/<cell>/session/<session>/frame/<worker>/<object>/<view>  Frame            camera-edge -> that worker
-//! urs/<cell>/session/<session>/features/<object>/<view>        Features         worker -> consensus, camera-edge (ack)
-//! urs/<cell>/session/<session>/rejected/<object>/<view>        FrameRejected    worker -> consensus, camera-edge (ack)
+//! urs/<cell>/session/<session>/features/<worker>/<object>/<view> Features       worker -> consensus, camera-edge (ack)
+//! urs/<cell>/session/<session>/rejected/<worker>/<object>/<view> FrameRejected  worker -> consensus, camera-edge (ack)
+//! urs/<cell>/session/<session>/accepted/<object>/<view>        ViewAccepted     camera-edge -> consensus
 //! urs/<cell>/session/<session>/decision                        Decision         consensus -> arm-bridge
 //! urs/<cell>/session/<session>/error                           SessionError     any node -> all
 //! urs/<cell>/arm/<arm>/command                                 ArmCommand       arm-bridge -> all (audit)
@@ -17,6 +18,12 @@
 //!
 //! Frames carry the worker they are assigned to in their key: Zenoh has no work queue, so the
 //! camera-edge dispatches each frame to one live worker and re-dispatches it when that worker dies.
+//! Features and rejections carry the worker that made them, so that a router's ACL can bind the
+//! key to the worker's certificate; camera-edge, which knows whom it sent each frame, names the
+//! one answer it took for each view on `.../accepted/<object>/<view>`, and consensus uses no other.
+//! Recordings made before keys named the worker hold `.../features/<object>/<view>` and
+//! `.../rejected/<object>/<view>`: [`Key::parse`] still reads those (`worker: None`) for
+//! `urs verify` and `urs info`; no node subscribes to them.
 
 use std::fmt;
 
@@ -75,11 +82,22 @@ pub enum Key {
     Features {
         cell: String,
         session: String,
+        /// The worker that answered (`None`: a key of a recording made before keys named it).
+        worker: Option<String>,
         object: u32,
         view: u32,
     },
     /// A frame a worker could not use (corrupt image, ...).
     FrameRejected {
+        cell: String,
+        session: String,
+        /// The worker that answered (`None`: a key of a recording made before keys named it).
+        worker: Option<String>,
+        object: u32,
+        view: u32,
+    },
+    /// The answer camera-edge took for one view (the worker it sent the frame to).
+    Accepted {
         cell: String,
         session: String,
         object: u32,
@@ -130,6 +148,7 @@ impl Key {
             Key::Frame { .. } => MessageKind::Frame,
             Key::Features { .. } => MessageKind::Features,
             Key::FrameRejected { .. } => MessageKind::FrameRejected,
+            Key::Accepted { .. } => MessageKind::Accepted,
             Key::Decision { .. } => MessageKind::Decision,
             Key::SessionError { .. } => MessageKind::SessionError,
             Key::ArmCommand { .. } => MessageKind::ArmCommand,
@@ -150,6 +169,7 @@ impl Key {
             | Key::Frame { cell, .. }
             | Key::Features { cell, .. }
             | Key::FrameRejected { cell, .. }
+            | Key::Accepted { cell, .. }
             | Key::Decision { cell, .. }
             | Key::SessionError { cell, .. }
             | Key::ArmCommand { cell, .. }
@@ -207,13 +227,39 @@ impl Key {
                             view: number("view", view)?,
                         })
                     }
-                    ["features", object, view] => Ok(Key::Features {
-                        cell,
-                        session,
-                        object: number("object", object)?,
-                        view: number("view", view)?,
-                    }),
-                    ["rejected", object, view] => Ok(Key::FrameRejected {
+                    // A worker's answer: `<kind>/<worker>/<object>/<view>`, or the layout of
+                    // recordings made before keys named the worker, `<kind>/<object>/<view>`.
+                    [kind @ ("features" | "rejected"), answer @ ..]
+                        if matches!(answer.len(), 2 | 3) =>
+                    {
+                        let (worker, object, view) = match answer {
+                            [worker, object, view] => {
+                                validate_id("worker", worker)?;
+                                (Some(worker.to_string()), *object, *view)
+                            }
+                            [object, view] => (None, *object, *view),
+                            _ => return Err(unknown()),
+                        };
+                        let (object, view) = (number("object", object)?, number("view", view)?);
+                        Ok(if *kind == "features" {
+                            Key::Features {
+                                cell,
+                                session,
+                                worker,
+                                object,
+                                view,
+                            }
+                        } else {
+                            Key::FrameRejected {
+                                cell,
+                                session,
+                                worker,
+                                object,
+                                view,
+                            }
+                        })
+                    }
+                    ["accepted", object, view] => Ok(Key::Accepted {
                         cell,
                         session,
                         object: number("object", object)?,
@@ -289,20 +335,43 @@ impl fmt::Display for Key {
             Key::Features {
                 cell,
                 session,
+                worker,
                 object,
                 view,
-            } => write!(
-                f,
-                "{ROOT}/{cell}/session/{session}/features/{object}/{view}"
-            ),
+            } => match worker {
+                Some(w) => write!(
+                    f,
+                    "{ROOT}/{cell}/session/{session}/features/{w}/{object}/{view}"
+                ),
+                None => write!(
+                    f,
+                    "{ROOT}/{cell}/session/{session}/features/{object}/{view}"
+                ),
+            },
             Key::FrameRejected {
+                cell,
+                session,
+                worker,
+                object,
+                view,
+            } => match worker {
+                Some(w) => write!(
+                    f,
+                    "{ROOT}/{cell}/session/{session}/rejected/{w}/{object}/{view}"
+                ),
+                None => write!(
+                    f,
+                    "{ROOT}/{cell}/session/{session}/rejected/{object}/{view}"
+                ),
+            },
+            Key::Accepted {
                 cell,
                 session,
                 object,
                 view,
             } => write!(
                 f,
-                "{ROOT}/{cell}/session/{session}/rejected/{object}/{view}"
+                "{ROOT}/{cell}/session/{session}/accepted/{object}/{view}"
             ),
             Key::Decision { cell, session } => {
                 write!(f, "{ROOT}/{cell}/session/{session}/decision")
@@ -357,16 +426,20 @@ pub mod select {
     pub fn frames_for_worker(cell: &str, worker: &str) -> String {
         format!("{ROOT}/{cell}/session/*/frame/{worker}/*/*")
     }
-    /// Every feature vector of a cell.
+    /// Every feature vector of a cell (keys that name their worker).
     pub fn features(cell: &str) -> String {
-        format!("{ROOT}/{cell}/session/*/features/*/*")
+        format!("{ROOT}/{cell}/session/*/features/*/*/*")
     }
     /// Feature vectors and rejections of one session: what acknowledges a frame.
     pub fn session_results(cell: &str, session: &str) -> [String; 2] {
         [
-            format!("{ROOT}/{cell}/session/{session}/features/*/*"),
-            format!("{ROOT}/{cell}/session/{session}/rejected/*/*"),
+            format!("{ROOT}/{cell}/session/{session}/features/*/*/*"),
+            format!("{ROOT}/{cell}/session/{session}/rejected/*/*/*"),
         ]
+    }
+    /// Every answer camera-edge took, for every view of every session of a cell.
+    pub fn acceptances(cell: &str) -> String {
+        format!("{ROOT}/{cell}/session/*/accepted/*/*")
     }
     /// What camera-edge serves (a queryable) of a session it runs, for a consensus that starts or
     /// restarts in the middle: the manifest, and the features and rejections received so far.
@@ -384,9 +457,9 @@ pub mod select {
             format!("{ROOT}/{cell}/session/{session}/error"),
         ]
     }
-    /// Every frame rejection of a cell.
+    /// Every frame rejection of a cell (keys that name their worker).
     pub fn rejections(cell: &str) -> String {
-        format!("{ROOT}/{cell}/session/*/rejected/*/*")
+        format!("{ROOT}/{cell}/session/*/rejected/*/*/*")
     }
     /// Every decision of a cell.
     pub fn decisions(cell: &str) -> String {
@@ -428,10 +501,13 @@ mod tests {
 
     #[test]
     fn numbers_have_one_spelling() {
+        assert!(Key::parse("urs/c/session/s/features/w/1/0").is_ok());
         assert!(Key::parse("urs/c/session/s/features/1/0").is_ok());
         for bad in [
+            "urs/c/session/s/features/w/01/0",
             "urs/c/session/s/features/01/0",
             "urs/c/session/s/features/+1/0",
+            "urs/c/session/s/accepted/1/00",
             "urs/c/session/s/features/1/",
             "urs/c/worker/w/00000",
         ] {
@@ -459,8 +535,22 @@ mod tests {
             Key::Features {
                 cell: "c1".into(),
                 session: "s-1".into(),
+                worker: Some("w0".into()),
                 object: 27,
                 view: 0,
+            },
+            Key::Features {
+                cell: "c1".into(),
+                session: "s-1".into(),
+                worker: None,
+                object: 27,
+                view: 0,
+            },
+            Key::Accepted {
+                cell: "c1".into(),
+                session: "s-1".into(),
+                object: 27,
+                view: 1,
             },
             Key::Decision {
                 cell: "c1".into(),
@@ -469,6 +559,14 @@ mod tests {
             Key::FrameRejected {
                 cell: "c1".into(),
                 session: "s-1".into(),
+                worker: Some("w.1".into()),
+                object: 2,
+                view: 3,
+            },
+            Key::FrameRejected {
+                cell: "c1".into(),
+                session: "s-1".into(),
+                worker: None,
                 object: 2,
                 view: 3,
             },

@@ -972,6 +972,32 @@ impl Message for FrameRejected {
     }
 }
 
+/// The one answer camera-edge took for a view: the features or the rejection of `worker`, a worker
+/// it sent that view's frame to. Published by camera-edge when it acknowledges the frame, and
+/// served with the session's state; consensus uses a view's features only from the worker named
+/// here, so a worker certificate cannot answer for views it was never sent (issue 14).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct ViewAccepted {
+    /// Session id.
+    pub session: String,
+    /// Object id.
+    pub object: u32,
+    /// View number.
+    pub view: u32,
+    /// The worker whose answer was taken (the worker segment of its features or rejection key).
+    pub worker: String,
+    /// The answer taken was a rejection ([`FrameRejected`]): the view is decided without it.
+    pub rejected: bool,
+}
+
+impl Message for ViewAccepted {
+    const KIND: MessageKind = MessageKind::Accepted;
+    fn validate(&self) -> Result<(), Invalid> {
+        check_id("session", &self.session)?;
+        check_id("worker", &self.worker)
+    }
+}
+
 /// The effective configuration of a node, published once when it starts (and recorded), so that
 /// `urs verify` re-runs a recording with what the cell really ran, not with today's defaults.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]

@@ -137,6 +137,7 @@ pub fn json_topic_kind(kind: MessageKind) -> &'static str {
         MessageKind::NodeConfig => "node_config",
         MessageKind::BinMemory => "bin_memory",
         MessageKind::BinsEmptied => "bins_emptied",
+        MessageKind::Accepted => "view_accepted",
     }
 }
 
@@ -182,6 +183,7 @@ fn generate_json_schema(kind: MessageKind) -> String {
         MessageKind::NodeConfig => schemars::schema_for!(p::NodeConfig),
         MessageKind::BinMemory => schemars::schema_for!(p::BinMemoryState),
         MessageKind::BinsEmptied => schemars::schema_for!(p::BinsEmptied),
+        MessageKind::Accepted => schemars::schema_for!(p::ViewAccepted),
     };
     let mut value = schema.to_value();
     if let Some(obj) = value.as_object_mut() {
@@ -816,7 +818,8 @@ impl Viewables {
             | Inbound::ViewRequest(_)
             | Inbound::NodeConfig(_)
             | Inbound::BinMemory(_)
-            | Inbound::BinsEmptied(_) => {}
+            | Inbound::BinsEmptied(_)
+            | Inbound::Accepted(_) => {}
         }
         out
     }
@@ -854,6 +857,7 @@ fn json_of(message: &Inbound) -> Result<Vec<u8>, serde_json::Error> {
         Inbound::NodeConfig(m) => serde_json::to_vec(m),
         Inbound::BinMemory(m) => serde_json::to_vec(m),
         Inbound::BinsEmptied(m) => serde_json::to_vec(m),
+        Inbound::Accepted(m) => serde_json::to_vec(m),
     }
 }
 

@@ -273,6 +273,7 @@ fn a_split_recording_has_every_message_in_exactly_one_complete_file() {
         let key = Key::Features {
             cell: "c".into(),
             session: "s".into(),
+            worker: Some("w".into()),
             object: i,
             view: 0,
         }
@@ -380,6 +381,7 @@ fn features(session: &str, object: u32) -> (String, Vec<u8>) {
     let key = Key::Features {
         cell: "c".into(),
         session: session.into(),
+        worker: Some("w".into()),
         object,
         view: 0,
     }

@@ -119,8 +119,16 @@ pub struct NodeInfo {
 fn pattern_of(topic: &str) -> String {
     match Key::parse(topic) {
         Ok(Key::Frame { cell, .. }) => format!("urs/{cell}/session/*/frame/*/*/*"),
-        Ok(Key::Features { cell, .. }) => format!("urs/{cell}/session/*/features/*/*"),
-        Ok(Key::FrameRejected { cell, .. }) => format!("urs/{cell}/session/*/rejected/*/*"),
+        // Keys of recordings made before they named the worker have one segment less.
+        Ok(Key::Features {
+            cell, worker: None, ..
+        }) => format!("urs/{cell}/session/*/features/*/*"),
+        Ok(Key::Features { cell, .. }) => format!("urs/{cell}/session/*/features/*/*/*"),
+        Ok(Key::FrameRejected {
+            cell, worker: None, ..
+        }) => format!("urs/{cell}/session/*/rejected/*/*"),
+        Ok(Key::FrameRejected { cell, .. }) => format!("urs/{cell}/session/*/rejected/*/*/*"),
+        Ok(Key::Accepted { cell, .. }) => format!("urs/{cell}/session/*/accepted/*/*"),
         Ok(Key::Manifest { cell, .. }) => format!("urs/{cell}/session/*/manifest"),
         Ok(Key::Decision { cell, .. }) => format!("urs/{cell}/session/*/decision"),
         Ok(Key::SessionError { cell, .. }) => format!("urs/{cell}/session/*/error"),

@@ -16,8 +16,10 @@
 //! |------|-------------|-----|---------------|
 //! | frames | cam0 | `session/<s>/frame/worker-1/<o>/<v>` | forwarded |
 //! | re-fetch queries | worker-2 | query `session/<s>/frame/worker-2/<o>/<v>` (payload garbage) | forwarded; camera-edge answers views of its session |
-//! | features | worker-2 | `session/<s>/features/<o>/<v>` | forwarded |
-//! | rejections | worker-2 | `session/<s>/rejected/<o>/<v>` | forwarded |
+//! | features | worker-2 | `session/<s>/features/worker-2/<o>/<v>` | forwarded |
+//! | features for the running session's views | worker-2 | `session/<s>/features/worker-2/<o>/<v>`, valid, views sent to worker-1 | forwarded; consensus never uses them |
+//! | rejections | worker-2 | `session/<s>/rejected/worker-2/<o>/<v>` | forwarded |
+//! | acceptances | cam0 | `session/<s>/accepted/<o>/<v>` (valid ones for unknown sessions only) | forwarded |
 //! | manifests | cam0 | `session/<s>/manifest` | forwarded |
 //! | decisions | consensus | `session/<s>/decision` | forwarded |
 //! | session errors | cam0 | `session/<s>/error` | forwarded |
@@ -35,6 +37,8 @@
 //! | decisions | cam0 | `session/deny<n>/decision` | **refused** |
 //! | session errors | worker-2 | `session/deny<n>/error` | **refused** |
 //! | manifests | worker-2 | `session/deny<n>/manifest` | **refused** |
+//! | features under another worker's name | worker-2 | `session/deny<n>/features/worker-1/0/0` | **refused** |
+//! | acceptances by a worker | worker-2 | `session/deny<n>/accepted/0/0` | **refused** |
 //! | bins other than emptied | op0 | `bins/full/<n>` | **refused** |
 //!
 //! Every session run during the flood must execute (camera-edge's report, and arm0's journal has
@@ -226,7 +230,7 @@ use urs_pki::Role;
 use urs_protocol::{
     encode, ArmCommand, ArmState, ArmStatus, Assignment, ClusteringSpec, Decision, EStop,
     ErrorCode, Features, Frame, FrameRejected, Inbound, Key, Message, MessageKind, Method,
-    NodeConfig, ObjectSpec, Pose, SessionError, SessionManifest, ViewRequest,
+    NodeConfig, ObjectSpec, Pose, SessionError, SessionManifest, ViewAccepted, ViewRequest,
 };
 use urs_tests::attack_cell::{vm_hwm_kib, AttackCell, CELL};
 
@@ -436,6 +440,17 @@ fn features(session: &str, object: u32, view: u32) -> Features {
     }
 }
 
+/// Camera-edge's word that worker-2's answer was taken for a view.
+fn accepted(session: &str, object: u32, view: u32) -> ViewAccepted {
+    ViewAccepted {
+        session: session.into(),
+        object,
+        view,
+        worker: "worker-2".into(),
+        rejected: false,
+    }
+}
+
 fn rejected(session: &str, object: u32, view: u32) -> FrameRejected {
     FrameRejected {
         session: session.into(),
@@ -590,6 +605,7 @@ fn kinds() -> Vec<Kind> {
                 let k = key(Key::Features {
                     cell: CELL.into(),
                     session: s.clone(),
+                    worker: Some("worker-2".into()),
                     object: o,
                     view: v,
                 });
@@ -615,6 +631,7 @@ fn kinds() -> Vec<Kind> {
                 let k = key(Key::FrameRejected {
                     cell: CELL.into(),
                     session: s.clone(),
+                    worker: Some("worker-2".into()),
                     object: o,
                     view: v,
                 });
@@ -625,6 +642,46 @@ fn kinds() -> Vec<Kind> {
                     rng,
                     real,
                     enc(&rejected(&s, o, v)),
+                );
+                Op::Put(k, b)
+            },
+        },
+        Kind {
+            name: "features for the running session's views",
+            who: Who::Worker2,
+            refused: false,
+            gen: |ctx, i, _| {
+                let s = ctx.current();
+                let (o, v) = ((i % u64::from(ctx.objects)) as u32, ((i / 7) % 2) as u32);
+                let k = key(Key::Features {
+                    cell: CELL.into(),
+                    session: s.clone(),
+                    worker: Some("worker-2".into()),
+                    object: o,
+                    view: v,
+                });
+                Op::Put(k, enc(&features(&s, o, v)))
+            },
+        },
+        Kind {
+            name: "acceptances",
+            who: Who::Camera,
+            refused: false,
+            gen: |ctx, i, rng| {
+                let (s, o, v) = target(ctx, i, rng);
+                let k = key(Key::Accepted {
+                    cell: CELL.into(),
+                    session: s.clone(),
+                    object: o,
+                    view: v,
+                });
+                let real = enc(&accepted(&ctx.current(), o, v));
+                let b = body(
+                    MessageKind::Accepted,
+                    i,
+                    rng,
+                    real,
+                    enc(&accepted(&s, o, v)),
                 );
                 Op::Put(k, b)
             },
@@ -912,6 +969,32 @@ fn kinds() -> Vec<Kind> {
             },
         },
         Kind {
+            name: "features under another worker's name",
+            who: Who::Worker2,
+            refused: true,
+            gen: |_, i, _| {
+                let s = format!("deny{i}");
+                let mut f = features(&s, 0, 0);
+                f.worker = "worker-1".into();
+                Op::Put(
+                    format!("urs/{CELL}/session/{s}/features/worker-1/0/0"),
+                    enc(&f),
+                )
+            },
+        },
+        Kind {
+            name: "acceptances by a worker",
+            who: Who::Worker2,
+            refused: true,
+            gen: |_, i, _| {
+                let s = format!("deny{i}");
+                Op::Put(
+                    format!("urs/{CELL}/session/{s}/accepted/0/0"),
+                    enc(&accepted(&s, 0, 0)),
+                )
+            },
+        },
+        Kind {
             name: "bins other than emptied",
             who: Who::Operator,
             refused: true,
@@ -993,6 +1076,7 @@ fn class(key: &str) -> &'static str {
         Ok(Key::Frame { .. }) => "frames",
         Ok(Key::Features { .. }) => "features",
         Ok(Key::FrameRejected { .. }) => "rejections",
+        Ok(Key::Accepted { .. }) => "acceptances",
         Ok(Key::Manifest { .. }) => "manifests",
         Ok(Key::Decision { .. }) => "decisions",
         Ok(Key::SessionError { .. }) => "session errors",
@@ -1194,6 +1278,7 @@ async fn a_flood_of_garbage_on_every_key_kind_neither_stops_sessions_nor_grows_m
         "frames",
         "features",
         "rejections",
+        "acceptances",
         "manifests",
         "decisions",
         "session errors",

@@ -11,6 +11,11 @@
 //!   and executes the real decision that follows.
 //! - An 8-dim vector sent first (worker certificate): the real 1280-dim features still decide
 //!   the session.
+//! - A worker certificate answers first for every view of a session it was never sent, rejects
+//!   one, and tries the same under another worker's name: the router refuses the other name,
+//!   consensus waits for camera-edge's acceptances (played by the camera certificate) and decides
+//!   from the real worker's features, every view in. On the main of 97a7777 the first answer of a
+//!   view was the one used, whoever sent it, and any rejection ended a view.
 //! - An orphan-feature flood (worker certificate): features of sessions without a manifest;
 //!   consensus's resident memory stays under its `--max-orphan-bytes` plus a fixed ceiling, and a
 //!   real session is still decided.
@@ -87,10 +92,59 @@ async fn put_features(session: &Session, f: &Features) {
     let key = Key::Features {
         cell: CELL.into(),
         session: f.session.clone(),
+        worker: Some(f.worker.clone()),
         object: f.object,
         view: f.view,
     };
     put(session, &key, encode(f).unwrap()).await;
+}
+
+/// Camera-edge's word that it took `worker`'s answer for view `object`/0 (these tests play
+/// camera-edge with the camera certificate).
+async fn put_accepted(camera: &Session, session: &str, object: u32, worker: &str) {
+    let key = Key::Accepted {
+        cell: CELL.into(),
+        session: session.into(),
+        object,
+        view: 0,
+    };
+    let a = urs_protocol::ViewAccepted {
+        session: session.into(),
+        object,
+        view: 0,
+        worker: worker.into(),
+        rejected: false,
+    };
+    put(camera, &key, encode(&a).unwrap()).await;
+}
+
+/// The real worker's features for every object of `session`, each taken by camera-edge (played
+/// by the camera's certificate) as the answer of the view it sent worker-1.
+async fn answer_all(worker: &Session, camera: &Session, session: &str) {
+    for o in 0..4 {
+        put_features(worker, &features(session, o, DIM, "worker-1")).await;
+        put_accepted(camera, session, o, "worker-1").await;
+    }
+}
+
+/// Waits for the decision of `session` the observer hears.
+async fn decision_of(heard: &std::sync::Mutex<Heard>, session: &str) -> Decision {
+    let found = || {
+        heard
+            .lock()
+            .unwrap()
+            .decisions
+            .iter()
+            .find(|d| d.session == session)
+            .cloned()
+    };
+    wait_until(
+        &format!("the decision of {session}"),
+        Duration::from_secs(40),
+        || found().is_some(),
+    )
+    .await;
+    found().unwrap()
 }
 
 /// What the observer heard so far, decoded.
@@ -231,18 +285,8 @@ async fn a_certificate_holder_cannot_move_the_arm_with_forged_manifests_decision
     tokio::time::sleep(Duration::from_millis(300)).await;
     put_features(&attacker_worker, &features("dim8", 0, 8, "worker-2")).await;
     tokio::time::sleep(Duration::from_millis(200)).await;
-    for o in 0..4 {
-        put_features(&worker, &features("dim8", o, DIM, "worker-1")).await;
-    }
-    wait_until("the decision of dim8", Duration::from_secs(40), || {
-        heard
-            .lock()
-            .unwrap()
-            .decisions
-            .iter()
-            .any(|d| d.session == "dim8")
-    })
-    .await;
+    answer_all(&worker, &camera, "dim8").await;
+    decision_of(&heard, "dim8").await;
     wait_until("the picks of dim8", Duration::from_secs(40), || {
         heard
             .lock()
@@ -420,21 +464,92 @@ async fn an_orphan_feature_flood_keeps_consensus_under_its_memory_ceiling() {
     let m = manifest("real", 0.45);
     put_manifest(&camera, &m).await;
     tokio::time::sleep(Duration::from_millis(300)).await;
-    for o in 0..4 {
-        put_features(&worker, &features("real", o, DIM, "worker-1")).await;
-    }
-    wait_until(
-        "the real session's decision",
-        Duration::from_secs(40),
-        || {
-            heard
-                .lock()
-                .unwrap()
-                .decisions
-                .iter()
-                .any(|d| d.session == "real")
-        },
-    )
-    .await;
+    answer_all(&worker, &camera, "real").await;
+    decision_of(&heard, "real").await;
     drop(consensus);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_worker_certificate_cannot_answer_for_views_it_was_not_sent() {
+    let tls = TlsRouter::start("forgery-answers", standard_site(&[CELL]));
+    tls.spawn_node(
+        "consensus",
+        "consensus",
+        CELL,
+        Role::Consensus,
+        "consensus",
+        &["--requery-ms", "0"],
+    );
+    let observer = tls.client(CELL, Role::Observer, "obs0").await;
+    let (heard, _subs) = listen(&observer).await;
+    // Every vector the router forwards under worker-1's name.
+    let under_worker_1 = std::sync::Arc::new(std::sync::Mutex::new(Vec::<Features>::new()));
+    let sink = under_worker_1.clone();
+    let _named = observer
+        .declare_subscriber(format!("urs/{CELL}/session/*/features/worker-1/*/*"))
+        .callback(move |s| {
+            if let Ok((_, Inbound::Features(f))) =
+                decode_keyed(s.key_expr().as_str(), &s.payload().to_bytes())
+            {
+                sink.lock().unwrap().push(f);
+            }
+        })
+        .await
+        .unwrap();
+    wait_for_nodes(&observer, &[urs_bus::roles::CONSENSUS]).await;
+    let camera = tls.client(CELL, Role::Camera, "cam0").await;
+    let worker = tls.client(CELL, Role::Worker, "worker-1").await;
+    let attacker = tls.client(CELL, Role::Worker, "worker-2").await;
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+
+    let m = manifest("stolen", 0.45);
+    put_manifest(&camera, &m).await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    // The attacker answers first for every view (all sent to worker-1), with vectors that pair
+    // objects 0 and 1, 2 and 3 (the real ones pair 0 and 2, 1 and 3); it rejects view 3/0; and
+    // it tries the same under worker-1's name, which its certificate may not use.
+    for o in 0..4u32 {
+        let mut forged = features("stolen", o, DIM, "worker-2");
+        forged.values = vec![0.01; DIM];
+        forged.values[(o / 2) as usize] = 1.0;
+        put_features(&attacker, &forged).await;
+        let mut impersonated = forged.clone();
+        impersonated.worker = "worker-1".into();
+        impersonated.values[7] = 9.0;
+        put_features(&attacker, &impersonated).await;
+    }
+    let rejection = urs_protocol::FrameRejected {
+        session: "stolen".into(),
+        object: 3,
+        view: 0,
+        worker: "worker-2".into(),
+        reason: "forged".into(),
+    };
+    let key = Key::FrameRejected {
+        cell: CELL.into(),
+        session: "stolen".into(),
+        worker: Some("worker-2".into()),
+        object: 3,
+        view: 0,
+    };
+    put(&attacker, &key, encode(&rejection).unwrap()).await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    assert!(
+        heard.lock().unwrap().decisions.is_empty(),
+        "decided on the attacker's word alone"
+    );
+    // Then the real worker's, each accepted.
+    answer_all(&worker, &camera, "stolen").await;
+    let d = decision_of(&heard, "stolen").await;
+    assert_eq!(d.features_used, 4, "the forged rejection ended no view");
+    let bin = |o: u32| d.assignments.iter().find(|a| a.object == o).unwrap().bin;
+    assert_eq!(bin(0), bin(2), "{d:?}");
+    assert_eq!(bin(1), bin(3), "{d:?}");
+    assert_ne!(bin(0), bin(1), "the real pairs, not the attacker's: {d:?}");
+    let named = under_worker_1.lock().unwrap();
+    assert!(
+        named.iter().all(|f| f.values[7] != 9.0),
+        "the router forwarded a vector the attacker put under worker-1's name"
+    );
+    assert_eq!(named.len(), 4, "worker-1's own vectors, forwarded");
 }

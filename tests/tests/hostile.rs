@@ -69,9 +69,29 @@ fn feature_key(session: &str, object: u32, view: u32) -> Key {
     Key::Features {
         cell: CELL.into(),
         session: session.into(),
+        worker: Some("intruder".into()),
         object,
         view,
     }
+}
+
+/// What camera-edge says when it takes the intruder's answer for a view (the intruder plays
+/// camera-edge for the sessions it makes up).
+async fn accept(bus: &urs_bus::zenoh::Session, session: &str, object: u32, view: u32) {
+    let key = Key::Accepted {
+        cell: CELL.into(),
+        session: session.into(),
+        object,
+        view,
+    };
+    let a = urs_protocol::ViewAccepted {
+        session: session.into(),
+        object,
+        view,
+        worker: "intruder".into(),
+        rejected: false,
+    };
+    send(bus, &key, &a).await;
 }
 
 fn decision_key(session: &str) -> Key {
@@ -185,6 +205,7 @@ async fn bad_input_is_refused_and_counted_while_the_session_completes() {
         Key::Features {
             cell: CELL.into(),
             session: s.into(),
+            worker: Some("intruder".into()),
             object: o,
             view: 0,
         }
@@ -279,6 +300,8 @@ async fn bad_input_is_refused_and_counted_while_the_session_completes() {
         &features("dims", 1, vec![2.0; 8]),
     )
     .await;
+    accept(&bad, "dims", 0, 0).await;
+    accept(&bad, "dims", 1, 0).await;
 
     // Meanwhile the real sessions run.
     let camera = local.peer().await.unwrap();

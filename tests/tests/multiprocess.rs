@@ -89,7 +89,7 @@ async fn session(
     let prepared = urs_camera_edge::prepare_from_config(&args, &clock).unwrap();
     let watcher = urs_bus::open(&peer).await.unwrap();
     let sub = watcher
-        .declare_subscriber(format!("urs/{}/session/{sid}/features/*/*", c.cell))
+        .declare_subscriber(format!("urs/{}/session/{sid}/features/*/*/*", c.cell))
         .await
         .unwrap();
     let counter = tokio::spawn(async move {

@@ -31,6 +31,7 @@ fn features(cell: &str, session: &str, object: u32) -> (Key, Features) {
     let key = Key::Features {
         cell: cell.into(),
         session: session.into(),
+        worker: Some("w".into()),
         object,
         view: 0,
     };

@@ -268,7 +268,7 @@ async fn recorder_splits_files_by_size_and_honours_excludes() {
     let args = urs_recorder::RecorderConfig {
         cell: "rot".into(),
         keys: "urs/rot/**".into(),
-        exclude: vec!["urs/rot/session/*/features/*/*".into()],
+        exclude: vec!["urs/rot/session/*/features/*/*/*".into()],
         split_size_mb: Some(1),
         no_viz: true,
         output: out.clone(),
@@ -324,6 +324,7 @@ async fn recorder_splits_files_by_size_and_honours_excludes() {
         let key = urs_protocol::Key::Features {
             cell: "rot".into(),
             session: "s".into(),
+            worker: Some("w".into()),
             object: i,
             view: 0,
         };

@@ -474,7 +474,7 @@ async fn acl_lets_only_consensus_decide_and_only_the_arm_bridge_move_the_arm() {
     // Markers: what the worker and the camera may publish, sent after their forgeries on the
     // same links. The router forwards a link's messages in order, so once the observer has the
     // markers, anything the router let through before them would have arrived already.
-    let marker_features = format!("urs/{cell}/session/marker/features/0/0");
+    let marker_features = format!("urs/{cell}/session/marker/features/worker-1/0/0");
     publish_bytes(&worker, &marker_features, b"marker".to_vec())
         .await
         .unwrap();
@@ -913,13 +913,13 @@ async fn certificates_of_one_cell_neither_read_nor_write_another_cell() {
         ("operator", bed.client_in(a, OPERATOR).await),
     ];
     let frame_key = format!("urs/{v}/session/{v_session}/frame/worker-1/0/0");
-    let features_key = format!("urs/{v}/session/{v_session}/features/0/0");
+    let features_key = format!("urs/{v}/session/{v_session}/features/worker-1/0/0");
     let decision_key = format!("urs/{v}/session/{v_session}/decision");
     let mut stolen = Vec::new();
     for (name, s) in &attackers {
         for sel in [
             format!("urs/{v}/session/*/frame/worker-1/*/*"),
-            format!("urs/{v}/session/*/features/*/*"),
+            format!("urs/{v}/session/*/features/*/*/*"),
             format!("urs/{v}/session/*/decision"),
             format!("urs/{v}/**"),
             "urs/*/session/**".to_string(),
@@ -966,7 +966,7 @@ async fn certificates_of_one_cell_neither_read_nor_write_another_cell() {
     publish_bytes(a_camera, &own_frame, b"marker".to_vec())
         .await
         .unwrap();
-    let own_features = format!("urs/{a}/session/marker/features/0/0");
+    let own_features = format!("urs/{a}/session/marker/features/worker-1/0/0");
     publish_bytes(a_worker, &own_features, b"marker".to_vec())
         .await
         .unwrap();

@@ -50,6 +50,7 @@ async fn stand_in_worker(session: Session, cell: &str) -> tokio::task::JoinHandl
             let key = Key::Features {
                 cell: cell.clone(),
                 session: f.session.clone(),
+                worker: Some("w1".into()),
                 object: f.object,
                 view: f.view,
             };
@@ -237,7 +238,7 @@ async fn start(
 /// state queryable for the acknowledgements it holds, so a feature published before this call
 /// counts too (a subscription declared now could miss it).
 async fn featured(c: &Cell, sid: &str, frames: usize) {
-    let selector = format!("urs/{}/session/{sid}/features/*/*", c.cell);
+    let selector = format!("urs/{}/session/{sid}/features/*/*/*", c.cell);
     let deadline = tokio::time::Instant::now() + Duration::from_secs(90);
     loop {
         let mut keys = std::collections::BTreeSet::new();
@@ -705,7 +706,7 @@ async fn a_killed_camera_edge_fails_its_open_session_loudly_on_restart() {
     );
     let features = c
         .hub
-        .declare_subscriber(format!("urs/{}/session/k2/features/*/*", c.cell))
+        .declare_subscriber(format!("urs/{}/session/k2/features/*/*/*", c.cell))
         .await
         .unwrap();
     tokio::time::timeout(Duration::from_secs(60), features.recv_async())

@@ -318,6 +318,7 @@ async fn forged_rejections_for_views_the_manifest_lacks_are_no_acknowledgements(
                         let key = Key::FrameRejected {
                             cell: CELL.into(),
                             session: "f1".into(),
+                            worker: Some("worker-1".into()),
                             object,
                             view,
                         };
@@ -472,7 +473,7 @@ async fn a_png_bomb_is_refused_fast_and_the_workers_memory_stays_flat() {
         let answers = answers.clone();
         subs.push(
             attacker
-                .declare_subscriber(format!("urs/{CELL}/session/bomb/{kind}/*/*"))
+                .declare_subscriber(format!("urs/{CELL}/session/bomb/{kind}/*/*/*"))
                 .callback(move |s| {
                     answers
                         .lock()
@@ -548,7 +549,7 @@ async fn a_png_bomb_is_refused_fast_and_the_workers_memory_stays_flat() {
             }
         }
     };
-    wait_for("features/0/0").await;
+    wait_for("features/worker-1/0/0").await;
     let before = vm_hwm_kib(pid).unwrap();
     let bomb = png_bomb(8192);
     let size = bomb.len();
@@ -570,11 +571,11 @@ async fn a_png_bomb_is_refused_fast_and_the_workers_memory_stays_flat() {
         .map(|(_, k)| k.clone())
         .collect();
     assert!(
-        keys.iter().any(|k| k.ends_with("rejected/1/0")),
+        keys.iter().any(|k| k.ends_with("rejected/worker-1/1/0")),
         "the bomb is rejected: {keys:?}"
     );
     assert!(
-        !keys.iter().any(|k| k.ends_with("features/1/0")),
+        !keys.iter().any(|k| k.ends_with("features/worker-1/1/0")),
         "the bomb is not embedded: {keys:?}"
     );
     assert!(took < Duration::from_millis(1500), "refused in {took:?}");

@@ -104,6 +104,7 @@ async fn publish_session(s: &Session, cell: &str, sid: &str) {
         let key = Key::Features {
             cell: cell.into(),
             session: sid.into(),
+            worker: Some("w1".into()),
             object: o,
             view: 0,
         };
