@@ -229,8 +229,14 @@
 //!          ms". A worker certificate that is sent frames can make a session undecidable this
 //!          way (docs/security.md); camera-edge does not yet re-dispatch such views.
 //!       2. without it: every frame of `fl1` taken from worker-1, then "no decision within 30000
-//!          ms" (as run 8 of session 14, before the change); the nodes' logs were gone with the
-//!          test's directory, so where the session waited was not found.
+//!          ms" (as run 8 of session 14, before the change). Consensus's log (the test keeps
+//!          `/tmp/urs-tls-flood-<pid>` when it fails) has `fl1`'s manifest at 18.66 s and its
+//!          decision at 24.34 s: consensus decided it 6 s in; the decision, and the answers to
+//!          camera-edge's queries for it, did not reach camera-edge within its 30 s wait, behind
+//!          the flood on the session's own keys (as session 14's run 2 with `session_complete`).
+//!     - 100 000 per kind, the default 3 s lease, 1 run: `fl1` (20.5 s) and `fl2` (23.8 s)
+//!       executed; `fl3` failed: "frame 3/1 was dispatched 5 times without an answer" (worker-1
+//!       and the attacker's worker-2 both timing out, as in earlier sessions' runs).
 #![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
 
 use std::collections::{BTreeMap, HashSet, VecDeque};
