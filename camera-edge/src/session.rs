@@ -23,7 +23,7 @@ use tracing::{debug, error, info, warn};
 use urs_bus::zenoh::query::Query;
 use urs_bus::zenoh::sample::SampleKind;
 use urs_bus::zenoh::Session;
-use urs_bus::{publish_with_retry, Counters};
+use urs_bus::{publish_bytes_with_retry, publish_with_retry, Counters, RetryPolicy};
 use urs_core::{SharedClock, SystemClock};
 use urs_protocol::keys::select;
 use urs_protocol::{
@@ -513,8 +513,8 @@ impl Run<'_> {
             worker: worker.to_string(),
             rejected,
         };
-        match encode(&message) {
-            Ok(bytes) => self.store.push(key.to_string(), bytes),
+        let bytes = match encode(&message) {
+            Ok(bytes) => bytes,
             Err(e) => {
                 warn!(
                     object = view.object,
@@ -523,8 +523,13 @@ impl Run<'_> {
                 );
                 return;
             }
-        }
-        if let Err(e) = publish_with_retry(self.session, &key, &message, self.counters).await {
+        };
+        let key = key.to_string();
+        self.store.push(key.clone(), bytes.clone());
+        let policy = RetryPolicy::default();
+        if let Err(e) =
+            publish_bytes_with_retry(self.session, &key, bytes, self.counters, policy).await
+        {
             warn!(
                 object = view.object,
                 view = view.view,

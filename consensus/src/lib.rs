@@ -17,9 +17,9 @@
 //! Recovery: camera-edge serves the state of each session it runs (manifest, and the answers it
 //! took so far: features, rejections and its acceptances of them) as a queryable. A consensus
 //! that starts in the middle of sessions (a restart after a crash) asks for the state of every
-//! open session of its cell; one whose
-//! inputs stop coming (a link that went down) is asked again every `requery_ms`. What comes back
-//! goes through the same checks as live messages, so nothing is counted twice. In turn, consensus
+//! open session of its cell; one whose inputs stop coming (a link that went down) is asked
+//! again every `requery_ms`. What comes back goes through the same checks as live messages, so
+//! nothing is counted twice. In turn, consensus
 //! serves the manifest and the decision of each session it decided for `serve_decided_ms`, on
 //! `urs/<cell>/session/<s>/{manifest,decision}` (a get on `urs/<cell>/session/<s>/**` or on
 //! `.../decision`), for an arm-bridge that missed them, and the first error published for such

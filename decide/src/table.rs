@@ -10,7 +10,7 @@
 //! are taken and the others dropped ([`counters::NOT_ACCEPTED`]). A worker certificate can
 //! therefore not answer for a view it was never sent, nor end a view with a forged rejection.
 
-use std::collections::{BTreeMap, BTreeSet, VecDeque};
+use std::collections::{BTreeMap, VecDeque};
 use std::time::Duration;
 
 use sha2::{Digest, Sha256};
@@ -83,8 +83,9 @@ pub const FINISHED_MEMORY: usize = 4096;
 /// How long a session with a manifest and no view accepted yet is safe from being shed for a
 /// new manifest when the table is full: a real session's first acceptance comes well within it
 /// (camera-edge's word on a worker's first answer), a forged manifest (a stolen camera
-/// certificate's flood) never gets one (a worker certificate's features for it do not count), so a flood of them cannot keep a real session out for long (the oldest idle one
-/// makes room), nor push out a real session that has started.
+/// certificate's flood) never gets one (a worker certificate's features for it do not count),
+/// so a flood of them cannot keep a real session out for long (the oldest idle one makes
+/// room), nor push out a real session that has started.
 pub const IDLE_MANIFEST_GRACE: Duration = Duration::from_secs(1);
 /// Features kept for a session whose manifest has not come yet.
 pub const ORPHAN_FEATURES_LIMIT: usize = 4096;
@@ -192,8 +193,6 @@ struct SessionState {
     accepted: BTreeMap<ViewRef, (String, bool)>,
     /// [`feature_bytes`] of every vector held (candidates included).
     bytes: usize,
-    /// Views whose accepted answer is a rejection.
-    rejected: BTreeSet<ViewRef>,
     first_seen: Duration,
     manifest_at: Option<Duration>,
     /// Last input of any kind, or last state query: when the session is asked for again.
@@ -211,7 +210,6 @@ impl SessionState {
             candidates: BTreeMap::new(),
             accepted: BTreeMap::new(),
             bytes: 0,
-            rejected: BTreeSet::new(),
             first_seen: now,
             manifest_at: None,
             last_activity: now,
@@ -225,11 +223,11 @@ impl SessionState {
             + self.candidates.values().map(Vec::len).sum::<usize>()
     }
 
-    /// Whether `view` is one of the manifest's (true while there is no manifest yet).
-    fn lists(&self, view: &ViewRef) -> bool {
-        self.manifest
-            .as_ref()
-            .is_none_or(|m| m.object(view.object).is_some_and(|o| view.view < o.views))
+    /// Whether camera-edge took a rejection as the answer of `view`.
+    fn is_rejected(&self, view: &ViewRef) -> bool {
+        self.accepted
+            .get(view)
+            .is_some_and(|(_, rejected)| *rejected)
     }
 
     /// The views of the manifest neither rejected nor in `space` (all of them for `None`).
@@ -240,9 +238,7 @@ impl SessionState {
         m.objects
             .iter()
             .flat_map(|o| (0..o.views).map(move |view| ViewRef { object: o.id, view }))
-            .filter(|v| {
-                !self.rejected.contains(v) && !space.is_some_and(|s| s.features.contains_key(v))
-            })
+            .filter(|v| !self.is_rejected(v) && !space.is_some_and(|s| s.features.contains_key(v)))
             .collect()
     }
 
@@ -259,11 +255,11 @@ impl SessionState {
     /// The first space (in the order seen) that covers every view not rejected.
     fn complete_space(&self) -> Option<usize> {
         let frames = self.manifest.as_ref()?.frame_count();
+        let rejected = self.accepted.values().filter(|(_, r)| *r).count();
         self.spaces
             .iter()
             .position(|s| {
-                s.features.len() + self.rejected.len() >= frames
-                    && self.missing_in(Some(s)).is_empty()
+                s.features.len() + rejected >= frames && self.missing_in(Some(s)).is_empty()
             })
             .or_else(|| self.missing_in(None).is_empty().then_some(0))
     }
@@ -313,7 +309,7 @@ impl SessionState {
             object: a.object,
             view: a.view,
         };
-        if !self.lists(&view) {
+        if !lists(self.manifest.as_ref(), &view) {
             counters.incr(counters::UNKNOWN_VIEW);
             warn!(
                 session = a.session,
@@ -345,9 +341,6 @@ impl SessionState {
         let waiting = self.candidates.remove(&view).unwrap_or_default();
         let freed: usize = waiting.iter().map(feature_bytes).sum();
         self.bytes = self.bytes.saturating_sub(freed);
-        if a.rejected {
-            self.rejected.insert(view);
-        }
         for f in waiting {
             if !a.rejected && f.worker == a.worker {
                 self.accept(f, room.saturating_add(freed), counters);
@@ -376,23 +369,18 @@ impl SessionState {
             counters.incr(counters::UNKNOWN_SESSION);
             return;
         }
-        if let Some(m) = &self.manifest {
-            match m.object(f.object) {
-                Some(o) if f.view < o.views => {}
-                _ => {
-                    warn!(
-                        session = f.session,
-                        object = f.object,
-                        view = f.view,
-                        "features for a view the manifest does not list"
-                    );
-                    counters.incr(counters::UNKNOWN_VIEW);
-                    return;
-                }
-            }
+        if !lists(self.manifest.as_ref(), &view) {
+            warn!(
+                session = f.session,
+                object = f.object,
+                view = f.view,
+                "features for a view the manifest does not list"
+            );
+            counters.incr(counters::UNKNOWN_VIEW);
+            return;
         }
-        match self.accepted.get(&view) {
-            Some((worker, false)) if *worker == f.worker => {}
+        let named = match self.accepted.get(&view) {
+            Some((worker, false)) if *worker == f.worker => true,
             Some(_) => {
                 counters.incr(counters::NOT_ACCEPTED);
                 return;
@@ -422,8 +410,9 @@ impl SessionState {
                     );
                     return;
                 }
+                false
             }
-        }
+        };
         let size = feature_bytes(&f);
         if size > room {
             counters.incr(counters::SHED);
@@ -434,7 +423,7 @@ impl SessionState {
             );
             return;
         }
-        if !self.accepted.contains_key(&view) {
+        if !named {
             // Not named yet: it waits for camera-edge's acceptance of the view.
             self.candidates.entry(view).or_default().push(f);
             self.bytes += size;
@@ -473,6 +462,11 @@ impl SessionState {
         space.features.insert(view, f);
         self.bytes += size;
     }
+}
+
+/// Whether `view` is one of `manifest`'s (true while there is no manifest yet).
+fn lists(manifest: Option<&SessionManifest>, view: &ViewRef) -> bool {
+    manifest.is_none_or(|m| m.object(view.object).is_some_and(|o| view.view < o.views))
 }
 
 pub use urs_protocol::REUSED_ID_PREFIX;
@@ -813,12 +807,9 @@ impl SessionTable {
         s.manifest = Some(m);
         s.manifest_at = Some(now);
         // Acceptances that came before the manifest, for views it does not list, go.
-        let unlisted: Vec<ViewRef> = s.accepted.keys().filter(|v| !s.lists(v)).copied().collect();
-        for v in unlisted {
-            s.accepted.remove(&v);
-            s.rejected.remove(&v);
-            counters.incr(counters::UNKNOWN_VIEW);
-        }
+        let before = s.accepted.len();
+        s.accepted.retain(|v, _| lists(s.manifest.as_ref(), v));
+        counters.add(counters::UNKNOWN_VIEW, (before - s.accepted.len()) as u64);
         for f in early {
             let room = room.saturating_sub(s.bytes);
             s.accept(f, room, &counters);

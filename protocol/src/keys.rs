@@ -338,32 +338,25 @@ impl fmt::Display for Key {
                 worker,
                 object,
                 view,
-            } => match worker {
-                Some(w) => write!(
-                    f,
-                    "{ROOT}/{cell}/session/{session}/features/{w}/{object}/{view}"
-                ),
-                None => write!(
-                    f,
-                    "{ROOT}/{cell}/session/{session}/features/{object}/{view}"
-                ),
-            },
-            Key::FrameRejected {
+            }
+            | Key::FrameRejected {
                 cell,
                 session,
                 worker,
                 object,
                 view,
-            } => match worker {
-                Some(w) => write!(
-                    f,
-                    "{ROOT}/{cell}/session/{session}/rejected/{w}/{object}/{view}"
-                ),
-                None => write!(
-                    f,
-                    "{ROOT}/{cell}/session/{session}/rejected/{object}/{view}"
-                ),
-            },
+            } => {
+                let kind = if matches!(self, Key::Features { .. }) {
+                    "features"
+                } else {
+                    "rejected"
+                };
+                write!(f, "{ROOT}/{cell}/session/{session}/{kind}/")?;
+                if let Some(w) = worker {
+                    write!(f, "{w}/")?;
+                }
+                write!(f, "{object}/{view}")
+            }
             Key::Accepted {
                 cell,
                 session,

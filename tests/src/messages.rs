@@ -3,7 +3,7 @@
 
 use urs_protocol::{
     Assignment, ClusteringSpec, Decision, Frame, ImageEncoding, Method, ObjectSpec, Pose,
-    SessionManifest,
+    SessionManifest, ViewAccepted,
 };
 
 /// A pose on the table (z 0, yaw 0).
@@ -59,6 +59,17 @@ pub fn manifest(
                 label: None,
             })
             .collect(),
+    }
+}
+
+/// Camera-edge's word that it took `worker`'s features as the answer of `object`/`view`.
+pub fn accepted(session: &str, object: u32, view: u32, worker: &str) -> ViewAccepted {
+    ViewAccepted {
+        session: session.into(),
+        object,
+        view,
+        worker: worker.into(),
+        rejected: false,
     }
 }
 

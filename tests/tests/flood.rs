@@ -463,13 +463,7 @@ fn features(session: &str, object: u32, view: u32) -> Features {
 
 /// Camera-edge's word that worker-2's answer was taken for a view.
 fn accepted(session: &str, object: u32, view: u32) -> ViewAccepted {
-    ViewAccepted {
-        session: session.into(),
-        object,
-        view,
-        worker: "worker-2".into(),
-        rejected: false,
-    }
+    urs_tests::messages::accepted(session, object, view, "worker-2")
 }
 
 fn rejected(session: &str, object: u32, view: u32) -> FrameRejected {

@@ -108,13 +108,7 @@ async fn put_accepted(camera: &Session, session: &str, object: u32, worker: &str
         object,
         view: 0,
     };
-    let a = urs_protocol::ViewAccepted {
-        session: session.into(),
-        object,
-        view: 0,
-        worker: worker.into(),
-        rejected: false,
-    };
+    let a = messages::accepted(session, object, 0, worker);
     put(camera, &key, encode(&a).unwrap()).await;
 }
 

@@ -84,14 +84,12 @@ async fn accept(bus: &urs_bus::zenoh::Session, session: &str, object: u32, view:
         object,
         view,
     };
-    let a = urs_protocol::ViewAccepted {
-        session: session.into(),
-        object,
-        view,
-        worker: "intruder".into(),
-        rejected: false,
-    };
-    send(bus, &key, &a).await;
+    send(
+        bus,
+        &key,
+        &messages::accepted(session, object, view, "intruder"),
+    )
+    .await;
 }
 
 fn decision_key(session: &str) -> Key {
