@@ -345,6 +345,7 @@ mod tests {
             seed: 1,
             clustering: ClusteringSpec::default(),
             objects: Vec::new(),
+            feature_space: None,
         }
     }
 

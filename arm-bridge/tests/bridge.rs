@@ -52,6 +52,7 @@ fn manifest(session: &str, poses: &[Pose], bins: u32) -> SessionManifest {
                 label: None,
             })
             .collect(),
+        feature_space: None,
     }
 }
 

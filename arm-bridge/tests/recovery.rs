@@ -41,6 +41,7 @@ fn manifest(session: &str, n: u32) -> SessionManifest {
                 label: None,
             })
             .collect(),
+        feature_space: None,
     }
 }
 

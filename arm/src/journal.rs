@@ -816,6 +816,7 @@ mod tests {
             seed: 7,
             clustering,
             objects: Vec::new(),
+            feature_space: None,
         };
         let decision = Decision {
             memory: None,
@@ -965,6 +966,7 @@ mod tests {
             seed: 7,
             clustering,
             objects: Vec::new(),
+            feature_space: None,
         };
         let decision = Decision {
             memory: None,

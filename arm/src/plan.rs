@@ -186,6 +186,7 @@ mod tests {
                     label: None,
                 })
                 .collect(),
+            feature_space: None,
         }
     }
 

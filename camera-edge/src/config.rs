@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
-use urs_protocol::{Linkage, Method, Pose};
+use urs_protocol::{FeatureSpace, Linkage, Method, Pose};
 use urs_vision::{Layout, UnknownName};
 
 macro_rules! named_enum {
@@ -216,6 +216,12 @@ pub struct CameraConfig {
     /// to another worker when its worker is lost or does not answer; a session whose frames
     /// would not fit is refused before anything is published.
     pub max_buffer_mb: u64,
+    /// The feature space the session's features must be in, declared in its manifest: an
+    /// answer in another space (a worker with another model or recipe, or a peer holding a
+    /// worker's certificate) is not taken, that worker gets no more frames of the session and
+    /// its frames go to the others, and consensus uses no vector of another space. Default:
+    /// none, the space of the first answer taken (the parts the declaration leaves out, too).
+    pub feature_space: Option<FeatureSpace>,
 }
 
 impl Default for CameraConfig {
@@ -248,6 +254,7 @@ impl Default for CameraConfig {
             state_dir: None,
             require: vec!["consensus".into(), "arm-bridge".into()],
             max_buffer_mb: 1024,
+            feature_space: None,
         }
     }
 }

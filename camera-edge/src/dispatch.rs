@@ -24,7 +24,11 @@
 //!   such refunds per frame), but the worker is charged a strike; strikes and the bench outlive
 //!   a worker's departure ([`MAX_WORKERS`] gone workers remembered), so a token that comes and
 //!   goes cannot wash them away, and a benched worker that comes back stays out until it
-//!   answers.
+//!   answers;
+//! - a worker that answers in another feature space than the session's (another model or
+//!   recipe: misconfigured, or a peer holding a worker's certificate) is taken out of the
+//!   session's dispatch for good ([`Dispatcher::wrong_space`]): the view stays open and goes to
+//!   another worker, its other frames go back uncharged, and its tokens are refused.
 
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::time::Duration;
@@ -110,7 +114,11 @@ pub enum DispatchError {
         attempts: u32,
     },
     /// No worker was alive for longer than the limit.
-    #[error("no inference worker alive for {} ms ({done} of {total} frames done)", .waited.as_millis())]
+    #[error(
+        "no inference worker alive for {} ms ({done} of {total} frames done){}",
+        .waited.as_millis(),
+        excluded_note(*.excluded)
+    )]
     NoWorker {
         /// How long no worker was seen.
         waited: Duration,
@@ -118,7 +126,17 @@ pub enum DispatchError {
         done: usize,
         /// Frames of the session.
         total: usize,
+        /// Workers taken out for answering in another feature space.
+        excluded: usize,
     },
+}
+
+fn excluded_note(excluded: usize) -> String {
+    if excluded == 0 {
+        String::new()
+    } else {
+        format!("; {excluded} worker(s) taken out for answering in another feature space")
+    }
 }
 
 /// One frame to publish now, to one worker.
@@ -200,6 +218,9 @@ pub struct Dispatcher {
     benched: BTreeMap<String, Benched>,
     /// Strikes of workers that left, not benched (at most [`MAX_WORKERS`]).
     gone: BTreeMap<String, u32>,
+    /// Workers that answered in another feature space: out of the session for good (at most
+    /// [`MAX_WORKERS`]: only workers frames were sent to get here).
+    excluded: BTreeSet<String>,
     /// The session's views.
     known: BTreeSet<ViewRef>,
     /// The workers each frame was sent to.
@@ -252,6 +273,7 @@ impl Dispatcher {
             workers: BTreeMap::new(),
             benched: BTreeMap::new(),
             gone: BTreeMap::new(),
+            excluded: BTreeSet::new(),
             known,
             sent_to: BTreeMap::new(),
             answered: BTreeSet::new(),
@@ -299,9 +321,12 @@ impl Dispatcher {
     /// A worker's liveliness token appeared, announcing `capacity` (a known worker keeps its
     /// frames and its first token's capacity, clamped to [`MAX_WORKER_CAPACITY`]; a benched one
     /// stays out until it answers; one that left comes back with its strikes).
-    /// Returns false when the token is refused: a benched worker, a new one beyond
+    /// Returns false when the token is refused: a benched or excluded worker, a new one beyond
     /// [`MAX_WORKERS`], or one token more than [`MAX_TOKENS_PER_WORKER`].
     pub fn worker_joined(&mut self, id: &str, capacity: u32) -> bool {
+        if self.excluded.contains(id) {
+            return false;
+        }
         if let Some(b) = self.benched.get_mut(id) {
             if b.tokens.len() < MAX_TOKENS_PER_WORKER {
                 b.tokens.insert(capacity);
@@ -515,6 +540,44 @@ impl Dispatcher {
         Ack::Accepted
     }
 
+    /// An answer for `view` from `worker` in another feature space than the session's: not an
+    /// answer. The view stays open (a dispatch charged: the worker had its chance); the worker is
+    /// taken out of the session for good, its other frames going back to the front of the queue
+    /// uncharged, and its tokens refused from now on. Refused like [`Dispatcher::ack`] when the
+    /// view is not the session's or was never sent to that worker; [`Ack::Duplicate`] when the
+    /// worker is out already; [`Ack::Accepted`]: taken out now.
+    pub fn wrong_space(&mut self, view: ViewRef, worker: &str) -> Ack {
+        if !self.known.contains(&view) {
+            return Ack::UnknownView;
+        }
+        if !self.sent_to.get(&view).is_some_and(|w| w.contains(worker)) {
+            return Ack::NotSent;
+        }
+        if !self.excluded.insert(worker.to_string()) {
+            return Ack::Duplicate;
+        }
+        if let Some(w) = self.workers.remove(worker) {
+            let lost: Vec<ViewRef> = w.in_flight.iter().copied().collect();
+            self.give_back(&lost, false);
+            // The answered frame's dispatch is spent; the others' were never used.
+            for v in lost.iter().filter(|v| **v != view) {
+                self.refund(*v);
+            }
+            if self.workers.is_empty() && self.no_worker_since.is_none() {
+                self.no_worker_since = Some(self.clock.monotonic());
+            }
+        }
+        self.benched.remove(worker);
+        self.gone.remove(worker);
+        self.returned.remove(worker);
+        Ack::Accepted
+    }
+
+    /// Workers taken out for answering in another feature space.
+    pub fn excluded(&self) -> Vec<String> {
+        self.excluded.iter().cloned().collect()
+    }
+
     /// A worker asks for frame `view` again (it received it damaged): whether to send it. At
     /// most `max_attempts` times per frame and worker in a session, so a worker's certificate
     /// cannot have camera-edge send frames again and again (each request is a few bytes, each
@@ -607,6 +670,7 @@ impl Dispatcher {
                     waited: self.limits.worker_wait,
                     done: self.done.len(),
                     total: self.total,
+                    excluded: self.excluded.len(),
                 });
             }
         }
@@ -925,6 +989,55 @@ mod tests {
                 ..
             })
         ));
+    }
+
+    #[test]
+    fn a_worker_answering_in_another_feature_space_is_out_and_its_frames_go_to_the_others() {
+        let views: Vec<ViewRef> = (0..4).map(|i| v(i, 0)).collect();
+        let (mut d, _) = dispatcher(&views, &[("good", 1), ("other", 2)]);
+        let first = drain(&mut d);
+        let theirs = views_of(&first, "other");
+        assert_eq!(theirs.len(), 2);
+        // Refused like an ack: a view not sent to it, a view the session lacks.
+        assert_eq!(
+            d.wrong_space(views_of(&first, "good")[0], "other"),
+            Ack::NotSent
+        );
+        assert_eq!(d.wrong_space(v(9, 0), "other"), Ack::UnknownView);
+        assert_eq!(d.wrong_space(theirs[0], "other"), Ack::Accepted);
+        assert_eq!(d.wrong_space(theirs[1], "other"), Ack::Duplicate);
+        assert_eq!(d.excluded(), vec!["other".to_string()]);
+        assert!(!d.is_dispatching("other"));
+        assert_eq!(
+            d.done_count(),
+            0,
+            "no frame is done by an answer in another space"
+        );
+        // Both its frames wait at the front, in their order, then the rest.
+        assert_eq!(&d.pending()[..2], &theirs[..]);
+        // Its tokens are refused: it gets no frame of the session again, even alone.
+        assert!(!d.worker_joined("other", 2));
+        d.ack(views_of(&first, "good")[0], "good");
+        let mut sent = Vec::new();
+        while !d.is_done() {
+            let a = d.assign().unwrap().unwrap();
+            assert_eq!(a.worker, "good");
+            sent.push(a.view);
+            d.ack(a.view, "good");
+        }
+        assert_eq!(sent.len(), 3);
+        // With no other worker, the session ends saying why.
+        let (mut e, clock2) = dispatcher(&[v(0, 0)], &[("other", 1)]);
+        drain(&mut e);
+        assert_eq!(e.wrong_space(v(0, 0), "other"), Ack::Accepted);
+        clock2.advance(LIMITS.worker_wait + Duration::from_millis(1));
+        let err = e.tick().unwrap_err();
+        assert!(matches!(err, DispatchError::NoWorker { excluded: 1, .. }));
+        assert!(
+            err.to_string()
+                .contains("1 worker(s) taken out for answering in another feature space"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -92,6 +92,11 @@ pub mod counters {
     pub const WORKERS_REFUSED: &str = "worker_tokens_refused";
     /// Different manifests seen under the session's own id (the session is failed).
     pub const CONFLICTING_MANIFESTS: &str = "conflicting_manifests";
+    /// Features in another feature space than the session's, from a worker the frame was sent
+    /// to: not taken.
+    pub const ANSWERS_WRONG_SPACE: &str = "answers_wrong_space";
+    /// Workers taken out of a session for answering in another feature space.
+    pub const WORKERS_EXCLUDED: &str = "workers_excluded_wrong_space";
 }
 
 /// The exit status of `urs node camera-edge` for a session that ran: 0 when it was executed,

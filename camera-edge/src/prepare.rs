@@ -311,6 +311,7 @@ pub fn prepare_session_with(
             partitions: config.partitions,
         },
         objects: specs,
+        feature_space: config.feature_space.clone(),
     };
     let held: u64 = frames.values().map(|f| f.data.len() as u64).sum();
     if held > config.max_buffer_mb.saturating_mul(1 << 20) {

@@ -27,7 +27,8 @@ use urs_bus::{publish_bytes_with_retry, publish_with_retry, Counters, RetryPolic
 use urs_core::{SharedClock, SystemClock};
 use urs_protocol::keys::select;
 use urs_protocol::{
-    decode_keyed, encode, limits, ErrorCode, Inbound, Key, SessionManifest, ViewAccepted, ViewRef,
+    decode_keyed, encode, limits, ErrorCode, FeatureSpace, Inbound, Key, SessionManifest,
+    ViewAccepted, ViewRef,
 };
 
 use crate::config::CameraConfig;
@@ -87,6 +88,11 @@ pub struct DispatchReport {
     pub rejected: Vec<ViewRef>,
     /// Frames processed per worker.
     pub per_worker: BTreeMap<String, u64>,
+    /// The feature space of the answers taken: the manifest's, with what it leaves out taken
+    /// from the first answer (none when no features were taken).
+    pub feature_space: Option<FeatureSpace>,
+    /// Workers taken out of the session for answering in another feature space.
+    pub wrong_space: Vec<String>,
     /// From the manifest to the last acknowledgement, milliseconds.
     pub elapsed_ms: u64,
     /// Whether the session's decision was seen (or the arm worked on it).
@@ -156,6 +162,8 @@ struct Answer {
     worker: String,
     /// The reason, for a rejection.
     rejected: Option<String>,
+    /// The feature space of features (every part named); none for a rejection.
+    space: Option<FeatureSpace>,
 }
 
 /// The answer `(key, bytes)` holds, when it is a small, well-formed features or rejection
@@ -180,17 +188,21 @@ fn answer(
                 worker: Some(_), ..
             },
             Inbound::Features(f),
-        )) => (
-            f.session,
-            Answer {
-                view: ViewRef {
-                    object: f.object,
-                    view: f.view,
+        )) => {
+            let space = Some(FeatureSpace::of(&f));
+            (
+                f.session,
+                Answer {
+                    view: ViewRef {
+                        object: f.object,
+                        view: f.view,
+                    },
+                    worker: f.worker,
+                    rejected: None,
+                    space,
                 },
-                worker: f.worker,
-                rejected: None,
-            },
-        ),
+            )
+        }
         Ok((
             Key::FrameRejected {
                 worker: Some(_), ..
@@ -205,6 +217,7 @@ fn answer(
                 },
                 worker: r.worker,
                 rejected: Some(r.reason),
+                space: None,
             },
         ),
         Ok(_) => return None,
@@ -322,9 +335,50 @@ struct Run<'a> {
     report: DispatchReport,
     lifecycle: Lifecycle,
     asker: Asker,
+    /// The feature space the manifest declares (none: undeclared).
+    declared: Option<FeatureSpace>,
 }
 
 impl Run<'_> {
+    /// Whether an answer in `space` may be taken: the space of the first features taken, every
+    /// part named, once there is one; before, the manifest's declaration (anything without one).
+    fn in_space(&self, space: &FeatureSpace) -> bool {
+        match (&self.report.feature_space, &self.declared) {
+            (Some(taken), _) => taken == space,
+            (None, Some(declared)) => declared.admits(space),
+            (None, None) => true,
+        }
+    }
+
+    /// Features in another space than the session's from `worker`: not an answer. The worker
+    /// is taken out of the session and the view goes to another ([`Dispatcher::wrong_space`]).
+    fn on_wrong_space(&mut self, view: ViewRef, worker: &str, space: &FeatureSpace) {
+        match self.dispatcher.wrong_space(view, worker) {
+            Ack::Accepted => {
+                self.counters.incr(counters::ANSWERS_WRONG_SPACE);
+                self.counters.incr(counters::WORKERS_EXCLUDED);
+                if self.report.wrong_space.len() < crate::dispatch::MAX_WORKERS {
+                    self.report.wrong_space.push(worker.to_string());
+                }
+                let session_space = self
+                    .report
+                    .feature_space
+                    .as_ref()
+                    .or(self.declared.as_ref());
+                warn!(
+                    object = view.object,
+                    view = view.view,
+                    worker,
+                    space = %space,
+                    session_space = session_space.map(ToString::to_string).unwrap_or_default(),
+                    "an answer in another feature space than the session's: the worker gets no more frames of this session, its frames go to the others"
+                );
+            }
+            Ack::Duplicate => self.counters.incr(counters::ANSWERS_WRONG_SPACE),
+            Ack::UnknownView | Ack::NotSent => self.counters.incr(counters::REFUSED_ACKS),
+        }
+    }
+
     /// Hands out as much work as the workers have room for. A frame whose publish fails after
     /// the retries stays in flight: its ack timeout sends it again.
     async fn send_assigned(&mut self) -> Result<(), EdgeError> {
@@ -457,7 +511,14 @@ impl Run<'_> {
             view,
             worker,
             rejected,
+            space,
         } = sample.item;
+        if let Some(space) = &space {
+            if !self.in_space(space) {
+                self.on_wrong_space(view, &worker, space);
+                return;
+            }
+        }
         match self.dispatcher.ack(view, &worker) {
             Ack::Accepted => {}
             Ack::Duplicate => {
@@ -477,6 +538,12 @@ impl Run<'_> {
                     );
                 }
                 return;
+            }
+        }
+        if self.report.feature_space.is_none() {
+            if let Some(space) = space {
+                info!(space = %space, worker, "the session's feature space (its first answer taken)");
+                self.report.feature_space = Some(space);
             }
         }
         self.store.push(sample.key, sample.bytes);
@@ -746,6 +813,7 @@ pub async fn run_session_with_clock(
         lifecycle: Lifecycle::announced(&sid)
             .of_manifest(manifest.created_ns, manifest.objects.len()),
         asker: Asker::new(session, &cell, &sid, waits.query_interval, counters),
+        declared: manifest.feature_space.clone(),
     };
     if let Err(e) = run.dispatch(&mut subs).await {
         // The session cannot go on: every node hears it failed here.

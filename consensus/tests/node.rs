@@ -42,6 +42,7 @@ fn manifest(session: &str, objects: u32, views: u32, partitions: u32) -> Session
                 label: None,
             })
             .collect(),
+        feature_space: None,
     }
 }
 

@@ -461,6 +461,7 @@ mod tests {
                     label: None,
                 })
                 .collect(),
+            feature_space: None,
         }
     }
 

@@ -9,6 +9,10 @@
 //! candidates (at most [`MAX_CANDIDATES`] workers per view); when it is named, the named worker's
 //! are taken and the others dropped ([`counters::NOT_ACCEPTED`]). A worker certificate can
 //! therefore not answer for a view it was never sent, nor end a view with a forged rejection.
+//!
+//! The feature space: a manifest that declares one ([`urs_protocol::FeatureSpace`]) has only
+//! features of that space kept; without one, each space collects its own views and the session
+//! is decided in the first that covers it, never in the space of the first vector seen.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::time::Duration;
@@ -17,7 +21,7 @@ use sha2::{Digest, Sha256};
 use tracing::{info, warn};
 use urs_core::{Counters, SharedClock};
 use urs_protocol::{
-    ErrorCode, Features, Inbound, SessionError, SessionManifest, ViewAccepted, ViewRef,
+    ErrorCode, Features, Inbound, Message, SessionError, SessionManifest, ViewAccepted, ViewRef,
 };
 
 use crate::limits::SessionLimits;
@@ -35,10 +39,11 @@ pub mod counters {
     /// Features for an object or view the manifest does not list.
     pub const UNKNOWN_VIEW: &str = "features_unknown_view";
     /// Features of another dimension than the feature space the session was decided in
-    /// (counted when it is decided), or of a space beyond [`super::MAX_SPACES`].
+    /// (counted when it is decided) or its manifest declares, or of a space beyond
+    /// [`super::MAX_SPACES`].
     pub const WRONG_DIM: &str = "features_wrong_dim";
     /// Features from another model or recipe than the feature space the session was decided
-    /// in (counted when it is decided).
+    /// in (counted when it is decided) or its manifest declares.
     pub const MODEL_MISMATCH: &str = "features_model_mismatch";
     /// Features dropped to keep the features of sessions without a manifest under
     /// [`super::TableConfig::max_orphan_bytes`], or all features under
@@ -379,6 +384,31 @@ impl SessionState {
             counters.incr(counters::UNKNOWN_VIEW);
             return;
         }
+        if let Some(space) = self
+            .manifest
+            .as_ref()
+            .and_then(|m| m.feature_space.as_ref())
+        {
+            if !space.holds(&f) {
+                let counter = if space.dim.is_some_and(|d| d as usize != f.values.len()) {
+                    counters::WRONG_DIM
+                } else {
+                    counters::MODEL_MISMATCH
+                };
+                counters.incr(counter);
+                warn!(
+                    session = f.session,
+                    object = f.object,
+                    view = f.view,
+                    worker = f.worker,
+                    model = f.model_id,
+                    dim = f.values.len(),
+                    declared = %space,
+                    "features of another feature space than the manifest declares; not used"
+                );
+                return;
+            }
+        }
         let named = match self.accepted.get(&view) {
             Some((worker, false)) if *worker == f.worker => true,
             Some(_) => {
@@ -563,8 +593,9 @@ impl Finished {
 /// The sha256 (hex) of a manifest's wire body (bincode 2, standard): equal for equal manifests,
 /// whatever node made it and whichever build reads it (the body is fixed by the format version).
 pub fn manifest_digest(manifest: &SessionManifest) -> String {
-    match bincode::serde::encode_to_vec(manifest, bincode::config::standard()) {
-        Ok(bytes) => hex::encode(Sha256::digest(&bytes)),
+    let mut bytes = Vec::new();
+    match manifest.encode_body(&mut bytes) {
+        Ok(()) => hex::encode(Sha256::digest(&bytes)),
         // Plain data always serialises; an empty digest only means "unknown" (never refused).
         Err(_) => String::new(),
     }

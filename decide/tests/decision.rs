@@ -31,6 +31,7 @@ fn manifest(views: u32, objects: u32, bins: u32, method: Method) -> SessionManif
                 label: None,
             })
             .collect(),
+        feature_space: None,
     }
 }
 

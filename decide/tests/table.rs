@@ -34,6 +34,7 @@ fn manifest(session: &str, views: &[u32]) -> SessionManifest {
                 label: None,
             })
             .collect(),
+        feature_space: None,
     }
 }
 
@@ -524,6 +525,65 @@ fn a_vector_of_another_dimension_sent_first_does_not_fix_the_sessions_dimension(
         answer(&mut g.table, features("t", 0, 0, vec![1.0; dim]));
     }
     assert_eq!(g.counters.get(counters::WRONG_DIM), 2);
+}
+
+/// A manifest that declares its feature space has only that space's features used, even from
+/// the worker camera-edge took the view's answer from: another space that covers the session
+/// first (a worker sending two models' vectors, before and after the manifest) decides nothing,
+/// and every vector of it is counted.
+#[test]
+fn a_declared_feature_space_is_the_only_one_used() {
+    let mut f = fixture(None);
+    let other = |object, view| Features {
+        model_id: "m+flip".into(),
+        ..features("s", object, view, vec![0.5; 32])
+    };
+    assert_eq!(f.table.on_features(other(0, 0)), None);
+    let mut m = manifest("s", &[1, 1]);
+    m.feature_space = Some(urs_protocol::FeatureSpace {
+        model_id: "m".into(),
+        model_sha256: Some("ab".into()),
+        dim: None,
+    });
+    assert_eq!(f.table.on_manifest(m), None);
+    assert_eq!(
+        answer(&mut f.table, features("s", 0, 0, vec![1.0; 16])),
+        None
+    );
+    // Without the declaration, the other space would cover the session now.
+    assert_eq!(answer(&mut f.table, other(1, 0)), None, "not in the space");
+    let forged = Features {
+        model_sha256: "cd".into(),
+        ..features("s", 1, 0, vec![0.5; 16])
+    };
+    assert_eq!(f.table.on_features(forged), None, "another model file");
+    assert_eq!(f.counters.get(counters::MODEL_MISMATCH), 3);
+    let Some(Action::Decide(ready)) = f.table.on_features(features("s", 1, 0, vec![2.0; 16]))
+    else {
+        panic!("the declared space's features decide the session");
+    };
+    assert!(ready
+        .features
+        .values()
+        .all(|v| v.model_id == "m" && v.model_sha256 == "ab" && v.values.len() == 16));
+    // A declared dimension: another one is counted as such.
+    let mut g = fixture(None);
+    let mut m = manifest("t", &[1]);
+    m.feature_space = Some(urs_protocol::FeatureSpace {
+        model_id: "m".into(),
+        model_sha256: None,
+        dim: Some(16),
+    });
+    g.table.on_manifest(m);
+    assert_eq!(
+        answer(&mut g.table, features("t", 0, 0, vec![1.0; 8])),
+        None
+    );
+    assert_eq!(g.counters.get(counters::WRONG_DIM), 1);
+    assert!(matches!(
+        g.table.on_features(features("t", 0, 0, vec![1.0; 16])),
+        Some(Action::Decide(_))
+    ));
 }
 
 #[test]

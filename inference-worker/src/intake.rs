@@ -410,6 +410,7 @@ mod tests {
             created_ns: 1,
             seed: 0,
             bins: 2,
+            feature_space: None,
         }
     }
 

@@ -83,6 +83,9 @@ pub mod counters {
     pub const DUPLICATE: &str = "frames_duplicate";
     /// Manifests heard (each session's first is kept, to rank its frames).
     pub const MANIFESTS: &str = "manifests_heard";
+    /// Manifests heard that declare another feature space than this worker's model (and
+    /// recipe): a misconfigured cell, whose answers camera-edge does not take.
+    pub const OTHER_SPACE: &str = "manifests_of_another_feature_space";
     /// Damaged frames shed because the re-fetch task's queue was full.
     pub const DAMAGED_SHED: &str = "damaged_frames_shed";
     /// Damaged frames not asked for again: their session was over its re-fetch rate.
@@ -138,6 +141,7 @@ pub async fn run(
     let manifests_key = select::manifests(&config.cell);
     let _manifest_subscriber = {
         let (manifests, counters) = (manifests.clone(), counters.clone());
+        let (own_id, own_sha) = (model_id.clone(), model_sha256.clone());
         session
             .declare_subscriber(&manifests_key)
             .callback(move |sample| {
@@ -146,6 +150,23 @@ pub async fn run(
                     &sample.payload().to_bytes(),
                 ) {
                     counters.incr(counters::MANIFESTS);
+                    if let Some(space) = &m.feature_space {
+                        let ours = space.model_id == own_id
+                            && space.model_sha256.as_ref().is_none_or(|s| *s == own_sha);
+                        if !ours {
+                            counters.incr(counters::OTHER_SPACE);
+                            let n = counters.get(counters::OTHER_SPACE);
+                            if n == 1 || n.is_multiple_of(1000) {
+                                warn!(
+                                    session = m.session,
+                                    declared = %space,
+                                    model = own_id,
+                                    sessions = n,
+                                    "a session declares another feature space than this worker's: camera-edge will not take its answers"
+                                );
+                            }
+                        }
+                    }
                     manifests.insert(&m);
                 }
             })

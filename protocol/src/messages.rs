@@ -223,6 +223,141 @@ pub struct SessionManifest {
     pub clustering: ClusteringSpec,
     /// The objects, ordered by id.
     pub objects: Vec<ObjectSpec>,
+    /// The feature space every feature of the session must be in (camera-edge's configuration);
+    /// `None`: not declared, camera-edge takes the space of the first answer it accepts. On the
+    /// wire a trailer after the fields above, present only when `Some`: a manifest without one
+    /// keeps the bytes it always had, and recordings made before it existed decode as `None`.
+    #[serde(default)]
+    pub feature_space: Option<FeatureSpace>,
+}
+
+/// A session's feature space, as its manifest declares it: the model id with the worker's recipe
+/// (what [`Features::model_id`] carries), and optionally the model file's hash and the
+/// dimension. A vector of another space is not an answer for the session.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct FeatureSpace {
+    /// Model id and recipe (`efficientnet_lite2+flip+sqrt+l2`), compared exactly.
+    pub model_id: String,
+    /// sha256 of the model file, hex; `None`: any file of that id.
+    pub model_sha256: Option<String>,
+    /// Dimension; `None`: the model's, whatever it is.
+    pub dim: Option<u32>,
+}
+
+impl FeatureSpace {
+    /// Whether `f` is in this space.
+    pub fn holds(&self, f: &Features) -> bool {
+        f.model_id == self.model_id
+            && self
+                .model_sha256
+                .as_ref()
+                .is_none_or(|sha| *sha == f.model_sha256)
+            && self.dim.is_none_or(|dim| dim as usize == f.values.len())
+    }
+
+    /// Whether `other` (every part named, as [`FeatureSpace::of`] gives it) is in this space:
+    /// the parts this one names are equal.
+    pub fn admits(&self, other: &FeatureSpace) -> bool {
+        other.model_id == self.model_id
+            && self
+                .model_sha256
+                .as_ref()
+                .is_none_or(|sha| other.model_sha256.as_ref() == Some(sha))
+            && self.dim.is_none_or(|dim| other.dim == Some(dim))
+    }
+
+    /// The space `f` is in, every part of it named.
+    pub fn of(f: &Features) -> Self {
+        FeatureSpace {
+            model_id: f.model_id.clone(),
+            model_sha256: Some(f.model_sha256.clone()),
+            dim: Some(f.values.len() as u32),
+        }
+    }
+
+    /// Checks its parts (ids, hash text, dimension bounds).
+    pub fn validate(&self) -> Result<(), Invalid> {
+        check_model_id(&self.model_id)?;
+        if let Some(sha) = &self.model_sha256 {
+            check_text("model sha256", sha)?;
+        }
+        if let Some(dim) = self.dim {
+            if dim == 0 || dim as usize > MAX_FEATURE_DIM {
+                return Err(Invalid::Dimension { dim: dim as usize });
+            }
+        }
+        Ok(())
+    }
+}
+
+impl std::fmt::Display for FeatureSpace {
+    /// `model_id`, then `@sha256` and `/dim` where named.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.model_id)?;
+        if let Some(sha) = &self.model_sha256 {
+            write!(f, "@{sha}")?;
+        }
+        if let Some(dim) = self.dim {
+            write!(f, "/{dim}")?;
+        }
+        Ok(())
+    }
+}
+
+/// Appends an optional trailing field: nothing for `None`, so a message without it keeps the
+/// bytes it had before the field existed; `Some(value)` otherwise.
+fn encode_trailer<T: Serialize>(
+    value: Option<&T>,
+    out: &mut Vec<u8>,
+) -> Result<(), bincode::error::EncodeError> {
+    if let Some(value) = value {
+        bincode::serde::encode_into_std_write(Some(value), out, crate::codec::bincode_config())?;
+    }
+    Ok(())
+}
+
+/// Reads the trailer [`encode_trailer`] wrote after `body[..*used]`, if any, moving `used` past
+/// it. It is only ever written as `Some`: a `None` there is left unread, to be refused as
+/// trailing bytes (one value, one encoding).
+fn decode_trailer<T: serde::de::DeserializeOwned>(
+    body: &[u8],
+    used: &mut usize,
+) -> Result<Option<T>, bincode::error::DecodeError> {
+    let Some(rest) = body.get(*used..).filter(|r| !r.is_empty()) else {
+        return Ok(None);
+    };
+    let (value, more): (Option<T>, usize) =
+        bincode::serde::decode_from_slice(rest, crate::codec::bincode_config())?;
+    if value.is_some() {
+        *used += more;
+    }
+    Ok(value)
+}
+
+/// The wire fields of a [`SessionManifest`] before its feature-space trailer.
+#[derive(Serialize)]
+struct ManifestFields<'a> {
+    session: &'a str,
+    cell: &'a str,
+    created_ns: u64,
+    source: &'a str,
+    bins: u32,
+    seed: u64,
+    clustering: ClusteringSpec,
+    objects: &'a [ObjectSpec],
+}
+
+/// [`ManifestFields`], decoded.
+#[derive(Deserialize)]
+struct OwnedManifestFields {
+    session: String,
+    cell: String,
+    created_ns: u64,
+    source: String,
+    bins: u32,
+    seed: u64,
+    clustering: ClusteringSpec,
+    objects: Vec<ObjectSpec>,
 }
 
 impl SessionManifest {
@@ -261,9 +396,57 @@ fn check_id(what: &'static str, id: &str) -> Result<(), Invalid> {
     Ok(validate_id(what, id)?)
 }
 
+/// A model id, then the `+`-separated steps of the worker's recipe
+/// (`efficientnet_lite2+flip+sqrt+l2`).
+fn check_model_id(model_id: &str) -> Result<(), Invalid> {
+    for part in model_id.splitn(8, '+') {
+        check_id("model id", part)?;
+    }
+    Ok(())
+}
+
 impl Message for SessionManifest {
     const KIND: MessageKind = MessageKind::Manifest;
+
+    fn encode_body(&self, out: &mut Vec<u8>) -> Result<(), bincode::error::EncodeError> {
+        let config = crate::codec::bincode_config();
+        let fields = ManifestFields {
+            session: &self.session,
+            cell: &self.cell,
+            created_ns: self.created_ns,
+            source: &self.source,
+            bins: self.bins,
+            seed: self.seed,
+            clustering: self.clustering,
+            objects: &self.objects,
+        };
+        bincode::serde::encode_into_std_write(&fields, out, config)?;
+        encode_trailer(self.feature_space.as_ref(), out)
+    }
+
+    fn decode_body(body: &[u8]) -> Result<(Self, usize), bincode::error::DecodeError> {
+        let config = crate::codec::bincode_config();
+        let (f, mut used): (OwnedManifestFields, usize) =
+            bincode::serde::decode_from_slice(body, config)?;
+        let mut manifest = SessionManifest {
+            session: f.session,
+            cell: f.cell,
+            created_ns: f.created_ns,
+            source: f.source,
+            bins: f.bins,
+            seed: f.seed,
+            clustering: f.clustering,
+            objects: f.objects,
+            feature_space: None,
+        };
+        manifest.feature_space = decode_trailer(body, &mut used)?;
+        Ok((manifest, used))
+    }
+
     fn validate(&self) -> Result<(), Invalid> {
+        if let Some(space) = &self.feature_space {
+            space.validate()?;
+        }
         check_id("session", &self.session)?;
         check_id("cell", &self.cell)?;
         check_text("source", &self.source)?;
@@ -438,10 +621,7 @@ impl Message for Features {
     const KIND: MessageKind = MessageKind::Features;
     fn validate(&self) -> Result<(), Invalid> {
         check_id("session", &self.session)?;
-        // A model id, then the `+`-separated steps of the worker's recipe (`efficientnet_lite2+flip+sqrt+l2`).
-        for part in self.model_id.splitn(8, '+') {
-            check_id("model id", part)?;
-        }
+        check_model_id(&self.model_id)?;
         check_id("worker", &self.worker)?;
         check_text("model sha256", &self.model_sha256)?;
         if self.dim as usize != self.values.len() {
@@ -557,10 +737,7 @@ impl Message for Decision {
             assignments: &self.assignments,
         };
         bincode::serde::encode_into_std_write(&fields, out, config)?;
-        if let Some(memory) = &self.memory {
-            bincode::serde::encode_into_std_write(Some(memory), out, config)?;
-        }
-        Ok(())
+        encode_trailer(self.memory.as_ref(), out)
     }
 
     fn decode_body(body: &[u8]) -> Result<(Self, usize), bincode::error::DecodeError> {
@@ -579,12 +756,7 @@ impl Message for Decision {
             assignments: f.assignments,
             memory: None,
         };
-        if used < body.len() {
-            let (memory, more): (Option<MemoryRef>, usize) =
-                bincode::serde::decode_from_slice(&body[used..], config)?;
-            decision.memory = memory;
-            used += more;
-        }
+        decision.memory = decode_trailer(body, &mut used)?;
         Ok((decision, used))
     }
 

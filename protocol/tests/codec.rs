@@ -25,6 +25,7 @@ fn manifest() -> SessionManifest {
                 label: Some(format!("class{}", id % 2)),
             })
             .collect(),
+        feature_space: None,
     }
 }
 
@@ -143,6 +144,107 @@ fn the_memory_reference_is_a_trailer_only_when_present() {
     let mut bad_tag = plain.clone();
     bad_tag.push(7);
     assert!(decode::<Decision>(&bad_tag).is_err());
+    // A trailer that says `None` is never written: refused, not a second encoding.
+    let mut none = plain.clone();
+    none.push(0);
+    assert!(matches!(
+        decode::<Decision>(&none),
+        Err(ProtocolError::TrailingBytes { extra: 1, .. })
+    ));
+}
+
+/// A manifest that declares its feature space carries it as a trailer; one that does not keeps
+/// the bytes manifests always had (serde's layout of the fields before it), so recordings made
+/// before the declaration decode, and digests of finished sessions kept on disk stay equal.
+#[test]
+fn the_feature_space_is_a_trailer_only_when_declared() {
+    #[derive(serde::Serialize)]
+    struct Before {
+        session: String,
+        cell: String,
+        created_ns: u64,
+        source: String,
+        bins: u32,
+        seed: u64,
+        clustering: ClusteringSpec,
+        objects: Vec<ObjectSpec>,
+    }
+    let mut m = manifest();
+    let plain = encode(&m).unwrap();
+    let before = Before {
+        session: m.session.clone(),
+        cell: m.cell.clone(),
+        created_ns: m.created_ns,
+        source: m.source.clone(),
+        bins: m.bins,
+        seed: m.seed,
+        clustering: m.clustering,
+        objects: m.objects.clone(),
+    };
+    let body = bincode::serde::encode_to_vec(&before, bincode::config::standard()).unwrap();
+    assert_eq!(&plain[plain.len() - body.len()..], &body[..]);
+    assert_eq!(decode::<SessionManifest>(&plain).unwrap(), m);
+
+    m.feature_space = Some(FeatureSpace {
+        model_id: "efficientnet_lite2_300+flip+sqrt+l2".into(),
+        model_sha256: Some("ab".repeat(32)),
+        dim: Some(1280),
+    });
+    let with = encode(&m).unwrap();
+    assert_eq!(&with[..plain.len()], &plain[..]);
+    assert_eq!(decode::<SessionManifest>(&with).unwrap(), m);
+    // Cut short, or garbage after it: an error.
+    assert!(decode::<SessionManifest>(&with[..with.len() - 1]).is_err());
+    let mut extra = with.clone();
+    extra.push(0);
+    assert!(matches!(
+        decode::<SessionManifest>(&extra),
+        Err(ProtocolError::TrailingBytes { .. })
+    ));
+    // Only the parts it names are compared.
+    let space = m.feature_space.clone().unwrap();
+    let mut f = features();
+    f.model_id = space.model_id.clone();
+    f.model_sha256 = "ab".repeat(32);
+    f.values = vec![0.5; 1280];
+    f.dim = 1280;
+    assert!(space.holds(&f));
+    assert_eq!(FeatureSpace::of(&f), space);
+    f.values.pop();
+    assert!(!space.holds(&f));
+    let loose = FeatureSpace {
+        model_sha256: None,
+        dim: None,
+        ..space.clone()
+    };
+    assert!(loose.holds(&f));
+    f.model_id = "efficientnet_lite0+flip+sqrt+l2".into();
+    assert!(!loose.holds(&f));
+    assert_eq!(
+        space.to_string(),
+        format!(
+            "efficientnet_lite2_300+flip+sqrt+l2@{}/1280",
+            "ab".repeat(32)
+        )
+    );
+    // A declaration with a bad part is refused at both ends.
+    for bad in [
+        FeatureSpace {
+            model_id: "a/b".into(),
+            ..loose.clone()
+        },
+        FeatureSpace {
+            dim: Some(0),
+            ..loose.clone()
+        },
+        FeatureSpace {
+            dim: Some(limits::MAX_FEATURE_DIM as u32 + 1),
+            ..loose.clone()
+        },
+    ] {
+        m.feature_space = Some(bad);
+        assert!(encode(&m).is_err());
+    }
 }
 
 #[test]

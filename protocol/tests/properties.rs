@@ -107,6 +107,7 @@ fn manifest() -> impl Strategy<Value = SessionManifest> {
                         label: None,
                     })
                     .collect(),
+                feature_space: None,
             }
         })
 }

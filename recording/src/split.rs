@@ -298,6 +298,7 @@ mod tests {
                     label: None,
                 })
                 .collect(),
+            feature_space: None,
         };
         let decision = Decision {
             memory: None,

@@ -909,6 +909,7 @@ mod tests {
                     label: None,
                 })
                 .collect(),
+            feature_space: None,
         }
     }
 

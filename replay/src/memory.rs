@@ -330,6 +330,7 @@ mod tests {
                     label: None,
                 })
                 .collect(),
+            feature_space: None,
         };
         let features = (0..4u32)
             .map(|object| {

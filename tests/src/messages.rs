@@ -59,6 +59,7 @@ pub fn manifest(
                 label: None,
             })
             .collect(),
+        feature_space: None,
     }
 }
 

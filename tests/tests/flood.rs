@@ -17,6 +17,7 @@
 //! | frames | cam0 | `session/<s>/frame/worker-1/<o>/<v>` | forwarded |
 //! | re-fetch queries | worker-2 | query `session/<s>/frame/worker-2/<o>/<v>` (payload garbage) | forwarded; camera-edge answers views of its session |
 //! | features | worker-2 | `session/<s>/features/worker-2/<o>/<v>` | forwarded |
+//! | features for the running session's views | worker-2 | `session/<s>/features/worker-2/<o>/<v>`, valid, of another feature space (camera-edge declares `synthetic`) | forwarded; camera-edge takes none, and takes `worker-2` out of the session if it was sent the frame |
 //! | rejections | worker-2 | `session/<s>/rejected/worker-2/<o>/<v>` | forwarded |
 //! | acceptances | cam0 | `session/<s>/accepted/<o>/<v>` (valid ones for unknown sessions only) | forwarded |
 //! | manifests | cam0 | `session/<s>/manifest` | forwarded |
@@ -439,6 +440,7 @@ fn manifest(session: &str) -> SessionManifest {
             pose: pose(),
             label: None,
         }],
+        feature_space: None,
     }
 }
 
@@ -659,6 +661,23 @@ fn kinds() -> Vec<Kind> {
                     enc(&rejected(&s, o, v)),
                 );
                 Op::Put(k, b)
+            },
+        },
+        Kind {
+            name: "features for the running session's views",
+            who: Who::Worker2,
+            refused: false,
+            gen: |ctx, i, _| {
+                let s = ctx.current();
+                let (o, v) = ((i % u64::from(ctx.objects)) as u32, ((i / 7) % 2) as u32);
+                let k = key(Key::Features {
+                    cell: CELL.into(),
+                    session: s.clone(),
+                    worker: Some("worker-2".into()),
+                    object: o,
+                    view: v,
+                });
+                Op::Put(k, enc(&features(&s, o, v)))
             },
         },
         Kind {
@@ -1227,7 +1246,12 @@ async fn a_flood_of_garbage_on_every_key_kind_neither_stops_sessions_nor_grows_m
     for k in 1.. {
         let sid = format!("fl{k}");
         *ctx.session.write().unwrap() = sid.clone();
-        cell.start_camera(&sid, &["--ack-timeout-ms", "1500"]);
+        // The session's feature space declared, as a site would: the flood's valid features
+        // for the session's views (another space) are never an answer.
+        cell.start_camera(
+            &sid,
+            &["--ack-timeout-ms", "1500", "--feature-space", "synthetic"],
+        );
         pids.lock()
             .unwrap()
             .push((format!("camera {sid}"), cell.pid("camera")));

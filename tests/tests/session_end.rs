@@ -857,6 +857,7 @@ async fn a_session_error_mid_execution_stops_the_arm_with_the_rest_not_picked() 
         seed: 0,
         clustering: ClusteringSpec::default(),
         objects,
+        feature_space: None,
     };
     let mkey = Key::Manifest {
         cell: cell.into(),

@@ -28,6 +28,11 @@
 //!   manifest went out, as one whose link was down would). Before: the session's frames waited
 //!   with the unknown ones and were shed with them. Now: at the session's second frame the
 //!   worker asks camera-edge for the manifest, and the session's frames go first;
+//! - **a worker answering in another feature space** (as `worker-2`: it answers every frame
+//!   it is sent at once, with valid 8-value features of model `other`). Before: camera-edge
+//!   took those answers, no feature space covered the session and it was never decided. Now:
+//!   an answer outside the session's space (`--feature-space`, else the first answer taken's)
+//!   is not taken, that worker gets no more frames of the session, its views go to `worker-1`;
 //! - **a PNG bomb** (a ~200 KB PNG that declares 8192x8192) sent to a real ONNX worker. Before:
 //!   decoded (about 1 s and 390 MB) and embedded. Now: refused from its header in milliseconds,
 //!   with a rejection, and the worker's peak memory does not move.
@@ -426,6 +431,154 @@ async fn a_silent_worker_is_taken_out_of_dispatch() {
     eprintln!(
         "silent worker: took {} frames, benched; session executed in {:.1} s",
         drawn.load(Ordering::Relaxed),
+        run.elapsed.as_secs_f64()
+    );
+}
+
+/// What keeps the other-space worker up: its frame subscription, its token and the task that
+/// answers.
+type OtherSpace = (
+    urs_bus::zenoh::pubsub::Subscriber<()>,
+    urs_bus::zenoh::liveliness::LivelinessToken,
+    tokio::task::JoinHandle<()>,
+);
+
+/// Declares `worker-2`'s token (capacity 8) and answers every frame it is sent, `delay` after
+/// it comes, with valid features of another feature space (model `other`, 8 values): what a
+/// worker with another model, or a peer holding a worker's certificate, would send. Counts the
+/// frames it answered.
+async fn other_space_worker(attacker: &Session, delay: Duration) -> (Arc<AtomicUsize>, OtherSpace) {
+    let answered = Arc::new(AtomicUsize::new(0));
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<String>();
+    let sub = attacker
+        .declare_subscriber(format!("urs/{CELL}/session/*/frame/worker-2/*/*"))
+        .callback(move |sample| {
+            let _ = tx.send(sample.key_expr().as_str().to_string());
+        })
+        .await
+        .unwrap();
+    let task = {
+        let (attacker, answered) = (attacker.clone(), answered.clone());
+        tokio::spawn(async move {
+            while let Some(key) = rx.recv().await {
+                let Ok(Key::Frame {
+                    session,
+                    object,
+                    view,
+                    ..
+                }) = Key::parse(&key)
+                else {
+                    continue;
+                };
+                tokio::time::sleep(delay).await;
+                let f = urs_protocol::Features {
+                    session: session.clone(),
+                    object,
+                    view,
+                    model_id: "other".into(),
+                    model_sha256: "00".into(),
+                    dim: 8,
+                    values: vec![0.5; 8],
+                    worker: "worker-2".into(),
+                    capture_ns: 0,
+                    compute_us: 1,
+                };
+                let key = Key::Features {
+                    cell: CELL.into(),
+                    session,
+                    worker: Some("worker-2".into()),
+                    object,
+                    view,
+                };
+                if publish(&attacker, &key, &f).await.is_ok() {
+                    answered.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        })
+    };
+    let token = attacker
+        .liveliness()
+        .declare_token(format!("urs/{CELL}/worker/worker-2/8"))
+        .await
+        .unwrap();
+    (answered, (sub, token, task))
+}
+
+/// Checks that `run` executed with `worker-1`'s features only, `worker-2` taken out for its
+/// feature space after answering `answered` frames.
+fn assert_other_space_out(
+    cell: &AttackCell,
+    run: &urs_tests::attack_cell::CameraRun,
+    answered: usize,
+    what: &str,
+) {
+    assert_executed(cell, run, what);
+    assert!(
+        answered >= 1,
+        "{what}: worker-2 was sent no frame: {}",
+        run.report
+    );
+    assert_eq!(
+        run.report["wrong_space"],
+        serde_json::json!(["worker-2"]),
+        "{what}: {}",
+        run.report
+    );
+    assert_eq!(
+        run.report["feature_space"]["model_id"], "synthetic",
+        "{what}: {}",
+        run.report
+    );
+    let per_worker = &run.report["per_worker"];
+    assert!(per_worker.get("worker-2").is_none(), "{what}: {per_worker}");
+    assert_eq!(
+        per_worker["worker-1"].as_u64(),
+        Some(2 * cell.objects as u64),
+        "{what}: every view from worker-1: {per_worker}"
+    );
+    assert!(
+        cell.tls.log("camera").contains("another feature space"),
+        "{what}: camera-edge says why:\n{}",
+        cell.log_tail("camera", 30)
+    );
+}
+
+/// A worker that is sent frames and answers them at once in another feature space than the one
+/// the session declares (`--feature-space`). Before (session 15): camera-edge took its answers
+/// for those views, no feature space covered the session, and it was never decided. Now: its
+/// answers are not taken, it gets no more frames of the session, its views go to `worker-1`,
+/// and the session executes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_worker_answering_in_another_feature_space_does_not_make_the_session_undecidable() {
+    let _serial = SERIAL.lock().await;
+    let mut cell = AttackCell::start("stall-space", &[]);
+    let attacker = cell.tls.client(CELL, Role::Worker, "worker-2").await;
+    let (answered, _other) = other_space_worker(&attacker, Duration::ZERO).await;
+    cell.start_camera("sp1", &["--feature-space", "synthetic"]);
+    let run = finish(&mut cell).await;
+    let answered = answered.load(Ordering::Relaxed);
+    assert_other_space_out(&cell, &run, answered, "a declared space");
+    eprintln!(
+        "another feature space, declared: worker-2 answered {answered} frame(s), taken out; session executed in {:.1} s",
+        run.elapsed.as_secs_f64()
+    );
+}
+
+/// The same without a declared space (a cell half upgraded to another model, say): the session's
+/// space is the first answer's (here `worker-1`'s: the other answers 500 ms late), and the
+/// worker in the other space is taken out the same way.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn without_a_declared_space_the_first_answer_taken_sets_it() {
+    let _serial = SERIAL.lock().await;
+    let mut cell = AttackCell::start("stall-pinned", &[]);
+    let attacker = cell.tls.client(CELL, Role::Worker, "worker-2").await;
+    let (answered, _other) = other_space_worker(&attacker, Duration::from_millis(500)).await;
+    cell.start_camera("sp2", &[]);
+    let run = finish(&mut cell).await;
+    let answered = answered.load(Ordering::Relaxed);
+    assert_other_space_out(&cell, &run, answered, "no declared space");
+    eprintln!(
+        "another feature space, undeclared: worker-2 answered {answered} frame(s), taken out; session executed in {:.1} s",
         run.elapsed.as_secs_f64()
     );
 }

@@ -49,6 +49,7 @@ fn manifest(cell: &str, sid: &str) -> SessionManifest {
                 label: None,
             })
             .collect(),
+        feature_space: None,
     }
 }
 

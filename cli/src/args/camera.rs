@@ -6,7 +6,7 @@ use std::str::FromStr;
 
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 use urs_camera_edge::{BackgroundModel, CameraConfig, GridLayout, Plan, PoseConfig, PoseSource};
-use urs_protocol::{Linkage, Method};
+use urs_protocol::{FeatureSpace, Linkage, Method};
 use urs_vision::{Layout, UnknownName};
 
 /// A value among `names`, listed in the help, parsed by its type's `FromStr`.
@@ -175,6 +175,19 @@ pub struct CameraArgs {
     /// before anything is published.
     #[arg(long, default_value_t = 1024)]
     pub max_buffer_mb: u64,
+    /// The feature space the session's features must be in, as workers announce it: the model
+    /// id with the worker's recipe (`efficientnet_lite2_300+flip+sqrt+l2`; a worker's log says
+    /// it at start, `inference worker ready ... model=`). Declared in the manifest: an answer in
+    /// another space is not taken, its worker gets no more frames of the session, and consensus
+    /// uses no vector of another space. Default: the space of the first answer taken.
+    #[arg(long, value_name = "MODEL_ID")]
+    pub feature_space: Option<String>,
+    /// With `--feature-space`: the sha256 of the model file too (hex, as `models/*.json` give it).
+    #[arg(long, value_name = "HEX", requires = "feature_space")]
+    pub feature_sha256: Option<String>,
+    /// With `--feature-space`: the dimension too.
+    #[arg(long, value_name = "N", requires = "feature_space")]
+    pub feature_dim: Option<u32>,
     /// Print the connected cameras of the drivers built in (GigE Vision, V4L2: cargo features
     /// `gige`, `v4l2`), one per line, and exit.
     #[arg(long)]
@@ -201,6 +214,16 @@ impl CameraArgs {
         urs_protocol::keys::validate_id("cell", &self.cell)?;
         if let Some(s) = &self.session {
             urs_protocol::keys::validate_id("session", s)?;
+        }
+        let feature_space = self.feature_space.map(|model_id| FeatureSpace {
+            model_id,
+            model_sha256: self.feature_sha256,
+            dim: self.feature_dim,
+        });
+        if let Some(space) = &feature_space {
+            space
+                .validate()
+                .map_err(|e| anyhow::anyhow!("--feature-space {space}: {e}"))?;
         }
         Ok(CameraConfig {
             plan: self.plan,
@@ -245,6 +268,7 @@ impl CameraArgs {
             },
             require: self.require,
             max_buffer_mb: self.max_buffer_mb,
+            feature_space,
         })
     }
 }
