@@ -55,8 +55,15 @@ step "verify the committed recordings (features within 1e-4, decisions and arm c
 step "the newcomer's demo: default features, no libaravis, an unprivileged user, a clean environment"
 # The binary with every driver links libaravis (so the check below can see a link).
 ldd "$urs" | grep -q libaravis || { echo "the full build of $urs does not link libaravis?" >&2; exit 1; }
-# Default features: only the three crates with driver features rebuild, not the workspace.
-cargo build --workspace --bins --locked
+# Default features: only the three crates with driver features rebuild, not the workspace
+# (cli/Cargo.toml gives the default build the features the drivers' libraries turn on in shared
+# crates); anything else that rebuilds is named, as it costs CI minutes.
+cargo build --workspace --bins --locked 2>&1 | tee "$target_dir/newcomer-build.log"
+rebuilt=$(sed -n 's/^ *Compiling \([^ ]*\) .*/\1/p' "$target_dir/newcomer-build.log" \
+  | grep -vxE 'urs|urs-camera|urs-camera-edge' || true)
+if [ -n "$rebuilt" ]; then
+  echo "warning: the default-features build rebuilt more than the driver crates:" $rebuilt >&2
+fi
 out=$(mktemp -d)
 chmod 755 "$out"
 cp "$urs" "$out/urs"
