@@ -125,6 +125,13 @@ pub async fn serve(
 ) -> Result<DispatchReport, EdgeError> {
     // A camera whose driver is not built in fails now, naming the feature, not mid-session.
     prepare::check_camera_driver(config)?;
+    if config.feature_space.is_none() {
+        // Said once per process, where a site reads its logs (docs/security.md).
+        warn!(
+            "no --feature-space declared: the first answer taken sets the session's feature \
+             space, so a worker certificate that answers first decides the session alone"
+        );
+    }
     let clock: SharedClock = SystemClock::shared();
     let session = urs_bus::open(bus).await?;
     let counters = Counters::default();

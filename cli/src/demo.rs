@@ -218,7 +218,7 @@ pub async fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
                 sample.display()
             )
         })?;
-    let prepared = urs_camera_edge::prepare_session(
+    let mut prepared = urs_camera_edge::prepare_session(
         &camera_args,
         &objects,
         &sample.display().to_string(),
@@ -254,6 +254,13 @@ pub async fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
         ));
         metadata.insert("model".to_string(), e.feature_space());
         metadata.insert("model_sha256".to_string(), spec.sha256.clone());
+        // The session's feature space, declared as a site does (`--feature-space`): the
+        // workers' model and recipe, that model file, its dimension.
+        prepared.manifest.feature_space = Some(urs_protocol::FeatureSpace {
+            model_id: e.feature_space(),
+            model_sha256: Some(spec.sha256.clone()),
+            dim: Some(spec.feature_dim as u32),
+        });
     }
 
     // 3. The cell.

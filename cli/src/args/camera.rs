@@ -296,6 +296,33 @@ mod tests {
     }
 
     #[test]
+    fn the_feature_space_flags_declare_it_and_are_checked() {
+        let c: CameraArgs = crate::args::parse_args(&[
+            "--feature-space",
+            "efficientnet_lite2_300+flip+sqrt+l2",
+            "--feature-dim",
+            "1280",
+        ])
+        .unwrap();
+        assert_eq!(
+            c.into_config().unwrap().feature_space,
+            Some(FeatureSpace {
+                model_id: "efficientnet_lite2_300+flip+sqrt+l2".into(),
+                model_sha256: None,
+                dim: Some(1280),
+            })
+        );
+        // A hash or a dimension alone declares nothing: refused.
+        assert!(crate::args::parse_args::<CameraArgs>(&["--feature-sha256", "ab"]).is_err());
+        let bad: CameraArgs = crate::args::parse_args(&["--feature-space", "a/b"]).unwrap();
+        let e = bad.into_config().unwrap_err().to_string();
+        assert!(e.contains("--feature-space a/b"), "{e}");
+        let zero: CameraArgs =
+            crate::args::parse_args(&["--feature-space", "m", "--feature-dim", "0"]).unwrap();
+        assert!(zero.into_config().is_err());
+    }
+
+    #[test]
     fn every_flag_reaches_the_config() {
         let args: CameraArgs = crate::args::parse_args(&[
             "--plan",
