@@ -238,6 +238,12 @@
 //!     - 100 000 per kind, the default 3 s lease, 1 run: `fl1` (20.5 s) and `fl2` (23.8 s)
 //!       executed; `fl3` failed: "frame 3/1 was dispatched 5 times without an answer" (worker-1
 //!       and the attacker's worker-2 both timing out, as in earlier sessions' runs).
+//!   - 2026-12-24 (session 16), after 2aab10c (a session's feature space is declared in its
+//!     manifest, or taken from the first answer camera-edge takes; a worker that answers in
+//!     another is taken out of the session, its frames sent to the others): the kind "features
+//!     for the running session's views" is back, and camera-edge declares `synthetic` (26
+//!     kinds). Default (1 000 per kind): passes, 26 000 messages in 1.0 s, `fl1` executed in
+//!     1.0 s, the test 2.8 s. No 100 000 run since.
 #![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
 
 use std::collections::{BTreeMap, HashSet, VecDeque};
