@@ -243,7 +243,15 @@
 //!     another is taken out of the session, its frames sent to the others): the kind "features
 //!     for the running session's views" is back, and camera-edge declares `synthetic` (26
 //!     kinds). Default (1 000 per kind): passes, 26 000 messages in 1.0 s, `fl1` executed in
-//!     1.0 s, the test 2.8 s. No 100 000 run since.
+//!     1.0 s, the test 2.8 s.
+//!   - 2026-12-25 (session 19), the same code with the demo declaring its space, 100 000 per kind
+//!     (2 600 000 messages), the default 3 s lease, 1 run, alone on the machine: `fl1` (18.5 s),
+//!     `fl2` (30.2 s) and `fl3` (16.0 s) executed, each with the attacker's worker-2 taken out
+//!     of the session for answering in another space (camera-edge's report: `wrong_space`,
+//!     every frame's answer from worker-1; in session 15 this left `fl1` undecidable); then
+//!     `fl4`'s camera-edge, a fresh process, exited with "no arm-bridge, consensus in cell atk
+//!     after 30000 ms" (the node tokens, as session 14's runs 3 and 5), 913 422 messages sent
+//!     by then, 117 s in all.
 #![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
 
 use std::collections::{BTreeMap, HashSet, VecDeque};
