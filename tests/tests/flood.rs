@@ -251,7 +251,12 @@
 //!     every frame's answer from worker-1; in session 15 this left `fl1` undecidable); then
 //!     `fl4`'s camera-edge, a fresh process, exited with "no arm-bridge, consensus in cell atk
 //!     after 30000 ms" (the node tokens, as session 14's runs 3 and 5), 913 422 messages sent
-//!     by then, 117 s in all.
+//!     by then, 117 s in all. Its log: `fl3` executed at 11:59:10.26, the new process cropped its
+//!     8 views at 11:59:19 (9 s, starved of CPU), then heard no node token until it gave up at
+//!     11:59:48, although its worker-token subscription, declared just before the wait's own
+//!     liveliness subscription, received the attacker's tokens at 11:59:37: the link was up, and
+//!     the node subscription's history (the router's reply to it) never came. Not tried: a
+//!     liveliness `get` beside the subscription, or one subscription for both token kinds.
 #![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
 
 use std::collections::{BTreeMap, HashSet, VecDeque};
