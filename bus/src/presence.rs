@@ -1,8 +1,9 @@
 //! Presence: liveliness tokens of the nodes, and waiting for the roles a cell needs.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::time::Duration;
 
+use tracing::{debug, info};
 use urs_protocol::Key;
 use zenoh::Session;
 
@@ -40,7 +41,15 @@ pub async fn announce(
         .map_err(BusError::zenoh("liveliness token", key))
 }
 
-/// Waits until every role in `roles` has at least one presence token in the cell.
+/// How long [`wait_for_roles`] leaves its subscription alone before it also asks for the tokens
+/// with a liveliness query, and how often it asks again (each query waits as long).
+const ROLES_QUERY_EVERY: Duration = Duration::from_secs(1);
+
+/// Waits until every role in `roles` has at least one presence token in the cell: by a liveliness
+/// subscription with history, and, while a role is still missing after [`ROLES_QUERY_EVERY`], by a
+/// liveliness query every [`ROLES_QUERY_EVERY`] beside it. A router behind on its links has been
+/// seen to deliver a fresh subscription's history late or never (issue 14's flood test) while
+/// the link was up; a query is a second, independent path to the same token table.
 pub async fn wait_for_roles(
     session: &Session,
     cell: &str,
@@ -67,27 +76,169 @@ pub async fn wait_for_roles(
             .cloned()
             .collect()
     };
+    if missing(&seen).is_empty() {
+        return Ok(());
+    }
+    // The queries run on a task of their own, so a slow one never holds up the subscription's
+    // channel; each sends the roles its replies named. Aborted when the wait ends.
+    let (tx, mut snapshots) = tokio::sync::mpsc::channel::<BTreeSet<String>>(1);
+    let _querier = AbortOnDrop(tokio::spawn(query_roles(session.clone(), key.clone(), tx)));
     let deadline = tokio::time::Instant::now() + timeout;
-    while !missing(&seen).is_empty() {
-        let sample = match tokio::time::timeout_at(deadline, sub.recv_async()).await {
-            Ok(Ok(s)) => s,
-            Ok(Err(e)) => return Err(zerr(e)),
-            Err(_) => {
+    loop {
+        tokio::select! {
+            received = sub.recv_async() => {
+                let sample = received.map_err(zerr)?;
+                if let Ok(Key::Node { role, .. }) = Key::parse(sample.key_expr().as_str()) {
+                    let n = seen.entry(role).or_default();
+                    match sample.kind() {
+                        zenoh::sample::SampleKind::Put => *n += 1,
+                        zenoh::sample::SampleKind::Delete => *n = n.saturating_sub(1),
+                    }
+                }
+                if missing(&seen).is_empty() {
+                    return Ok(());
+                }
+            }
+            Some(present) = snapshots.recv() => {
+                if roles.iter().all(|r| present.contains(r)) {
+                    info!(
+                        key = %key,
+                        "every role found by a liveliness query before the subscription saw it"
+                    );
+                    return Ok(());
+                }
+            }
+            () = tokio::time::sleep_until(deadline) => {
                 return Err(BusError::NodesMissing {
                     key: key.clone(),
                     cell: cell.to_string(),
                     missing: missing(&seen),
                     waited_ms: timeout.as_millis(),
-                })
-            }
-        };
-        if let Ok(Key::Node { role, .. }) = Key::parse(sample.key_expr().as_str()) {
-            let n = seen.entry(role).or_default();
-            match sample.kind() {
-                zenoh::sample::SampleKind::Put => *n += 1,
-                zenoh::sample::SampleKind::Delete => *n = n.saturating_sub(1),
+                });
             }
         }
     }
-    Ok(())
+}
+
+/// Asks for the node tokens on `key` every [`ROLES_QUERY_EVERY`], the first time after one
+/// period, and sends the roles each query's replies named; ends when the receiver is gone.
+async fn query_roles(
+    session: Session,
+    key: String,
+    tx: tokio::sync::mpsc::Sender<BTreeSet<String>>,
+) {
+    loop {
+        tokio::time::sleep(ROLES_QUERY_EVERY).await;
+        let replies = match session
+            .liveliness()
+            .get(&key)
+            .timeout(ROLES_QUERY_EVERY)
+            .await
+        {
+            Ok(replies) => replies,
+            Err(e) => {
+                debug!(key = %key, error = %e, "liveliness query failed");
+                continue;
+            }
+        };
+        let mut present = BTreeSet::new();
+        while let Ok(reply) = replies.recv_async().await {
+            if let Ok(sample) = reply.result() {
+                if let Ok(Key::Node { role, .. }) = Key::parse(sample.key_expr().as_str()) {
+                    present.insert(role);
+                }
+            }
+        }
+        if tx.send(present).await.is_err() {
+            return;
+        }
+    }
+}
+
+/// A task aborted when this is dropped.
+struct AbortOnDrop(tokio::task::JoinHandle<()>);
+
+impl Drop for AbortOnDrop {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    async fn pair() -> (Session, Session) {
+        let port = crate::free_loopback_port().unwrap();
+        let hub = crate::open(&crate::BusConfig::loopback_hub(port))
+            .await
+            .unwrap();
+        let peer = crate::open(&crate::BusConfig::loopback_peer(port))
+            .await
+            .unwrap();
+        (hub, peer)
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn the_query_path_names_the_roles_whose_tokens_are_up() {
+        let (hub, peer) = pair().await;
+        let _consensus = announce(&peer, "pc", roles::CONSENSUS, "c0").await.unwrap();
+        let _other_cell = announce(&peer, "pc2", roles::ARM_BRIDGE, "a0")
+            .await
+            .unwrap();
+        let (tx, mut rx) = tokio::sync::mpsc::channel(1);
+        let _task = AbortOnDrop(tokio::spawn(query_roles(
+            hub.clone(),
+            urs_protocol::keys::select::nodes("pc"),
+            tx,
+        )));
+        // The first query goes out after one period; its token may take a few to be routed.
+        let mut last = BTreeSet::new();
+        for _ in 0..5 {
+            last = tokio::time::timeout(Duration::from_secs(5), rx.recv())
+                .await
+                .unwrap()
+                .unwrap();
+            if !last.is_empty() {
+                break;
+            }
+        }
+        assert_eq!(last, BTreeSet::from([roles::CONSENSUS.to_string()]));
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn the_wait_ends_when_every_role_is_up_and_names_the_missing_one_otherwise() {
+        let (hub, peer) = pair().await;
+        let _consensus = announce(&peer, "pw", roles::CONSENSUS, "c0").await.unwrap();
+        let both = [roles::CONSENSUS.to_string(), roles::ARM_BRIDGE.to_string()];
+        let waiting = tokio::spawn({
+            let hub = hub.clone();
+            let both = both.clone();
+            async move { wait_for_roles(&hub, "pw", &both, Duration::from_secs(20)).await }
+        });
+        tokio::time::sleep(Duration::from_millis(1500)).await;
+        assert!(!waiting.is_finished(), "the arm-bridge is not up yet");
+        let _arm = announce(&peer, "pw", roles::ARM_BRIDGE, "a0")
+            .await
+            .unwrap();
+        tokio::time::timeout(Duration::from_secs(10), waiting)
+            .await
+            .unwrap()
+            .unwrap()
+            .unwrap();
+
+        let err = wait_for_roles(
+            &hub,
+            "pw",
+            &["recorder".to_string()],
+            Duration::from_millis(2500),
+        )
+        .await
+        .unwrap_err();
+        assert!(
+            matches!(&err, BusError::NodesMissing { missing, .. } if missing == &["recorder".to_string()]),
+            "{err}"
+        );
+    }
 }

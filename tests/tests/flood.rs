@@ -257,6 +257,13 @@
 //!     liveliness subscription, received the attacker's tokens at 11:59:37: the link was up, and
 //!     the node subscription's history (the router's reply to it) never came. Not tried: a
 //!     liveliness `get` beside the subscription, or one subscription for both token kinds.
+//!   - Then `urs_bus::wait_for_roles` also asks with a liveliness query every second while a
+//!     role is missing (logged at info when the query finds them first); one run, the same
+//!     settings: `fl1` (11.9 s), `fl2` (36.8 s), `fl3` (22.7 s) and `fl4`-`fl11` (0.2 s each)
+//!     executed, every camera-edge heard the nodes by its subscription (the query path not
+//!     taken, so this run neither shows nor refutes the change); the attacker's sends stalled at
+//!     985 098 of 2 600 000 from `fl3` on; `fl12` failed: worker-1 answered none of its frames
+//!     and its token went 3.8 s after the manifest, "no inference worker alive for 30000 ms".
 #![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
 
 use std::collections::{BTreeMap, HashSet, VecDeque};
