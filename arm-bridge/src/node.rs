@@ -6,7 +6,7 @@ use std::time::Duration;
 use tokio::sync::watch;
 use tracing::{info, warn};
 use urs_bus::zenoh::Session;
-use urs_bus::{BusError, Counters, SharedClock, Shutdown};
+use urs_bus::{AbortOnDrop, BusError, Counters, SharedClock, Shutdown};
 use urs_protocol::keys::select;
 use urs_protocol::{
     decode_keyed, ArmState, ArmStatus, Decision, ErrorCode, InboundError, Key, SessionManifest,
@@ -771,14 +771,5 @@ pub(crate) fn decode(
             warn!("malformed: {e}");
             None
         }
-    }
-}
-
-/// Aborts a helper task when the bridge returns, however it returns.
-pub(crate) struct AbortOnDrop(tokio::task::JoinHandle<()>);
-
-impl Drop for AbortOnDrop {
-    fn drop(&mut self) {
-        self.0.abort();
     }
 }

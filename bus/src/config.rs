@@ -180,6 +180,16 @@ pub fn free_loopback_port() -> std::io::Result<u16> {
     Ok(listener.local_addr()?.port())
 }
 
+/// A hub and a peer connected to it on a free loopback port, for this crate's tests.
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+pub(crate) async fn loopback_pair() -> (zenoh::Session, zenoh::Session) {
+    let port = free_loopback_port().unwrap();
+    let hub = open(&BusConfig::loopback_hub(port)).await.unwrap();
+    let peer = open(&BusConfig::loopback_peer(port)).await.unwrap();
+    (hub, peer)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -11,6 +11,7 @@ pub mod presence;
 pub mod publish;
 pub mod query;
 pub mod signal;
+pub mod task;
 
 pub use announce_config::{announce_config, node_config, ConfigAnnouncement};
 pub use config::{free_loopback_port, open, BusConfig, Mode, DEFAULT_LEASE_MS};
@@ -25,5 +26,6 @@ pub use signal::{
     close_within, ctrl_c_or_term, shutdown_pair, stop_on_signal, Shutdown, ShutdownTrigger,
     CLOSE_WITHIN,
 };
+pub use task::AbortOnDrop;
 pub use urs_core::{Clock, Counters, ManualClock, SharedClock, SystemClock};
 pub use zenoh;

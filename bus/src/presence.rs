@@ -7,7 +7,7 @@ use tracing::{debug, info};
 use urs_protocol::Key;
 use zenoh::Session;
 
-use crate::BusError;
+use crate::{AbortOnDrop, BusError};
 
 /// Node roles, as they appear in presence tokens.
 pub mod roles {
@@ -88,7 +88,7 @@ pub async fn wait_for_roles(
         tokio::select! {
             received = sub.recv_async() => {
                 let sample = received.map_err(zerr)?;
-                if let Ok(Key::Node { role, .. }) = Key::parse(sample.key_expr().as_str()) {
+                if let Some(role) = role_of(&sample) {
                     let n = seen.entry(role).or_default();
                     match sample.kind() {
                         zenoh::sample::SampleKind::Put => *n += 1,
@@ -120,6 +120,14 @@ pub async fn wait_for_roles(
     }
 }
 
+/// The role of a node token's sample, `None` for any other key.
+fn role_of(sample: &zenoh::sample::Sample) -> Option<String> {
+    match Key::parse(sample.key_expr().as_str()) {
+        Ok(Key::Node { role, .. }) => Some(role),
+        _ => None,
+    }
+}
+
 /// Asks for the node tokens on `key` every [`ROLES_QUERY_EVERY`], the first time after one
 /// period, and sends the roles each query's replies named; ends when the receiver is gone.
 async fn query_roles(
@@ -143,10 +151,8 @@ async fn query_roles(
         };
         let mut present = BTreeSet::new();
         while let Ok(reply) = replies.recv_async().await {
-            if let Ok(sample) = reply.result() {
-                if let Ok(Key::Node { role, .. }) = Key::parse(sample.key_expr().as_str()) {
-                    present.insert(role);
-                }
+            if let Some(role) = reply.result().ok().and_then(role_of) {
+                present.insert(role);
             }
         }
         if tx.send(present).await.is_err() {
@@ -155,34 +161,14 @@ async fn query_roles(
     }
 }
 
-/// A task aborted when this is dropped.
-struct AbortOnDrop(tokio::task::JoinHandle<()>);
-
-impl Drop for AbortOnDrop {
-    fn drop(&mut self) {
-        self.0.abort();
-    }
-}
-
 #[cfg(test)]
 mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
 
-    async fn pair() -> (Session, Session) {
-        let port = crate::free_loopback_port().unwrap();
-        let hub = crate::open(&crate::BusConfig::loopback_hub(port))
-            .await
-            .unwrap();
-        let peer = crate::open(&crate::BusConfig::loopback_peer(port))
-            .await
-            .unwrap();
-        (hub, peer)
-    }
-
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn the_query_path_names_the_roles_whose_tokens_are_up() {
-        let (hub, peer) = pair().await;
+        let (hub, peer) = crate::config::loopback_pair().await;
         let _consensus = announce(&peer, "pc", roles::CONSENSUS, "c0").await.unwrap();
         let _other_cell = announce(&peer, "pc2", roles::ARM_BRIDGE, "a0")
             .await
@@ -209,7 +195,7 @@ mod tests {
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn the_wait_ends_when_every_role_is_up_and_names_the_missing_one_otherwise() {
-        let (hub, peer) = pair().await;
+        let (hub, peer) = crate::config::loopback_pair().await;
         let _consensus = announce(&peer, "pw", roles::CONSENSUS, "c0").await.unwrap();
         let both = [roles::CONSENSUS.to_string(), roles::ARM_BRIDGE.to_string()];
         let waiting = tokio::spawn({

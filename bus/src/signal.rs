@@ -116,13 +116,7 @@ mod tests {
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn a_session_with_a_peer_closes_within_the_bound() {
-        let port = crate::free_loopback_port().unwrap();
-        let a = crate::open(&crate::BusConfig::loopback_hub(port))
-            .await
-            .unwrap();
-        let b = crate::open(&crate::BusConfig::loopback_peer(port))
-            .await
-            .unwrap();
+        let (a, b) = crate::config::loopback_pair().await;
         let started = std::time::Instant::now();
         assert!(close_within(a, CLOSE_WITHIN).await.unwrap());
         assert!(started.elapsed() < std::time::Duration::from_secs(1));
