@@ -1,7 +1,10 @@
 //! Presence: liveliness tokens of the nodes, and waiting for the roles a cell needs.
 
 use std::collections::{BTreeMap, BTreeSet};
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
+
+use tokio::sync::Notify;
 
 use tracing::{debug, info};
 use urs_protocol::Key;
@@ -41,60 +44,81 @@ pub async fn announce(
         .map_err(BusError::zenoh("liveliness token", key))
 }
 
-/// How long [`wait_for_roles`] leaves its subscription alone before it also asks for the tokens
-/// with a liveliness query, and how often it asks again (each query waits as long).
+/// How long [`wait_for_roles`] leaves its subscriptions alone before it also asks for the tokens
+/// with liveliness queries, and how often it asks again (each query waits as long).
 const ROLES_QUERY_EVERY: Duration = Duration::from_secs(1);
 
-/// Waits until every role in `roles` has at least one presence token in the cell: by a liveliness
-/// subscription with history, and, while a role is still missing after [`ROLES_QUERY_EVERY`], by a
-/// liveliness query every [`ROLES_QUERY_EVERY`] beside it. A router behind on its links has been
-/// seen to deliver a fresh subscription's history late or never (issue 14's flood test) while
-/// the link was up; a query is a second, independent path to the same token table.
+/// Waits until every role in `roles` has at least one presence token in the cell: by one
+/// liveliness subscription with history per role (`urs/<cell>/node/<role>/*`), and, while a role
+/// is still missing after [`ROLES_QUERY_EVERY`], by a liveliness query per missing role every
+/// [`ROLES_QUERY_EVERY`] beside them. A router behind on its links has been seen to deliver a
+/// fresh subscription's history late or never (issue 14's flood test) while the link was up; a
+/// query is a second, independent path to the same token table. Watching each role's own keys,
+/// not every node's, keeps the tokens of roles not waited for (an observer's, any number of
+/// them) out of the history the wait must read.
 pub async fn wait_for_roles(
     session: &Session,
     cell: &str,
     roles: &[String],
     timeout: Duration,
 ) -> Result<(), BusError> {
-    let key = urs_protocol::keys::select::nodes(cell);
-    let zerr = |source: zenoh::Error| BusError::Zenoh {
-        op: "liveliness subscribe",
-        key: key.clone(),
-        source,
-    };
-    let sub = session
-        .liveliness()
-        .declare_subscriber(&key)
-        .history(true)
-        .await
-        .map_err(zerr)?;
-    let mut seen: BTreeMap<String, usize> = BTreeMap::new();
-    let missing = |seen: &BTreeMap<String, usize>| -> Vec<String> {
+    let all = urs_protocol::keys::select::nodes(cell);
+    // Tokens up per role, as the subscriptions' callbacks count them.
+    let seen: Arc<Mutex<BTreeMap<String, usize>>> = Arc::default();
+    let changed = Arc::new(Notify::new());
+    let missing = |seen: &Mutex<BTreeMap<String, usize>>| -> Vec<String> {
+        let seen = seen.lock().map(|s| s.clone()).unwrap_or_default();
         roles
             .iter()
             .filter(|r| seen.get(*r).copied().unwrap_or(0) == 0)
             .cloned()
             .collect()
     };
-    if missing(&seen).is_empty() {
-        return Ok(());
-    }
-    // The queries run on a task of their own, so a slow one never holds up the subscription's
-    // channel; each sends the roles its replies named. Aborted when the wait ends.
-    let (tx, mut snapshots) = tokio::sync::mpsc::channel::<BTreeSet<String>>(1);
-    let _querier = AbortOnDrop(tokio::spawn(query_roles(session.clone(), key.clone(), tx)));
-    let deadline = tokio::time::Instant::now() + timeout;
-    loop {
-        tokio::select! {
-            received = sub.recv_async() => {
-                let sample = received.map_err(zerr)?;
-                if let Some(role) = role_of(&sample) {
-                    let n = seen.entry(role).or_default();
+    let mut subs = Vec::with_capacity(roles.len());
+    for role in roles {
+        let key = urs_protocol::keys::select::nodes_of(cell, role);
+        let (seen, changed, role) = (seen.clone(), changed.clone(), role.clone());
+        let sub = session
+            .liveliness()
+            .declare_subscriber(&key)
+            .history(true)
+            .callback(move |sample| {
+                if role_of(&sample).as_deref() != Some(role.as_str()) {
+                    return;
+                }
+                if let Ok(mut seen) = seen.lock() {
+                    let n = seen.entry(role.clone()).or_default();
                     match sample.kind() {
                         zenoh::sample::SampleKind::Put => *n += 1,
                         zenoh::sample::SampleKind::Delete => *n = n.saturating_sub(1),
                     }
                 }
+                changed.notify_one();
+            })
+            .await
+            .map_err(|source| BusError::Zenoh {
+                op: "liveliness subscribe",
+                key,
+                source,
+            })?;
+        subs.push(sub);
+    }
+    if missing(&seen).is_empty() {
+        return Ok(());
+    }
+    // The queries run on a task of their own, so a slow one never holds up the subscriptions;
+    // each round sends the roles its replies named. Aborted when the wait ends.
+    let (tx, mut snapshots) = tokio::sync::mpsc::channel::<BTreeSet<String>>(1);
+    let _querier = AbortOnDrop(tokio::spawn(query_roles(
+        session.clone(),
+        cell.to_string(),
+        roles.to_vec(),
+        tx,
+    )));
+    let deadline = tokio::time::Instant::now() + timeout;
+    loop {
+        tokio::select! {
+            () = changed.notified() => {
                 if missing(&seen).is_empty() {
                     return Ok(());
                 }
@@ -102,7 +126,7 @@ pub async fn wait_for_roles(
             Some(present) = snapshots.recv() => {
                 if roles.iter().all(|r| present.contains(r)) {
                     info!(
-                        key = %key,
+                        key = %all,
                         "every role found by a liveliness query before the subscription saw it"
                     );
                     return Ok(());
@@ -110,7 +134,7 @@ pub async fn wait_for_roles(
             }
             () = tokio::time::sleep_until(deadline) => {
                 return Err(BusError::NodesMissing {
-                    key: key.clone(),
+                    key: all,
                     cell: cell.to_string(),
                     missing: missing(&seen),
                     waited_ms: timeout.as_millis(),
@@ -128,31 +152,35 @@ fn role_of(sample: &zenoh::sample::Sample) -> Option<String> {
     }
 }
 
-/// Asks for the node tokens on `key` every [`ROLES_QUERY_EVERY`], the first time after one
-/// period, and sends the roles each query's replies named; ends when the receiver is gone.
+/// Asks for each role's node tokens every [`ROLES_QUERY_EVERY`], the first time after one
+/// period, and sends the roles each round's replies named; ends when the receiver is gone.
 async fn query_roles(
     session: Session,
-    key: String,
+    cell: String,
+    roles: Vec<String>,
     tx: tokio::sync::mpsc::Sender<BTreeSet<String>>,
 ) {
     loop {
         tokio::time::sleep(ROLES_QUERY_EVERY).await;
-        let replies = match session
-            .liveliness()
-            .get(&key)
-            .timeout(ROLES_QUERY_EVERY)
-            .await
-        {
-            Ok(replies) => replies,
-            Err(e) => {
-                debug!(key = %key, error = %e, "liveliness query failed");
-                continue;
-            }
-        };
         let mut present = BTreeSet::new();
-        while let Ok(reply) = replies.recv_async().await {
-            if let Some(role) = reply.result().ok().and_then(role_of) {
-                present.insert(role);
+        for role in &roles {
+            let key = urs_protocol::keys::select::nodes_of(&cell, role);
+            let replies = match session
+                .liveliness()
+                .get(&key)
+                .timeout(ROLES_QUERY_EVERY)
+                .await
+            {
+                Ok(replies) => replies,
+                Err(e) => {
+                    debug!(key = %key, error = %e, "liveliness query failed");
+                    continue;
+                }
+            };
+            while let Ok(reply) = replies.recv_async().await {
+                if let Some(r) = reply.result().ok().and_then(role_of) {
+                    present.insert(r);
+                }
             }
         }
         if tx.send(present).await.is_err() {
@@ -176,7 +204,8 @@ mod tests {
         let (tx, mut rx) = tokio::sync::mpsc::channel(1);
         let _task = AbortOnDrop(tokio::spawn(query_roles(
             hub.clone(),
-            urs_protocol::keys::select::nodes("pc"),
+            "pc".to_string(),
+            vec![roles::CONSENSUS.to_string(), roles::ARM_BRIDGE.to_string()],
             tx,
         )));
         // The first query goes out after one period; its token may take a few to be routed.

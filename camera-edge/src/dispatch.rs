@@ -48,7 +48,7 @@ pub struct DispatchLimits {
 }
 
 /// The largest capacity a worker's liveliness token may announce; more is clamped to it.
-pub const MAX_WORKER_CAPACITY: u32 = 64;
+pub const MAX_WORKER_CAPACITY: u32 = urs_protocol::limits::MAX_WORKER_CAPACITY;
 
 /// Frames in flight to a worker that has not answered any yet.
 pub const PROBATION_FRAMES: u32 = 4;

@@ -14,6 +14,11 @@ use urs_decide::{SessionLimits, TableConfig};
 pub struct ConsensusConfig {
     /// Cell id (default `cell0`).
     pub cell: String,
+    /// The node's id (default `consensus`): its presence token `urs/<cell>/node/consensus/<id>`
+    /// and its configuration's key. Under TLS it is the id of its certificate
+    /// (`<cell>.consensus.<id>`): the router's ACL lets a consensus certificate declare presence
+    /// under its own id only, one key, so it cannot fill a new node's token history.
+    pub id: String,
     /// A session whose features are not all in this long after its manifest fails, milliseconds
     /// (default 120 000).
     pub session_timeout_ms: u64,
@@ -74,6 +79,7 @@ impl Default for ConsensusConfig {
         let limits = SessionLimits::default();
         Self {
             cell: "cell0".into(),
+            id: "consensus".into(),
             session_timeout_ms: 120_000,
             orphan_timeout_ms: 30_000,
             max_sessions: 256,

@@ -106,7 +106,7 @@ pub async fn run_with_clock(
     mut shutdown: Shutdown,
 ) -> Result<(), ConsensusError> {
     let cell = config.cell.clone();
-    let id = format!("consensus-{}", std::process::id());
+    let id = config.id.clone();
     let (mut record, restored) = match &config.state_dir {
         Some(dir) => {
             let (record, restored) = DecidedRecord::open(dir)?;

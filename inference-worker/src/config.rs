@@ -25,7 +25,8 @@ pub struct WorkerConfig {
     pub ort_lib: Option<PathBuf>,
     /// Largest batch run through the network at once (default 4).
     pub batch: usize,
-    /// Frames this worker accepts in flight, announced to camera-edge (default 8).
+    /// Frames this worker accepts in flight, announced to camera-edge (default 8; 1 to
+    /// [`urs_protocol::limits::MAX_WORKER_CAPACITY`], a value outside clamped).
     pub capacity: u32,
     /// The ONNX model, or a synthetic backend for benchmarking dispatch (default onnx).
     pub backend: BackendKind,

@@ -222,10 +222,21 @@ pub async fn run(
         std::time::Duration::from_millis(config.refetch_timeout_ms.max(100)),
         counters.clone(),
     ));
+    let capacity = config
+        .capacity
+        .clamp(1, urs_protocol::limits::MAX_WORKER_CAPACITY);
+    if capacity != config.capacity {
+        warn!(
+            asked = config.capacity,
+            announced = capacity,
+            "capacity out of 1..={}: announcing {capacity}",
+            urs_protocol::limits::MAX_WORKER_CAPACITY
+        );
+    }
     let token_key = Key::Worker {
         cell: config.cell.clone(),
         worker: worker.clone(),
-        capacity: config.capacity,
+        capacity,
     }
     .to_string();
     // The token is declared after the subscriber so no frame can be sent before we listen.

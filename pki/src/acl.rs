@@ -8,9 +8,18 @@
 //! - a worker subscribes to, re-fetches and receives only the frames addressed to it
 //!   (`.../frame/<worker>/...`), publishes features and rejections only under its own name
 //!   (`.../features/<worker>/...`, `.../rejected/<worker>/...`), and declares only its own token
-//!   (`urs/<c>/worker/<worker>/*`);
+//!   (`urs/<c>/worker/<worker>/<capacity>`, 1 to 64: one key each, not `*`);
 //! - an arm-bridge commands, reports and serves only its own arm (`urs/<c>/arm/<arm>/...`) and
-//!   follows only its own emergency stop.
+//!   follows only its own emergency stop;
+//! - consensus, an arm-bridge and a recorder declare presence under their own id only
+//!   (`urs/<c>/node/<role>/<id>`, one key).
+//!
+//! Token keys are bounded so because Zenoh sends a node that subscribes to tokens with history
+//! (as camera-edge waits for the nodes and the workers) one declaration per key that holds a
+//! token: one consensus certificate that declared 20 000 keys of `node/consensus/*` made a fresh
+//! client's `node/*/*` query take 10 s and still miss a quarter of them, and its wait for the
+//! nodes run out twice at 60 s (measured 2026-12-25, `tests/tests/token_flood.rs`). Observers
+//! still declare any `node/observer/*` (a session's observer is named after the session).
 //!
 //! What the keys do not carry, the ACL cannot bind: a worker may publish features under its own
 //! name for views it was never sent (camera-edge's acceptances, `.../accepted/<o>/<v>`, which
@@ -230,7 +239,7 @@ const WORKER: &[Template] = &[
         "presence",
         IN,
         &["liveliness_token"],
-        &["urs/{c}/worker/{id}/*"],
+        &["urs/{c}/worker/{id}/{capacity}"],
     ),
     t(
         "config",
@@ -271,7 +280,7 @@ const CONSENSUS: &[Template] = &[
         "presence",
         IN,
         &["liveliness_token"],
-        &["urs/{c}/node/consensus/*"],
+        &["urs/{c}/node/consensus/{id}"],
     ),
     t("config", IN, CONFIG_SERVE, &["urs/{c}/config/consensus/*"]),
     t(
@@ -396,7 +405,7 @@ const RECORDER: &[Template] = &[
         "presence",
         IN,
         &["liveliness_token"],
-        &["urs/{c}/node/recorder/*"],
+        &["urs/{c}/node/recorder/{id}"],
     ),
     t("config", IN, CONFIG_SERVE, &["urs/{c}/config/recorder/*"]),
     t(
@@ -459,15 +468,26 @@ fn templates(role: Role) -> &'static [Template] {
     }
 }
 
+/// A template's keys for `cell` and `id`; a key with `{capacity}` stands for one key per
+/// capacity a worker may announce (1 to [`urs_protocol::limits::MAX_WORKER_CAPACITY`]): the
+/// certificate can then declare that many token keys and no more, where `*` would let it declare
+/// any number, each one more entry in every new node's token history.
 fn fill(template: &Template, cell: &str, id: Option<&str>) -> Vec<String> {
     template
         .keys
         .iter()
-        .map(|k| {
+        .flat_map(|k| {
             let k = k.replace("{c}", cell);
-            match id {
+            let k = match id {
                 Some(id) => k.replace("{id}", id),
                 None => k,
+            };
+            if k.contains("{capacity}") {
+                (1..=urs_protocol::limits::MAX_WORKER_CAPACITY)
+                    .map(|n| k.replace("{capacity}", &n.to_string()))
+                    .collect()
+            } else {
+                vec![k]
             }
         })
         .collect()
@@ -762,6 +782,51 @@ mod tests {
     }
 
     #[test]
+    fn a_certificate_declares_tokens_on_a_bounded_set_of_keys() {
+        let site = Site::parse(
+            r#"{ router: { id: "r", hosts: ["10.0.0.1"] }, cells: [
+                { id: "a", cameras: ["cam"], workers: ["w1"], consensus: ["main"], arms: ["arm0"],
+                  recorders: ["rec0"], operators: ["op"], observers: ["watch"] } ] }"#,
+            false,
+            "t",
+        )
+        .unwrap();
+        let acl = access_control(&site).unwrap();
+        let tokens: Vec<&Rule> = acl
+            .rules
+            .iter()
+            .filter(|r| r.flows == ["ingress"] && r.messages.contains(&"liveliness_token"))
+            .collect();
+        let ids: Vec<&str> = tokens.iter().map(|r| r.id.as_str()).collect();
+        assert_eq!(
+            ids,
+            [
+                "a.worker.w1.presence",
+                "a.consensus.main.presence",
+                "a.arm.arm0.presence",
+                "a.recorder.rec0.presence",
+                "a.observer.presence"
+            ]
+        );
+        for r in &tokens {
+            let wild = r.key_exprs.iter().any(|k| k.contains('*'));
+            assert_eq!(
+                wild,
+                r.id.contains(".observer."),
+                "{}: {:?}",
+                r.id,
+                r.key_exprs
+            );
+        }
+        let rule = |id: &str| acl.rules.iter().find(|r| r.id == id).unwrap();
+        assert_eq!(
+            rule("a.consensus.main.presence").key_exprs,
+            ["urs/a/node/consensus/main"]
+        );
+        assert_eq!(rule("a.worker.w1.presence").key_exprs.len(), 64);
+    }
+
+    #[test]
     fn every_rule_names_its_cell_and_workers_their_own_frames() {
         let acl = access_control(&site()).unwrap();
         for r in &acl.rules {
@@ -775,10 +840,8 @@ mod tests {
             rule("a.worker.w2.frames").key_exprs,
             ["urs/a/session/*/frame/w2/*/*"]
         );
-        assert_eq!(
-            rule("b.worker.w1.presence").key_exprs,
-            ["urs/b/worker/w1/*"]
-        );
+        let capacities: Vec<String> = (1..=64).map(|n| format!("urs/b/worker/w1/{n}")).collect();
+        assert_eq!(rule("b.worker.w1.presence").key_exprs, capacities);
         assert_eq!(
             rule("a.operator.bins-emptied").key_exprs,
             ["urs/a/bins/empty/**"]

@@ -478,6 +478,10 @@ pub mod select {
     pub fn nodes(cell: &str) -> String {
         format!("{ROOT}/{cell}/node/*/*")
     }
+    /// Liveliness tokens of the nodes of one role of a cell.
+    pub fn nodes_of(cell: &str, role: &str) -> String {
+        format!("{ROOT}/{cell}/node/{role}/*")
+    }
     /// Configurations the nodes of a cell publish when they start.
     pub fn configs(cell: &str) -> String {
         format!("{ROOT}/{cell}/config/*/*")

@@ -15,6 +15,10 @@ pub const MAX_OBJECTS: usize = 4096;
 pub const MAX_VIEWS: u32 = 64;
 /// Bins of one cell.
 pub const MAX_BINS: u32 = 256;
+/// Frames in flight a worker may announce in its liveliness token (`worker/<id>/<capacity>`,
+/// 1 to this): camera-edge clamps a larger one, a worker announces at most this, and the router's
+/// generated ACL allows exactly these keys, so one worker certificate has at most this many.
+pub const MAX_WORKER_CAPACITY: u32 = 64;
 /// MVEC partitions a manifest may ask for.
 pub const MAX_PARTITIONS: u32 = 100_000;
 /// Longest identifier (session, cell, worker, model, object class).

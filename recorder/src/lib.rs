@@ -79,6 +79,10 @@ pub enum RecorderError {
 pub struct RecorderConfig {
     /// Cell the recorder announces itself in (default `cell0`).
     pub cell: String,
+    /// The recorder's id (default `recorder`): its presence token `urs/<cell>/node/recorder/<id>`
+    /// and its configuration's key. Under TLS it is the id of its certificate
+    /// (`<cell>.recorder.<id>`), the only one the router's ACL lets it announce.
+    pub id: String,
     /// Key expression to record (default `urs/**`).
     pub keys: String,
     /// Output file (default `urs.mcap`; refused if it exists, unless `overwrite`). Unused when
@@ -117,6 +121,7 @@ impl Default for RecorderConfig {
     fn default() -> Self {
         Self {
             cell: "cell0".into(),
+            id: "recorder".into(),
             keys: "urs/**".into(),
             output: PathBuf::from("urs.mcap"),
             output_dir: None,
@@ -288,7 +293,7 @@ pub async fn run(
         .declare_subscriber(&config.keys)
         .await
         .map_err(BusError::zenoh("subscribe", config.keys.clone()))?;
-    let id = format!("recorder-{}", std::process::id());
+    let id = config.id.clone();
     // Recording matters more than announcing: a configuration the bus refuses (after the
     // publish retries, counted) is logged and the recorder records on.
     let _config = match urs_bus::announce_config(

@@ -64,6 +64,7 @@ pub fn model_options() -> Option<ModelOptions> {
 }
 
 pub mod attack_cell;
+pub mod cpu_split;
 pub mod messages;
 pub mod netns;
 pub mod process_cell;

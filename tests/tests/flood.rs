@@ -29,8 +29,8 @@
 //! | viewpoint queries | cam0 | query `arm/arm0/view`, `arm/arm9/view` | forwarded |
 //! | config keys | worker-2 | `config/inference-worker/worker-2` | forwarded |
 //! | bins | op0 | `bins/empty/<n>` | forwarded |
-//! | worker tokens | worker-2 | liveliness `worker/worker-2/<capacity>`, declared and dropped (20 000 keys at most: [`TOKEN_KEYS`]) | forwarded |
-//! | node tokens | consensus | liveliness `node/consensus/ghost<n>`, declared and dropped (the same) | forwarded |
+//! | worker tokens | worker-2 | liveliness `worker/worker-2/<capacity>`, declared and dropped (20 000 keys at most: [`TOKEN_KEYS`]) | capacities 1 to 64 forwarded, others (0, 4 000 000 000, random) **refused** |
+//! | node tokens | consensus | liveliness `node/consensus/consensus` and `node/consensus/ghost<n>`, declared and dropped (the same) | its own key forwarded, the others **refused** |
 //! | frames of another worker | worker-2 | `session/deny<n>/frame/worker-1/0/0` | **refused** |
 //! | re-fetches of another worker | worker-2 | query `session/<s>/frame/worker-1/<o>/<v>` | **refused** (no reply) |
 //! | another worker's token | worker-2 | liveliness `worker/worker-1/<10^6+n>` (the same) | **refused** |
@@ -264,6 +264,28 @@
 //!     taken, so this run neither shows nor refutes the change); the attacker's sends stalled at
 //!     985 098 of 2 600 000 from `fl3` on; `fl12` failed: worker-1 answered none of its frames
 //!     and its token went 3.8 s after the manifest, "no inference worker alive for 30000 ms".
+//!   - 2026-12-25 (session 20), the same code, 100 000 per kind, 3 s lease, alone on the machine:
+//!     1. `fl1`-`fl8` executed (6.8-30.4 s each, 2 451 371 messages sent by then), then `fl9`
+//!        failed: worker-1 (its token up, its link not among those the router logged lost)
+//!        answered none of its frames for 53 s and logged nothing after `fl7`; consensus had
+//!        `fl9`'s manifest and no feature. Not diagnosed. UDP receive-buffer drops over the whole
+//!        run (`RcvbufErrors`, `/proc/net/snmp`): 93, 29 of them at the router's socket: the
+//!        router's one UDP socket does not overflow; its CPU is what the flood takes.
+//!     2. With the cell and the attacker on separate CPUs (`URS_FLOOD_SPLIT_CPUS=1`: cpuset
+//!        groups, the router and the nodes on CPU 0, this process on CPU 1, as separate hosts
+//!        would have it): `fl1`-`fl7` executed in 6.4-14.4 s each (2 149 456 messages sent by
+//!        then, 60 s: twice the rate of run 1; the router used 41.5 s of CPU 0 in that time),
+//!        then `fl8`'s fresh camera-edge did not hear the node tokens in 30 s, its liveliness
+//!        queries ending on "Didn't receive DeclareFinal ... Timeout(10s)". The cause, found
+//!        with no flood at all: the consensus certificate's node tokens. The ACL allowed it
+//!        `node/consensus/*`, and Zenoh answers a new subscriber (or query) with one declaration
+//!        per key holding a token; after 20 000 keys declared by one consensus certificate a
+//!        fresh client's query of `node/*/*` took 10 s and missed a quarter of them, and its
+//!        `wait_for_roles` ran out twice at 60 s. Now the ACL binds consensus's, a recorder's
+//!        and an arm-bridge's presence to their own id (one key: consensus and the recorder take
+//!        `--id`), a worker's to one key per capacity (1 to 64, the worker clamps what it
+//!        announces), and the wait watches each role's own keys (`tests/tests/token_flood.rs`,
+//!        which fails on the old ACL: 6 004 keys heard).
 #![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
 
 use std::collections::{BTreeMap, HashSet, VecDeque};
@@ -281,6 +303,7 @@ use urs_protocol::{
     NodeConfig, ObjectSpec, Pose, SessionError, SessionManifest, ViewAccepted, ViewRequest,
 };
 use urs_tests::attack_cell::{vm_hwm_kib, AttackCell, CELL};
+use urs_tests::cpu_split::CpuSplit;
 
 /// Messages per kind when `URS_FLOOD_MESSAGES` is not set: sized so the test takes at most
 /// ~45 s in CI on a loaded 2-core machine.
@@ -906,11 +929,13 @@ fn kinds() -> Vec<Kind> {
             who: Who::Worker2,
             refused: false,
             gen: |_, i, _| {
-                let capacity = match i % 3 {
+                // Allowed: 1 to 64 (one key each); refused: anything else.
+                let capacity = match i % 4 {
                     0 => 0,
                     1 => 4_000_000_000,
+                    2 => 1 + (i % 64) as u32,
                     // Distinct for each i below TOKEN_KEYS, as random as before.
-                    _ => Rng(i % TOKEN_KEYS).next() as u32,
+                    _ => (Rng(i % TOKEN_KEYS).next() as u32).max(65),
                 };
                 Op::Token(key(Key::Worker {
                     cell: CELL.into(),
@@ -924,10 +949,16 @@ fn kinds() -> Vec<Kind> {
             who: Who::Consensus,
             refused: false,
             gen: |_, i, _| {
+                // Its own key (allowed: one key however many tokens), or any other (refused).
+                let id = if i % 2 == 0 {
+                    "consensus".to_string()
+                } else {
+                    format!("ghost{}", i % TOKEN_KEYS)
+                };
                 Op::Token(key(Key::Node {
                     cell: CELL.into(),
                     role: "consensus".into(),
-                    id: format!("ghost{}", i % TOKEN_KEYS),
+                    id,
                 }))
             },
         },
@@ -1130,7 +1161,13 @@ fn class(key: &str) -> &'static str {
         Ok(Key::Worker {
             worker, capacity, ..
         }) if worker == "worker-1" && capacity >= 1_000_000 => "refused",
+        Ok(Key::Worker { capacity, .. })
+            if !(1..=urs_protocol::limits::MAX_WORKER_CAPACITY).contains(&capacity) =>
+        {
+            "refused"
+        }
         Ok(Key::Worker { .. }) => "worker tokens",
+        Ok(Key::Node { role, id, .. }) if role == "consensus" && id != "consensus" => "refused",
         Ok(Key::Node { .. }) => "node tokens",
         _ => "other",
     }
@@ -1168,6 +1205,37 @@ fn unknown_manifests() -> bool {
     *ON.get_or_init(|| std::env::var("URS_FLOOD_UNKNOWN_MANIFESTS").is_ok_and(|v| v == "1"))
 }
 
+/// `URS_FLOOD_SPLIT_CPUS=1`: the cell (router and nodes) and this process (the attacker, and the
+/// observer with it) run on disjoint CPUs ([`CpuSplit`]), as they would on separate hosts; the
+/// test fails if this machine cannot.
+fn split_cpus() -> Option<CpuSplit> {
+    if !std::env::var("URS_FLOOD_SPLIT_CPUS").is_ok_and(|v| v == "1") {
+        return None;
+    }
+    let split = CpuSplit::new("flood").unwrap_or_else(|e| panic!("URS_FLOOD_SPLIT_CPUS=1: {e}"));
+    eprintln!(
+        "CPUs split: the cell on {}, the attacker and the observer on {}",
+        split.cell_cpus, split.attacker_cpus
+    );
+    Some(split)
+}
+
+/// User and system CPU time of process `pid` so far, seconds (0 if unreadable): `/proc/<pid>/stat`
+/// fields 14 and 15, in Linux's fixed user-space tick of 1/100 s.
+fn cpu_seconds(pid: u32) -> f64 {
+    let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
+        return 0.0;
+    };
+    // The command name (field 2) may hold spaces: count from its closing parenthesis.
+    let Some((_, rest)) = stat.rsplit_once(')') else {
+        return 0.0;
+    };
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i).and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
+    // `rest` starts at field 3 (state): utime is field 14, stime 15.
+    (ticks(11) + ticks(12)) as f64 / 100.0
+}
+
 fn messages() -> u64 {
     std::env::var("URS_FLOOD_MESSAGES")
         .ok()
@@ -1187,6 +1255,13 @@ async fn a_flood_of_garbage_on_every_key_kind_neither_stops_sessions_nor_grows_m
         ("consensus".to_string(), cell.pid("consensus")),
         ("worker".to_string(), cell.pid("worker")),
     ]));
+    let split = split_cpus();
+    if let Some(split) = &split {
+        for (_, pid) in pids.lock().unwrap().iter() {
+            split.place_cell(*pid).unwrap();
+        }
+        split.place_self_as_attacker().unwrap();
+    }
     let stop_sampling = Arc::new(AtomicBool::new(false));
     let (peaks, sampling) = sampler(pids.clone(), stop_sampling.clone());
 
@@ -1278,6 +1353,9 @@ async fn a_flood_of_garbage_on_every_key_kind_neither_stops_sessions_nor_grows_m
             &sid,
             &["--ack-timeout-ms", "1500", "--feature-space", "synthetic"],
         );
+        if let Some(split) = &split {
+            split.place_cell(cell.pid("camera")).unwrap();
+        }
         pids.lock()
             .unwrap()
             .push((format!("camera {sid}"), cell.pid("camera")));
@@ -1295,12 +1373,14 @@ async fn a_flood_of_garbage_on_every_key_kind_neither_stops_sessions_nor_grows_m
             cell.log_tail("arm-bridge", 20),
         );
         eprintln!(
-            "session {sid} executed in {:.1} s ({} of {} messages sent so far)",
+            "session {sid} executed in {:.1} s ({} of {} messages sent so far; CPU so far: router {:.1} s, this process {:.1} s)",
             run.elapsed.as_secs_f64(),
             sent.iter()
                 .map(|s| s.ops.load(Ordering::Relaxed))
                 .sum::<u64>(),
-            n * kinds.len() as u64
+            n * kinds.len() as u64,
+            cpu_seconds(router.child.id()),
+            cpu_seconds(std::process::id()),
         );
         runs.push(sid);
         if !flooding {

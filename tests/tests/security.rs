@@ -639,6 +639,8 @@ async fn a_whole_cell_under_tls_and_acl_sorts_the_sample() {
         endpoint.clone(),
         "--cell".into(),
         cell.clone(),
+        "--id".into(),
+        "rec0".into(),
         "--keys".into(),
         format!("urs/{cell}/**"),
         "-o".into(),

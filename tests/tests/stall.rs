@@ -14,8 +14,11 @@
 //!   never completed. Now: refused (counted), every frame is dispatched, the session executes;
 //! - **a ghost token** `urs/<cell>/worker/worker-2/4000000000` that never answers. Before: it
 //!   had the most free capacity, drew every frame, and got them back after each timeout until
-//!   camera-edge gave up. Now: its capacity is clamped, a worker that has not answered has at
-//!   most 4 frames in flight, and it is taken out of dispatch after its first timeouts;
+//!   camera-edge gave up. Then: camera-edge clamped its capacity, a worker that has not answered
+//!   has at most 4 frames in flight, and it was taken out of dispatch after its first timeouts.
+//!   Now (2026-12-25) the router refuses it: a worker certificate may declare capacities 1 to 64
+//!   only (`urs_pki::acl`), so the token never reaches camera-edge (the clamp stays, for open
+//!   cells: `camera-edge/src/dispatch.rs`'s tests; a silent worker within range is the next);
 //! - **a silent worker** (capacity 8, takes its frames, never answers): taken out of dispatch
 //!   the same way, its frames go to `worker-1`, the session completes;
 //! - **valid frames of unknown sessions and views**: well-formed frames of sessions the worker
@@ -397,14 +400,22 @@ async fn a_ghost_token_with_an_absurd_capacity_does_not_draw_the_frames() {
     assert_executed(&cell, &run, "a ghost token");
     let drawn = drawn.load(Ordering::Relaxed);
     let views = 2 * cell.objects;
-    assert!(
-        drawn <= urs_camera_edge::dispatch::PROBATION_FRAMES as usize && drawn < views,
-        "the ghost drew {drawn} of {views} frames"
-    );
-    assert!(
-        cell.tls.log("camera").contains("taken out of dispatch"),
-        "the ghost is benched"
-    );
+    assert_eq!(drawn, 0, "the ghost drew {drawn} of {views} frames");
+    // The router never forwards the token (Zenoh logs ACL denials at trace level only).
+    let watcher = cell.tls.client(CELL, Role::Camera, "cam0").await;
+    let replies = watcher
+        .liveliness()
+        .get(format!("urs/{CELL}/worker/*/*"))
+        .timeout(Duration::from_secs(5))
+        .await
+        .unwrap();
+    let mut tokens = Vec::new();
+    while let Ok(reply) = replies.recv_async().await {
+        if let Ok(sample) = reply.result() {
+            tokens.push(sample.key_expr().as_str().to_string());
+        }
+    }
+    assert_eq!(tokens, [format!("urs/{CELL}/worker/worker-1/4")]);
     eprintln!(
         "ghost token: drew {drawn} of {views} frames; session executed in {:.1} s",
         run.elapsed.as_secs_f64()

@@ -80,3 +80,110 @@ async fn a_token_flood_never_takes_another_worker_away() {
         tls.router_log()
     );
 }
+
+/// Tokens each attacker certificate declares on keys of its own role in
+/// [`a_certificate_cannot_fill_a_new_nodes_token_history`].
+const HISTORY_TOKENS: u64 = 2_000;
+
+/// Zenoh answers a node that subscribes to tokens with history (camera-edge waits so for the
+/// nodes and the workers) with one declaration per key holding a token. Before the ACL bound each
+/// certificate's token keys, one consensus certificate that declared 20 000 keys of
+/// `node/consensus/*` made a fresh client's query of `node/*/*` take 10 s and still miss a
+/// quarter of them, and its wait for the nodes run out twice at 60 s (2026-12-25); under the
+/// 100 000-per-kind flood of `flood.rs` the same wait ran out for a new camera-edge. Now consensus,
+/// a recorder and a worker may declare only their own keys (a worker one per capacity, 1 to 64),
+/// so what such certificates declare adds at most that many entries, however many tokens.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_certificate_cannot_fill_a_new_nodes_token_history() {
+    let tls = TlsRouter::start("token-history", standard_site(&["atk"]));
+    let arm = tls.client("atk", Role::Arm, "arm0").await;
+    let _arm = urs_bus::announce(&arm, "atk", "arm-bridge", "arm0")
+        .await
+        .unwrap();
+    let consensus = tls.client("atk", Role::Consensus, "consensus").await;
+    let recorder = tls.client("atk", Role::Recorder, "rec0").await;
+    let worker = tls.client("atk", Role::Worker, "worker-2").await;
+    let mut floods = Vec::new();
+    // Each certificate: tokens on keys of its role not its own (refused now), and as many on its
+    // own key (allowed: one key however many tokens).
+    for (session, own, other) in [
+        (
+            &consensus,
+            "urs/atk/node/consensus/consensus",
+            "urs/atk/node/consensus/ghost",
+        ),
+        (
+            &recorder,
+            "urs/atk/node/recorder/rec0",
+            "urs/atk/node/recorder/ghost",
+        ),
+        (
+            &worker,
+            "urs/atk/worker/worker-2/4",
+            "urs/atk/worker/worker-2/1000",
+        ),
+    ] {
+        let session = session.clone();
+        floods.push(tokio::spawn(async move {
+            let mut held = Vec::new();
+            for i in 0..HISTORY_TOKENS {
+                for key in [own.to_string(), format!("{other}{i}")] {
+                    held.push(session.liveliness().declare_token(&key).await.unwrap());
+                }
+                if i % 64 == 63 {
+                    tokio::task::yield_now().await;
+                }
+            }
+            held
+        }));
+    }
+    let mut held = Vec::new();
+    for f in floods {
+        held.push(f.await.unwrap());
+    }
+    // What the router forwards of the last declarations is in order with what a new query asks.
+    tokio::time::sleep(Duration::from_secs(1)).await;
+
+    let fresh = tls.client("atk", Role::Camera, "cam0").await;
+    let mut heard = Vec::new();
+    for key in ["urs/atk/node/*/*", "urs/atk/worker/*/*"] {
+        let replies = fresh
+            .liveliness()
+            .get(key)
+            .timeout(Duration::from_secs(10))
+            .await
+            .unwrap();
+        while let Ok(reply) = replies.recv_async().await {
+            if let Ok(sample) = reply.result() {
+                heard.push(sample.key_expr().as_str().to_string());
+            }
+        }
+    }
+    heard.sort();
+    assert_eq!(
+        heard,
+        [
+            "urs/atk/node/arm-bridge/arm0",
+            "urs/atk/node/consensus/consensus",
+            "urs/atk/node/recorder/rec0",
+            "urs/atk/worker/worker-2/4",
+        ],
+        "a new node's token history: only each certificate's own keys ({} heard)",
+        heard.len()
+    );
+    let started = std::time::Instant::now();
+    urs_bus::wait_for_roles(
+        &fresh,
+        "atk",
+        &["arm-bridge".to_string(), "consensus".to_string()],
+        Duration::from_secs(30),
+    )
+    .await
+    .unwrap();
+    assert!(
+        started.elapsed() < Duration::from_secs(5),
+        "the wait for the nodes took {:?}",
+        started.elapsed()
+    );
+    drop(held);
+}

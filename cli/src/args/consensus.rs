@@ -8,6 +8,10 @@ pub struct ConsensusArgs {
     /// Cell id.
     #[arg(long, default_value = "cell0")]
     pub cell: String,
+    /// The node's id: its presence token `urs/<cell>/node/consensus/<id>`; under TLS the id of
+    /// its certificate (`<cell>.consensus.<id>`), the only one the router's ACL lets it announce.
+    #[arg(long, default_value = "consensus")]
+    pub id: String,
     /// A session whose features are not all in this long after its manifest fails, milliseconds.
     #[arg(long, default_value_t = 120_000)]
     pub session_timeout_ms: u64,
@@ -75,8 +79,10 @@ impl ConsensusArgs {
     /// The node's configuration; the cell must be a valid id.
     pub fn into_config(self) -> anyhow::Result<ConsensusConfig> {
         urs_protocol::keys::validate_id("cell", &self.cell)?;
+        urs_protocol::keys::validate_id("id", &self.id)?;
         Ok(ConsensusConfig {
             cell: self.cell,
+            id: self.id,
             session_timeout_ms: self.session_timeout_ms,
             orphan_timeout_ms: self.orphan_timeout_ms,
             max_sessions: self.max_sessions,

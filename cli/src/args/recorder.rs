@@ -11,6 +11,10 @@ pub struct RecorderArgs {
     /// Cell the recorder announces itself in.
     #[arg(long, default_value = "cell0")]
     pub cell: String,
+    /// The recorder's id: its presence token `urs/<cell>/node/recorder/<id>`; under TLS the id of
+    /// its certificate (`<cell>.recorder.<id>`), the only one the router's ACL lets it announce.
+    #[arg(long, default_value = "recorder")]
+    pub id: String,
     /// Key expression to record.
     #[arg(long, default_value = "urs/**")]
     pub keys: String,
@@ -57,6 +61,7 @@ pub struct RecorderArgs {
 impl RecorderArgs {
     /// The recorder's configuration; `--keys` and every `--exclude` must be key expressions.
     pub fn into_config(self) -> anyhow::Result<RecorderConfig> {
+        urs_protocol::keys::validate_id("id", &self.id)?;
         for (flag, k) in std::iter::once(("--keys", &self.keys))
             .chain(self.exclude.iter().map(|k| ("--exclude", k)))
         {
@@ -65,6 +70,7 @@ impl RecorderArgs {
         }
         Ok(RecorderConfig {
             cell: self.cell,
+            id: self.id,
             keys: self.keys,
             output: self.output,
             output_dir: self.output_dir,

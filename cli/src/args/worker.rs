@@ -44,8 +44,8 @@ pub struct WorkerArgs {
     /// Largest batch run through the network at once.
     #[arg(long, default_value_t = 4)]
     pub batch: usize,
-    /// Frames this worker accepts in flight (announced to camera-edge).
-    #[arg(long, default_value_t = 8)]
+    /// Frames this worker accepts in flight (announced to camera-edge), 1 to 64.
+    #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u32).range(1..=urs_protocol::limits::MAX_WORKER_CAPACITY as i64))]
     pub capacity: u32,
     /// Backend: the ONNX model, or a synthetic one for benchmarking dispatch.
     #[arg(long, default_value_t = BackendKind::Onnx, value_parser = backend_parser())]
