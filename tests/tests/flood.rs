@@ -42,8 +42,8 @@
 //! | bins other than emptied | op0 | `bins/full/<n>` | **refused** |
 //!
 //! Every session run during the flood must execute (camera-edge's report, and arm0's journal has
-//! every object of it placed exactly once; the observer must see each `done` too, unless the TLS
-//! race below closed a link); every node's peak resident memory (`VmHWM`,
+//! every object of it placed exactly once; the observer must see each `done` too, unless its own
+//! link demonstrably lost arm statuses or the TLS race below closed a link); every node's peak resident memory (`VmHWM`,
 //! sampled every 100 ms; camera-edge's until it exits) must stay under its ceiling in
 //! [`CEILINGS_MIB`]; afterwards each of worker, consensus, arm-bridge and router must stop on
 //! SIGINT within a second.
@@ -286,6 +286,33 @@
 //!        `--id`), a worker's to one key per capacity (1 to 64, the worker clamps what it
 //!        announces), and the wait watches each role's own keys (`tests/tests/token_flood.rs`,
 //!        which fails on the old ACL: 6 004 keys heard).
+//!   - After that fix (7a8b087), 100 000 per kind, 3 s lease, alone on the machine, 7 runs:
+//!     - attacker sharing the cores (as before), 4 runs: 2 **passed** whole (209 and 187
+//!       sessions executed, the first ones in 6-16 s, the rest in 0.3-0.5 s once the 2 600 000
+//!       messages were out; VmHWM after: router 145 and 100 MiB of its 256 ceiling, arm-bridge
+//!       39-40, consensus 39, worker 31, camera-edge at most 41; SIGINT: worker, consensus and
+//!       arm-bridge 52-55 ms, router 654-655 ms; the test 170 and 132 s). The other 2 executed
+//!       every session (195 and 183) with every pick once in arm0's journal, and failed only
+//!       the observer's check: it missed the `done` of `fl2` (and `fl5`) while it also lost
+//!       19 % of the arm statuses on the bus (80 877 of 100 000 seen): its own link, as the
+//!       delivery check already allows. That check now allows it too when the observer
+//!       demonstrably lost arm statuses (fewer seen than the attacker alone sent); the journal
+//!       stays the word on every pick.
+//!     - `URS_FLOOD_SPLIT_CPUS=1`, 3 runs: 1 **passed** whole (85 sessions, the first five in
+//!       5.7-21.9 s; 93 s; router 29 -> 106 MiB, arm-bridge 35, consensus 33, worker 30,
+//!       camera-edge at most 33; SIGINT as above). 2 failed:
+//!       1. `fl3`: "no session_complete from the arm-bridge within 30000 ms". The arm-bridge
+//!          had not yet got `fl3`'s manifest ("too many recovery queries in flight"), and the
+//!          consensus certificate's decisions on `fl3`'s own key filled its 64 decisions waiting
+//!          for a manifest: the real one was dropped ("too many decisions wait for their
+//!          manifest; dropped"), and nothing asks consensus for it again. A consensus
+//!          certificate can decide a session anyway; this makes it a denial of service as well.
+//!          Not fixed.
+//!       2. `fl2`: the fresh camera-edge's wait for the nodes ran out again, its subscriptions'
+//!          and queries' interests never answered by the router ("Didn't receive DeclareFinal
+//!          ... Timeout(10s)") although each role's token history is now one key. Not
+//!          diagnosed: the router, with the attacker on a CPU of its own sending at twice the
+//!          rate of the shared runs, left the new client's declarations unprocessed for 30 s.
 #![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
 
 use std::collections::{BTreeMap, HashSet, VecDeque};
@@ -1505,13 +1532,19 @@ async fn a_flood_of_garbage_on_every_key_kind_neither_stops_sessions_nor_grows_m
         .iter()
         .filter(|sid| (0..cell.objects as u32).any(|o| !done.contains(&((*sid).clone(), o))))
         .collect();
+    // The observer's subscription is lossy under the flood (its client shares the attacker's
+    // process; the router drops what a slow subscriber does not take): when it demonstrably lost
+    // arm statuses (fewer seen than the attacker alone sent on that key), a `done` it missed is
+    // its link's, and the arm's journal above is the word on every pick.
+    let status_lost =
+        seen_by_class.get("arm status").copied().unwrap_or(0) < expected("arm status");
     if !unseen.is_empty() {
         assert!(
-            tls_race > 0,
-            "the observer did not see every pick of {unseen:?} done"
+            tls_race > 0 || status_lost,
+            "the observer did not see every pick of {unseen:?} done, and lost no arm status"
         );
         eprintln!(
-            "the observer missed picks of {} session(s) (its link: zenoh-link-tls closed {tls_race} link(s)); the arm's journal has every pick once",
+            "the observer missed picks of {} session(s) (its link: it lost arm statuses, or zenoh-link-tls closed {tls_race} link(s)); the arm's journal has every pick once",
             unseen.len()
         );
     }
