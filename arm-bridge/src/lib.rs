@@ -147,7 +147,7 @@ pub use urs_arm::{
 
 use durable::Durable;
 use pending::{Awaiting, Manifests, Pending};
-use recover::{Asker, FailedSessions, Recovered};
+use recover::{Ask, Asker, FailedSessions, Recovered};
 use status::StatusBook;
 
 /// Errors of the arm-bridge node.

@@ -641,7 +641,7 @@ impl Bridge {
                 "too many decisions wait for their manifest; dropped (the one that waited longest, or one over the byte bound alone)"
             );
         }
-        if waiting.contains(&parked) && !asker.ask(key.to_string()) {
+        if waiting.contains(&parked) && !asker.ask_as(Ask::Stranger, key.to_string()) {
             warn!(%key, "too many recovery queries in flight; waiting for the manifest to be published");
         }
     }

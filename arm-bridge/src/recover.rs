@@ -24,8 +24,47 @@ pub const MAX_REPLIES: usize = 4096;
 pub const MAX_REPLY_BYTES: usize = 64 << 20;
 /// Sessions one batch carries at most (manifests and decisions each).
 pub const MAX_SESSIONS: usize = 1024;
-/// Recovery queries in flight at once; a query beyond it is not sent (asked again later).
+/// Recovery queries in flight at once, for each of the two kinds of [`Ask`]; a query beyond it
+/// is not sent (asked again later).
 pub const MAX_IN_FLIGHT: usize = 16;
+
+/// What a recovery query is about, each kind with its own [`MAX_IN_FLIGHT`] slots, so that
+/// decisions for sessions nobody announced (a consensus certificate can send any number, each
+/// asking for its manifest) never take the slots of the sessions the bridge has a manifest of
+/// (found in the 100 000-per-kind flood, 2026-12-25: the real session's decision, shed while it
+/// waited for its manifest, could not be asked for again, every slot held by such queries).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Ask {
+    /// The cell's open sessions, or the decision or error of a session whose manifest is known.
+    Known,
+    /// The manifest of a session a decision named and no manifest announced.
+    Stranger,
+}
+
+/// The in-flight slots of the two kinds of [`Ask`].
+#[derive(Clone)]
+struct Slots {
+    known: Arc<Semaphore>,
+    stranger: Arc<Semaphore>,
+}
+
+impl Slots {
+    fn new() -> Self {
+        Self {
+            known: Arc::new(Semaphore::new(MAX_IN_FLIGHT)),
+            stranger: Arc::new(Semaphore::new(MAX_IN_FLIGHT)),
+        }
+    }
+
+    /// A slot of `kind`'s, held as long as the permit; `None` when all are taken.
+    fn take(&self, kind: Ask) -> Option<tokio::sync::OwnedSemaphorePermit> {
+        let slots = match kind {
+            Ask::Known => &self.known,
+            Ask::Stranger => &self.stranger,
+        };
+        slots.clone().try_acquire_owned().ok()
+    }
+}
 
 /// What one query brought back, decoded and checked by [`urs_protocol::decode_keyed`].
 #[derive(Debug, Default)]
@@ -49,7 +88,7 @@ pub(crate) struct Asker {
     session: Session,
     counters: Counters,
     tx: mpsc::Sender<Recovered>,
-    slots: Arc<Semaphore>,
+    slots: Slots,
 }
 
 impl Asker {
@@ -61,16 +100,22 @@ impl Asker {
                 session,
                 counters,
                 tx,
-                slots: Arc::new(Semaphore::new(MAX_IN_FLIGHT)),
+                slots: Slots::new(),
             },
             rx,
         )
     }
 
-    /// Sends a query for `selector` on its own task; `false` when [`MAX_IN_FLIGHT`] are already
-    /// out (nothing sent).
+    /// Sends a query of kind [`Ask::Known`] for `selector` on its own task; `false` when
+    /// [`MAX_IN_FLIGHT`] of that kind are already out (nothing sent).
     pub(crate) fn ask(&self, selector: String) -> bool {
-        let Ok(slot) = self.slots.clone().try_acquire_owned() else {
+        self.ask_as(Ask::Known, selector)
+    }
+
+    /// Sends a query of kind `kind` for `selector` on its own task; `false` when
+    /// [`MAX_IN_FLIGHT`] of that kind are already out (nothing sent).
+    pub(crate) fn ask_as(&self, kind: Ask, selector: String) -> bool {
+        let Some(slot) = self.slots.take(kind) else {
             return false;
         };
         self.counters.incr(counters::RECOVERY_QUERIES);
@@ -195,7 +240,26 @@ impl FailedSessions {
 
 #[cfg(test)]
 mod failed_tests {
-    use super::FailedSessions;
+    use super::{Ask, FailedSessions, Slots, MAX_IN_FLIGHT};
+
+    #[test]
+    fn strangers_manifests_never_take_the_known_sessions_slots() {
+        let slots = Slots::new();
+        let held: Vec<_> = (0..MAX_IN_FLIGHT)
+            .map(|_| slots.take(Ask::Stranger).unwrap())
+            .collect();
+        assert!(
+            slots.take(Ask::Stranger).is_none(),
+            "the strangers' slots are full"
+        );
+        let known = slots.take(Ask::Known);
+        assert!(known.is_some(), "a known session's query still goes out");
+        drop(held);
+        assert!(
+            slots.take(Ask::Stranger).is_some(),
+            "freed when the queries end"
+        );
+    }
 
     #[test]
     fn failed_sessions_are_bounded() {

@@ -305,14 +305,21 @@
 //!          had not yet got `fl3`'s manifest ("too many recovery queries in flight"), and the
 //!          consensus certificate's decisions on `fl3`'s own key filled its 64 decisions waiting
 //!          for a manifest: the real one was dropped ("too many decisions wait for their
-//!          manifest; dropped"), and nothing asks consensus for it again. A consensus
-//!          certificate can decide a session anyway; this makes it a denial of service as well.
-//!          Not fixed.
+//!          manifest; dropped"). Asking consensus for it again once the manifest came failed
+//!          too: the bridge's 16 recovery queries in flight were all asking for the manifests of
+//!          the forged decisions' unknown sessions. The bridge now keeps separate slots for
+//!          those (`arm-bridge/src/recover.rs`, `Ask::Stranger`), so a session whose manifest it
+//!          has can always be asked for.
 //!       2. `fl2`: the fresh camera-edge's wait for the nodes ran out again, its subscriptions'
 //!          and queries' interests never answered by the router ("Didn't receive DeclareFinal
 //!          ... Timeout(10s)") although each role's token history is now one key. Not
 //!          diagnosed: the router, with the attacker on a CPU of its own sending at twice the
 //!          rate of the shared runs, left the new client's declarations unprocessed for 30 s.
+//!     - With the arm-bridge's separate recovery slots, `URS_FLOOD_SPLIT_CPUS=1`, 2 runs: both
+//!       **passed** whole (167 and 130 sessions, the first five in 5.6-9.7 s each; 122 and 115 s;
+//!       VmHWM after: router 108 and 111 MiB, arm-bridge 33, consensus 33-34, worker 30-32,
+//!       camera-edge at most 34; SIGINT: worker, consensus and arm-bridge 51-52 ms, router
+//!       654-657 ms).
 #![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
 
 use std::collections::{BTreeMap, HashSet, VecDeque};
