@@ -320,6 +320,14 @@
 //!       VmHWM after: router 108 and 111 MiB, arm-bridge 33, consensus 33-34, worker 30-32,
 //!       camera-edge at most 34; SIGINT: worker, consensus and arm-bridge 51-52 ms, router
 //!       654-657 ms).
+//!     - The same code (2355103, its clean clone's CI passed), 3 more runs: with the attacker
+//!       sharing the cores, 2 of 2 **passed** whole (118 and 159 sessions; 120 and 121 s; router
+//!       103 and 101 MiB, arm-bridge 39-40, consensus 38-48, worker 30; SIGINT 52-54 ms, router
+//!       654-655 ms); split, 1 run executed all 91 sessions, every pick once in arm0's journal,
+//!       and failed the observer's check: it missed a `done` of `fl2` while it had seen every
+//!       message the attacker sent (no loss shown on any kind). Not diagnosed: whether arm0's
+//!       status for that pick was never published, or the router dropped it for the observer
+//!       alone (camera-edge had its `session_complete`).
 #![allow(clippy::unwrap_used)] // test helpers outside #[test] functions may panic
 
 use std::collections::{BTreeMap, HashSet, VecDeque};
