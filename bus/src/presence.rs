@@ -67,7 +67,9 @@ pub async fn wait_for_roles(
     let seen: Arc<Mutex<BTreeMap<String, usize>>> = Arc::default();
     let changed = Arc::new(Notify::new());
     let missing = |seen: &Mutex<BTreeMap<String, usize>>| -> Vec<String> {
-        let seen = seen.lock().map(|s| s.clone()).unwrap_or_default();
+        let Ok(seen) = seen.lock() else {
+            return roles.to_vec();
+        };
         roles
             .iter()
             .filter(|r| seen.get(*r).copied().unwrap_or(0) == 0)

@@ -63,6 +63,28 @@ pub fn model_options() -> Option<ModelOptions> {
     })
 }
 
+/// The keys of the liveliness tokens `session` can see on `key` now (a liveliness query waiting
+/// at most `timeout`), in the order the replies came; panics if the query cannot be sent.
+pub async fn live_tokens(
+    session: &urs_bus::zenoh::Session,
+    key: &str,
+    timeout: std::time::Duration,
+) -> Vec<String> {
+    let replies = session
+        .liveliness()
+        .get(key)
+        .timeout(timeout)
+        .await
+        .unwrap_or_else(|e| panic!("a liveliness query on {key}: {e}"));
+    let mut keys = Vec::new();
+    while let Ok(reply) = replies.recv_async().await {
+        if let Ok(sample) = reply.result() {
+            keys.push(sample.key_expr().as_str().to_string());
+        }
+    }
+    keys
+}
+
 pub mod attack_cell;
 pub mod cpu_split;
 pub mod messages;

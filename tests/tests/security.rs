@@ -369,17 +369,13 @@ async fn tls_admits_only_nodes_with_a_certificate_of_the_cell_ca() {
         let token = format!("urs/{}/node/arm-bridge/{name}", bed.cell);
         assert!(!seen.has_token(&token), "{name} joined the cell");
     }
-    let live = observer
-        .liveliness()
-        .get(format!("urs/{}/node/*/*", bed.cell))
-        .await
-        .unwrap();
-    let mut alive = Vec::new();
-    while let Ok(reply) = live.recv_async().await {
-        if let Ok(s) = reply.result() {
-            alive.push(s.key_expr().to_string());
-        }
-    }
+    // Zenoh's default query timeout, 10 s.
+    let alive = urs_tests::live_tokens(
+        &observer,
+        &format!("urs/{}/node/*/*", bed.cell),
+        Duration::from_secs(10),
+    )
+    .await;
     assert!(alive.contains(&ok_token), "alive: {alive:?}");
     assert!(
         alive.iter().all(|k| !k.contains("arm-nocert")

@@ -403,18 +403,12 @@ async fn a_ghost_token_with_an_absurd_capacity_does_not_draw_the_frames() {
     assert_eq!(drawn, 0, "the ghost drew {drawn} of {views} frames");
     // The router never forwards the token (Zenoh logs ACL denials at trace level only).
     let watcher = cell.tls.client(CELL, Role::Camera, "cam0").await;
-    let replies = watcher
-        .liveliness()
-        .get(format!("urs/{CELL}/worker/*/*"))
-        .timeout(Duration::from_secs(5))
-        .await
-        .unwrap();
-    let mut tokens = Vec::new();
-    while let Ok(reply) = replies.recv_async().await {
-        if let Ok(sample) = reply.result() {
-            tokens.push(sample.key_expr().as_str().to_string());
-        }
-    }
+    let tokens = urs_tests::live_tokens(
+        &watcher,
+        &format!("urs/{CELL}/worker/*/*"),
+        Duration::from_secs(5),
+    )
+    .await;
     assert_eq!(tokens, [format!("urs/{CELL}/worker/worker-1/4")]);
     eprintln!(
         "ghost token: drew {drawn} of {views} frames; session executed in {:.1} s",

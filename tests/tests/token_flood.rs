@@ -147,17 +147,7 @@ async fn a_certificate_cannot_fill_a_new_nodes_token_history() {
     let fresh = tls.client("atk", Role::Camera, "cam0").await;
     let mut heard = Vec::new();
     for key in ["urs/atk/node/*/*", "urs/atk/worker/*/*"] {
-        let replies = fresh
-            .liveliness()
-            .get(key)
-            .timeout(Duration::from_secs(10))
-            .await
-            .unwrap();
-        while let Ok(reply) = replies.recv_async().await {
-            if let Ok(sample) = reply.result() {
-                heard.push(sample.key_expr().as_str().to_string());
-            }
-        }
+        heard.extend(urs_tests::live_tokens(&fresh, key, Duration::from_secs(10)).await);
     }
     heard.sort();
     assert_eq!(
